@@ -23,8 +23,8 @@ use arrow_array::{
 };
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use ingest::lerobot::format::{
-    fill_template, Feature, Info, TemplateValue, CODEBASE_VERSION, DATA_PATH_V30,
-    DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_FEATURES,
+    fill_template, is_default_feature, Feature, Info, TemplateValue, CODEBASE_VERSION,
+    DATA_PATH_V30, DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_FEATURES,
     DEFAULT_VIDEO_FILE_SIZE_IN_MB, EPISODES_PATH_V30, VIDEO_PATH_V30,
 };
 use ingest::{Dtype, Episode, Values};
@@ -32,7 +32,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::{json, Map, Value};
-use video::{EncoderConfig, Mp4Writer};
+use video::{Codec, EncoderConfig, Mp4Concat, Mp4Writer, Piece};
 
 use crate::stats::{self, ChannelCounts, FeatureStats, NumericAccumulator};
 
@@ -168,7 +168,75 @@ struct OpenVideo {
     file: u64,
     partial: PathBuf,
     target: PathBuf,
-    mp4: Mp4Writer,
+    mp4: Mp4Concat,
+}
+
+/// Where an episode's camera statistics come from.
+#[derive(Debug, Clone)]
+pub enum CameraStats {
+    /// Counted from the frames (also merged into the dataset's statistics).
+    Counts(Box<ChannelCounts>),
+    /// Already computed for the episode (copied from another dataset); the dataset's totals then
+    /// come from [`LeRobotWriter::add_camera_totals`].
+    Episode(FeatureStats),
+}
+
+/// One camera of an episode, encoded: the frames to copy into the dataset's video file.
+#[derive(Debug, Clone)]
+pub struct EncodedCamera {
+    pub key: String,
+    pub piece: Piece,
+    pub codec: Codec,
+    pub height: u32,
+    pub width: u32,
+    pub stats: CameraStats,
+}
+
+/// Encodes every camera of `ep` into `dir/<key>.mp4`, one file per camera, and counts its pixel
+/// values. This is the expensive part of writing an episode and needs no writer, so workers can
+/// do it in parallel; [`LeRobotWriter::append_episode`] then copies the files in.
+pub fn encode_cameras(
+    ep: &Episode,
+    dir: &Path,
+    fps: u32,
+    encoder: &EncoderConfig,
+) -> Result<Vec<EncodedCamera>, WriteError> {
+    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    let mut out = Vec::new();
+    for (key, cam) in &ep.images {
+        if cam.frames() != ep.length {
+            return Err(WriteError::Episode {
+                origin: ep.origin.clone(),
+                reason: format!(
+                    "camera '{key}' has {} frames, the episode {}",
+                    cam.frames(),
+                    ep.length
+                ),
+            });
+        }
+        let path = dir.join(format!("{key}.mp4"));
+        let partial = partial_of(&path);
+        let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
+        let codec = mp4.codec();
+        for i in 0..ep.length {
+            mp4.push_rgb(cam.frame(i))?;
+        }
+        let frames = mp4.finish()?;
+        commit(&partial, &path)?;
+        out.push(EncodedCamera {
+            key: key.clone(),
+            piece: Piece {
+                path,
+                from_frame: 0,
+                frames,
+            },
+            codec,
+            height: cam.height,
+            width: cam.width,
+            stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
+        });
+    }
+    Ok(out)
 }
 
 /// One row of `meta/episodes`.
@@ -214,6 +282,11 @@ pub struct LeRobotWriter {
     total_episodes: u64,
     total_frames: u64,
     provenance: Option<Value>,
+    /// Whether some episode brought its camera statistics ready-made (their dataset totals must
+    /// then be added with `add_camera_totals`), and which totals were added.
+    given_camera_stats: bool,
+    camera_totals_added: Vec<bool>,
+    extra_accumulators: std::collections::BTreeMap<String, NumericAccumulator>,
 }
 
 const EPISODE_ROWS_PER_GROUP: usize = 1000;
@@ -390,6 +463,9 @@ impl LeRobotWriter {
             total_episodes: 0,
             total_frames: 0,
             provenance: None,
+            given_camera_stats: false,
+            camera_totals_added: vec![false; n_video],
+            extra_accumulators: Default::default(),
         })
     }
 
@@ -397,6 +473,12 @@ impl LeRobotWriter {
     /// `meta/info.json`, so a complete dataset always has it).
     pub fn set_provenance(&mut self, provenance: Value) {
         self.provenance = Some(provenance);
+    }
+
+    /// Keeps another accumulator (a statistic the caller gathers itself, like the action values
+    /// whose mask is 1) in `meta/oxemix_stats.json` beside the features'.
+    pub fn set_extra_accumulator(&mut self, name: &str, acc: NumericAccumulator) {
+        self.extra_accumulators.insert(name.to_string(), acc);
     }
 
     pub fn spec(&self) -> &DatasetSpec {
@@ -467,7 +549,7 @@ impl LeRobotWriter {
 
     /// Checks an episode against the spec: every declared feature present with its shape, nothing
     /// undeclared (LeRobot refuses undeclared columns).
-    fn conform(&self, ep: &Episode) -> Result<(), WriteError> {
+    fn conform(&self, ep: &Episode, cameras: &[EncodedCamera]) -> Result<(), WriteError> {
         let fail = |reason: String| WriteError::Episode {
             origin: ep.origin.clone(),
             reason,
@@ -479,10 +561,16 @@ impl LeRobotWriter {
         for f in &self.spec.features {
             match f.dtype.as_str() {
                 "video" => {
-                    let cam = ep
-                        .images
-                        .get(&f.key)
+                    let cam = cameras
+                        .iter()
+                        .find(|c| c.key == f.key)
                         .ok_or_else(|| fail(format!("camera '{}' is missing", f.key)))?;
+                    if cam.piece.frames != ep.length as u64 {
+                        return Err(fail(format!(
+                            "camera '{}' has {} frames, the episode {}",
+                            f.key, cam.piece.frames, ep.length
+                        )));
+                    }
                     if [cam.height as usize, cam.width as usize, 3] != f.shape[..] {
                         return Err(fail(format!(
                             "camera '{}' is {}x{}, the dataset declares {:?}",
@@ -517,7 +605,7 @@ impl LeRobotWriter {
             .numeric
             .keys()
             .chain(ep.strings.keys())
-            .chain(ep.images.keys())
+            .chain(cameras.iter().map(|c| &c.key))
             .find(|k| !declared(k));
         if let Some(k) = extra {
             return Err(fail(format!(
@@ -582,9 +670,24 @@ impl LeRobotWriter {
         RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| file_err(&self.root, e))
     }
 
-    /// Appends one episode; returns its index in the dataset.
+    /// Appends one episode; returns its index in the dataset. Its cameras are encoded into a
+    /// scratch directory inside the dataset, copied in and removed.
     pub fn write_episode(&mut self, ep: &Episode) -> Result<EpisodeWritten, WriteError> {
-        self.conform(ep)?;
+        let scratch = self.root.join(".oxemix-scratch");
+        let cameras = encode_cameras(ep, &scratch, self.spec.fps, &self.options.encoder)?;
+        let written = self.append_episode(ep, &cameras);
+        let _ = std::fs::remove_dir_all(&scratch);
+        written
+    }
+
+    /// Appends one episode whose cameras are already encoded (see [`encode_cameras`]); its
+    /// `images`, if any, are ignored. Returns its index in the dataset.
+    pub fn append_episode(
+        &mut self,
+        ep: &Episode,
+        cameras: &[EncodedCamera],
+    ) -> Result<EpisodeWritten, WriteError> {
+        self.conform(ep, cameras)?;
         let episode_index = self.total_episodes;
         let n = ep.length as u64;
         let local_to_global: Vec<u64> = ep
@@ -626,10 +729,12 @@ impl LeRobotWriter {
 
         let mut video_rows = Vec::new();
         for v in 0..self.video_keys.len() {
-            video_rows.push(self.write_video(v, ep)?);
+            let key = &self.video_keys[v];
+            let cam = cameras.iter().find(|c| &c.key == key).expect("conformed");
+            video_rows.push(self.write_video(v, cam)?);
         }
 
-        let stats = self.episode_stats(ep, &batch);
+        let stats = self.episode_stats(ep, cameras, &batch);
         self.pending_rows.push(EpisodeRow {
             episode_index,
             tasks: ep.tasks.clone(),
@@ -652,35 +757,19 @@ impl LeRobotWriter {
         })
     }
 
-    fn write_video(&mut self, v: usize, ep: &Episode) -> Result<(u64, u64, f64, f64), WriteError> {
-        let key = &self.video_keys[v];
-        let cam = &ep.images[key];
-        if let Some(open) = &self.videos[v] {
-            // The encoder holds a lookahead of frames, so bytes lag frames: estimate the file's size
-            // from a per-frame size no smaller than 1/100 of a raw frame.
-            let frames = open.mp4.frames().max(1) as f64;
-            let per_frame =
-                (open.mp4.encoded_bytes() as f64 / frames).max(cam.frame_bytes() as f64 / 100.0);
-            let current = (open.mp4.encoded_bytes() as f64).max(per_frame * frames);
-            let next = per_frame * ep.length as f64;
-            if mb((current + next) as u64) >= self.options.video_files_size_in_mb {
-                let open = self.videos[v].take().expect("checked");
-                self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
-                open.mp4.finish()?;
-                commit(&open.partial, &open.target)?;
-            }
-        }
+    /// Copies one camera's frames into the camera's current video file. A file is closed once
+    /// it reaches the size limit, so it holds at most the limit plus one episode; the decision
+    /// uses the bytes of the packets copied, which are the same whichever machine encoded them.
+    fn write_video(
+        &mut self,
+        v: usize,
+        cam: &EncodedCamera,
+    ) -> Result<(u64, u64, f64, f64), WriteError> {
         if self.videos[v].is_none() {
             let (chunk, file) = self.next_video[v];
-            let (target, partial) = self.staged_path(VIDEO_PATH_V30, key, chunk, file)?;
-            let mp4 = Mp4Writer::create(
-                &partial,
-                cam.width,
-                cam.height,
-                self.spec.fps,
-                &self.options.encoder,
-            )?;
-            self.video_codecs[v] = Some(mp4.codec());
+            let key = self.video_keys[v].clone();
+            let (target, partial) = self.staged_path(VIDEO_PATH_V30, &key, chunk, file)?;
+            let mp4 = Mp4Concat::create(&partial, self.spec.fps)?;
             self.videos[v] = Some(OpenVideo {
                 chunk,
                 file,
@@ -689,30 +778,86 @@ impl LeRobotWriter {
                 mp4,
             });
         }
+        match self.video_codecs[v] {
+            None => self.video_codecs[v] = Some(cam.codec),
+            Some(c) if c != cam.codec => {
+                return Err(file_err(
+                    &cam.piece.path,
+                    format!(
+                        "camera '{}' is {}, earlier episodes are {}",
+                        cam.key,
+                        cam.codec.stream_name(),
+                        c.stream_name()
+                    ),
+                ))
+            }
+            Some(_) => {}
+        }
         let open = self.videos[v].as_mut().expect("opened above");
         let first = open.mp4.frames();
-        for i in 0..ep.length {
-            open.mp4.push_rgb(cam.frame(i))?;
-        }
+        open.mp4.append(&cam.piece)?;
         let fps = self.spec.fps as f64;
-        Ok((
+        let row = (
             open.chunk,
             open.file,
             first as f64 / fps,
-            (first + ep.length as u64) as f64 / fps,
-        ))
+            (first + cam.piece.frames) as f64 / fps,
+        );
+        if mb(open.mp4.bytes()) >= self.options.video_files_size_in_mb {
+            let open = self.videos[v].take().expect("checked");
+            self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
+            open.mp4.finish()?;
+            commit(&open.partial, &open.target)?;
+        }
+        Ok(row)
+    }
+
+    /// Adds a camera's dataset-wide pixel counts, for episodes appended with
+    /// [`CameraStats::Episode`] (whose counts the writer never saw).
+    pub fn add_camera_totals(
+        &mut self,
+        key: &str,
+        counts: &ChannelCounts,
+    ) -> Result<(), WriteError> {
+        let v = self
+            .video_keys
+            .iter()
+            .position(|k| k == key)
+            .ok_or_else(|| file_err(&self.root, format!("no camera '{key}' in the dataset")))?;
+        let s = self
+            .stats_keys
+            .iter()
+            .position(|k| k == key)
+            .expect("cameras have stats");
+        if let Accumulator::Camera(total) = &mut self.accumulators[s] {
+            total.merge(counts);
+        }
+        self.camera_totals_added[v] = true;
+        Ok(())
     }
 
     /// Exact per-episode statistics of every feature, also merged into the dataset's.
-    fn episode_stats(&mut self, ep: &Episode, batch: &RecordBatch) -> Vec<FeatureStats> {
+    fn episode_stats(
+        &mut self,
+        ep: &Episode,
+        cameras: &[EncodedCamera],
+        batch: &RecordBatch,
+    ) -> Vec<FeatureStats> {
         let mut out = Vec::with_capacity(self.stats_keys.len());
         for (key, acc) in self.stats_keys.iter().zip(self.accumulators.iter_mut()) {
             match acc {
                 Accumulator::Camera(total) => {
-                    let cam = &ep.images[key];
-                    let counts = ChannelCounts::of(&cam.pixels, ep.length);
-                    out.push(counts.stats());
-                    total.merge(&counts);
+                    let cam = cameras.iter().find(|c| &c.key == key).expect("conformed");
+                    match &cam.stats {
+                        CameraStats::Counts(counts) => {
+                            out.push(counts.stats());
+                            total.merge(counts);
+                        }
+                        CameraStats::Episode(s) => {
+                            out.push(s.clone());
+                            self.given_camera_stats = true;
+                        }
+                    }
                 }
                 Accumulator::Numeric(total) => {
                     let (values, width) = match ep.numeric.get(key) {
@@ -880,6 +1025,18 @@ impl LeRobotWriter {
         if self.total_episodes == 0 {
             return Err(file_err(&self.root, "no episodes were written"));
         }
+        if self.given_camera_stats {
+            if let Some(v) = self.camera_totals_added.iter().position(|&a| !a) {
+                return Err(file_err(
+                    &self.root,
+                    format!(
+                        "camera '{}': episodes came with their statistics but the dataset's pixel \
+                         counts were never added",
+                        self.video_keys[v]
+                    ),
+                ));
+            }
+        }
         if let Some(open) = self.data.take() {
             Self::close_parquet(open)?;
         }
@@ -905,6 +1062,11 @@ impl LeRobotWriter {
         let stats_text = serde_json::to_string_pretty(&Value::Object(stats))
             .map_err(|e| file_err(&self.root, e))?;
         write_atomic(&self.root.join("meta/stats.json"), stats_text.as_bytes())?;
+        let sidecar = self.accumulator_state().to_json();
+        write_atomic(
+            &self.root.join(stats::ACCUMULATORS_PATH),
+            sidecar.to_string().as_bytes(),
+        )?;
         if let Some(p) = &self.provenance {
             let text = serde_json::to_string_pretty(p).map_err(|e| file_err(&self.root, e))?;
             write_atomic(&self.root.join("meta/oxemix.json"), text.as_bytes())?;
@@ -913,6 +1075,27 @@ impl LeRobotWriter {
         let text = serde_json::to_string_pretty(&info).map_err(|e| file_err(&self.root, e))?;
         write_atomic(&self.root.join("meta/info.json"), text.as_bytes())?;
         Ok(info)
+    }
+
+    /// The mergeable state behind `meta/stats.json`: per-dimension histograms of every numeric
+    /// feature and the pixel counts of every camera.
+    pub fn accumulator_state(&self) -> stats::DatasetAccumulators {
+        let mut state = stats::DatasetAccumulators::default();
+        for (key, acc) in self.stats_keys.iter().zip(&self.accumulators) {
+            match acc {
+                Accumulator::Camera(c) => {
+                    state.cameras.insert(key.clone(), (**c).clone());
+                }
+                Accumulator::Numeric(n) if !is_default_feature(key) => {
+                    state.numeric.insert(key.clone(), n.clone());
+                }
+                Accumulator::Numeric(_) => {}
+            }
+        }
+        for (k, a) in &self.extra_accumulators {
+            state.numeric.insert(k.clone(), a.clone());
+        }
+        state
     }
 
     fn write_tasks(&self) -> Result<(), WriteError> {

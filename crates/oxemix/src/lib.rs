@@ -21,11 +21,14 @@
 //! ```
 
 pub mod bench;
+pub mod build;
 pub mod convert;
 pub mod inspect;
 pub mod lerobot_writer;
 pub mod manifest;
 pub mod mapping;
+pub mod merge;
+pub mod mixture;
 pub mod stats;
 pub mod synthetic;
 pub mod validate;

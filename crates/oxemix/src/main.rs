@@ -64,6 +64,61 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Build a corpus from a mixture manifest: every source read, mapped into the 14-D action
+    /// space and written as one LeRobot v3.0 dataset per source, plus the corpus manifest
+    /// oxemix.json with the sampling probabilities and corpus-wide statistics.
+    Build {
+        /// The mixture manifest (manifests/oxemix.toml, manifests/sample.toml, ...).
+        #[arg(long)]
+        manifest: PathBuf,
+        /// A named mixture of the file ([mixtures.NAME]), instead of all its datasets.
+        #[arg(long)]
+        mixture: Option<String>,
+        /// Replaces {data_root} in the manifest's data paths.
+        #[arg(long, env = "OXEMIX_DATA_ROOT")]
+        data_root: Option<PathBuf>,
+        /// The corpus directory (new or empty, unless --resume).
+        #[arg(long)]
+        out: PathBuf,
+        /// Worker threads (default: all cores). The output does not depend on it.
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Build only shard I of N (0-based, "I/N"); join the shards with `oxemix merge`.
+        #[arg(long, value_parser = oxemix::build::Shard::parse)]
+        shard: Option<oxemix::build::Shard>,
+        /// Continue an interrupted build in --out.
+        #[arg(long)]
+        resume: bool,
+        /// Stop at the first bad episode instead of quarantining it.
+        #[arg(long)]
+        strict: bool,
+        /// Sampling exponent: p_i ~ (w_i * n_i)^alpha (default: the mixture's, else 1).
+        #[arg(long)]
+        alpha: Option<f64>,
+        /// Corpus-wide q01/q99: merged (quantiles of all valid values) or min-max-of-datasets
+        /// (VLAFlow's min of q01 / max of q99).
+        #[arg(long, default_value = "merged", value_parser = parse_global_quantiles)]
+        global_quantiles: oxemix::build::GlobalQuantiles,
+        #[command(flatten)]
+        encoding: Encoding,
+        /// Print the summary as JSON (and no progress bars).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Join the corpora of the shards of one build into one corpus, without re-encoding video.
+    Merge {
+        /// The shard corpora (any order; every shard exactly once).
+        #[arg(required = true)]
+        corpora: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[command(flatten)]
+        encoding: Encoding,
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -149,6 +204,31 @@ impl Encoding {
             video_files_size_in_mb: self.video_file_size_mb,
             ..WriterOptions::default()
         }
+    }
+}
+
+fn parse_global_quantiles(s: &str) -> Result<oxemix::build::GlobalQuantiles, String> {
+    match s {
+        "merged" => Ok(oxemix::build::GlobalQuantiles::Merged),
+        "min-max-of-datasets" => Ok(oxemix::build::GlobalQuantiles::MinMaxOfDatasets),
+        _ => Err(format!("'{s}': use merged or min-max-of-datasets")),
+    }
+}
+
+fn pool(jobs: Option<usize>) -> anyhow::Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(j) = jobs {
+        b = b.num_threads(j.max(1));
+    }
+    Ok(b.build()?)
+}
+
+fn print_datasets(datasets: &[oxemix::build::DatasetSummary]) {
+    for d in datasets {
+        println!(
+            "  {:<28} {:>7} episodes {:>9} frames {:>8.2} h at {} fps, {} quarantined",
+            d.name, d.episodes, d.frames, d.hours, d.fps, d.quarantined
+        );
     }
 }
 
@@ -275,6 +355,79 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     summary.seconds,
                     summary.frames_per_second
                 );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Build {
+            manifest,
+            mixture,
+            data_root,
+            out,
+            jobs,
+            shard,
+            resume,
+            strict,
+            alpha,
+            global_quantiles,
+            encoding,
+            json,
+        } => {
+            let opts = oxemix::build::BuildOptions {
+                mixture: manifest,
+                select: mixture,
+                data_root,
+                out,
+                shard: shard.unwrap_or(oxemix::build::Shard::WHOLE),
+                resume,
+                strict,
+                writer: encoding.options(),
+                alpha,
+                global_quantiles,
+                progress: !json,
+            };
+            let summary = pool(jobs)?.install(|| oxemix::build::build(&opts))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                println!(
+                    "built {} (mixture {}, shard {}/{}) in {:.1} s: {} episodes, {} frames, {} quarantined; \
+                     {} episodes prepared by this run at {:.0} frames/s",
+                    summary.output,
+                    summary.mixture,
+                    summary.shard.index,
+                    summary.shard.count,
+                    summary.seconds,
+                    summary.episodes,
+                    summary.frames,
+                    summary.quarantined,
+                    summary.prepared_now,
+                    summary.frames_per_second
+                );
+                print_datasets(&summary.datasets);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Merge {
+            corpora,
+            out,
+            jobs,
+            encoding,
+            json,
+        } => {
+            let summary = pool(jobs)?
+                .install(|| oxemix::merge::merge(&corpora, &out, &encoding.options()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                println!(
+                    "merged {} corpora into {} in {:.1} s: {} episodes, {} frames",
+                    summary.inputs.len(),
+                    summary.output,
+                    summary.seconds,
+                    summary.episodes,
+                    summary.frames
+                );
+                print_datasets(&summary.datasets);
             }
             Ok(ExitCode::SUCCESS)
         }

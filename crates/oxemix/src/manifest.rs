@@ -172,7 +172,7 @@ pub struct SourceManifest {
     pub arms: [Option<Arm>; 2],
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
+pub(crate) fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())]
         .bytes()
         .filter(|&b| b == b'\n')

@@ -620,6 +620,197 @@ impl NumericAccumulator {
     }
 }
 
+/// Where a dataset keeps the mergeable state behind its `meta/stats.json`.
+pub const ACCUMULATORS_PATH: &str = "meta/oxemix_stats.json";
+
+fn f64_json(v: f64) -> Value {
+    // JSON has no infinities; an empty dimension's min/max are +-inf.
+    if v.is_finite() {
+        json!(v)
+    } else if v > 0.0 {
+        json!("inf")
+    } else {
+        json!("-inf")
+    }
+}
+
+fn json_f64(v: &Value) -> Option<f64> {
+    match v {
+        Value::String(s) if s == "inf" => Some(f64::INFINITY),
+        Value::String(s) if s == "-inf" => Some(f64::NEG_INFINITY),
+        v => v.as_f64(),
+    }
+}
+
+impl Moments {
+    pub fn to_json(&self) -> Value {
+        json!({"count": self.count, "mean": self.mean, "m2": self.m2,
+               "min": f64_json(self.min), "max": f64_json(self.max)})
+    }
+
+    pub fn from_json(v: &Value) -> Option<Moments> {
+        Some(Moments {
+            count: v.get("count")?.as_u64()?,
+            mean: v.get("mean")?.as_f64()?,
+            m2: v.get("m2")?.as_f64()?,
+            min: json_f64(v.get("min")?)?,
+            max: json_f64(v.get("max")?)?,
+        })
+    }
+}
+
+impl GridHistogram {
+    /// The histogram as JSON: its grid (bin width 2^k, first bin's grid index) and the non-empty
+    /// bins as `[bin, count]` pairs.
+    pub fn to_json(&self) -> Value {
+        match &self.state {
+            GridState::Empty => json!({"kind": "empty"}),
+            GridState::Constant { value, count } => {
+                json!({"kind": "constant", "value": value, "count": count})
+            }
+            GridState::Grid { k, offset, bins } => {
+                let used: Vec<[u64; 2]> = bins
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &c)| c > 0)
+                    .map(|(j, &c)| [j as u64, c])
+                    .collect();
+                json!({"kind": "grid", "k": k, "offset": offset, "bins": used})
+            }
+        }
+    }
+
+    pub fn from_json(v: &Value) -> Option<GridHistogram> {
+        let state = match v.get("kind")?.as_str()? {
+            "empty" => GridState::Empty,
+            "constant" => GridState::Constant {
+                value: v.get("value")?.as_f64()?,
+                count: v.get("count")?.as_u64()?,
+            },
+            "grid" => {
+                let mut bins = vec![0u64; GRID_BINS];
+                for pair in v.get("bins")?.as_array()? {
+                    let j = pair.get(0)?.as_u64()? as usize;
+                    *bins.get_mut(j)? = pair.get(1)?.as_u64()?;
+                }
+                GridState::Grid {
+                    k: i32::try_from(v.get("k")?.as_i64()?).ok()?,
+                    offset: v.get("offset")?.as_i64()?,
+                    bins,
+                }
+            }
+            _ => return None,
+        };
+        Some(GridHistogram { state })
+    }
+}
+
+impl NumericAccumulator {
+    pub fn to_json(&self) -> Value {
+        json!({
+            "moments": self.moments.iter().map(Moments::to_json).collect::<Vec<_>>(),
+            "histograms": self.histograms.iter().map(GridHistogram::to_json).collect::<Vec<_>>(),
+        })
+    }
+
+    pub fn from_json(v: &Value) -> Option<NumericAccumulator> {
+        let moments = v
+            .get("moments")?
+            .as_array()?
+            .iter()
+            .map(Moments::from_json)
+            .collect::<Option<Vec<_>>>()?;
+        let histograms = v
+            .get("histograms")?
+            .as_array()?
+            .iter()
+            .map(GridHistogram::from_json)
+            .collect::<Option<Vec<_>>>()?;
+        (moments.len() == histograms.len()).then_some(NumericAccumulator {
+            moments,
+            histograms,
+        })
+    }
+}
+
+impl ChannelCounts {
+    pub fn to_json(&self) -> Value {
+        json!({"frames": self.frames, "counts": self.counts.iter().map(|c| c.to_vec()).collect::<Vec<_>>()})
+    }
+
+    pub fn from_json(v: &Value) -> Option<ChannelCounts> {
+        let mut c = ChannelCounts {
+            frames: v.get("frames")?.as_u64()?,
+            ..ChannelCounts::default()
+        };
+        let chans = v.get("counts")?.as_array()?;
+        if chans.len() != 3 {
+            return None;
+        }
+        for (ch, counts) in chans.iter().enumerate() {
+            let counts = counts.as_array()?;
+            if counts.len() != 256 {
+                return None;
+            }
+            for (i, n) in counts.iter().enumerate() {
+                c.counts[ch][i] = n.as_u64()?;
+            }
+        }
+        Some(c)
+    }
+}
+
+/// A dataset's mergeable statistics state (`meta/oxemix_stats.json`): what `meta/stats.json` is
+/// computed from, kept so that shards can be merged and corpus-wide quantiles taken without
+/// reading the data again.
+#[derive(Debug, Clone, Default)]
+pub struct DatasetAccumulators {
+    pub numeric: std::collections::BTreeMap<String, NumericAccumulator>,
+    pub cameras: std::collections::BTreeMap<String, ChannelCounts>,
+}
+
+impl DatasetAccumulators {
+    pub fn to_json(&self) -> Value {
+        json!({
+            "format": "oxemix-stats/1",
+            "numeric": self.numeric.iter().map(|(k, a)| (k.clone(), a.to_json())).collect::<serde_json::Map<_, _>>(),
+            "cameras": self.cameras.iter().map(|(k, c)| (k.clone(), c.to_json())).collect::<serde_json::Map<_, _>>(),
+        })
+    }
+
+    /// Reads `meta/oxemix_stats.json` of the dataset at `root`.
+    pub fn load(root: &std::path::Path) -> Result<DatasetAccumulators, String> {
+        let path = root.join(ACCUMULATORS_PATH);
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let v: Value = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+        let bad = |what: &str| format!("{}: {what} is malformed", path.display());
+        let mut out = DatasetAccumulators::default();
+        for (k, a) in v
+            .get("numeric")
+            .and_then(Value::as_object)
+            .ok_or_else(|| bad("'numeric'"))?
+        {
+            out.numeric.insert(
+                k.clone(),
+                NumericAccumulator::from_json(a).ok_or_else(|| bad(&format!("feature '{k}'")))?,
+            );
+        }
+        for (k, c) in v
+            .get("cameras")
+            .and_then(Value::as_object)
+            .ok_or_else(|| bad("'cameras'"))?
+        {
+            out.cameras.insert(
+                k.clone(),
+                ChannelCounts::from_json(c).ok_or_else(|| bad(&format!("camera '{k}'")))?,
+            );
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -236,6 +236,14 @@ impl Mp4Writer {
             // No B-frames: with them x264 shifts dts below zero and torchcodec's approximate
             // seeking lands one frame late near the end of a file.
             enc.set_max_b_frames(0);
+            // x264's frame threads make its output depend on thread timing when several
+            // encoders run at once (seen: two parallel builds, different bytes); one thread per
+            // encoder keeps it reproducible, and builds get their parallelism from episodes.
+            enc.set_threading(ffmpeg::threading::Config {
+                kind: ffmpeg::threading::Type::Frame,
+                count: 1,
+                ..Default::default()
+            });
         }
         if global_header {
             enc.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
@@ -540,6 +548,224 @@ impl Mp4Reader {
     }
 }
 
+/// A run of frames in an existing MP4: `frames` frames from frame `from_frame` on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Piece {
+    pub path: PathBuf,
+    pub from_frame: u64,
+    pub frames: u64,
+}
+
+/// Joins runs of frames from MP4 files into one MP4 without re-encoding: packets are copied and
+/// re-stamped so frame `i` of the output has the time `i / fps`, as [`Mp4Writer`] writes them.
+///
+/// Every piece must start on a keyframe and carry the same codec parameters (codec, size, pixel
+/// format, extradata) as the first; anything else would decode wrongly, so it is an error.
+pub struct Mp4Concat {
+    path: PathBuf,
+    fps: u32,
+    out: Option<ConcatOutput>,
+    frames: u64,
+    bytes: u64,
+}
+
+struct ConcatOutput {
+    octx: ffmpeg::format::context::Output,
+    stream_time_base: ffmpeg::Rational,
+    signature: StreamSignature,
+}
+
+/// What must agree between pieces for their packets to share one stream.
+#[derive(Debug, Clone, PartialEq)]
+struct StreamSignature {
+    codec: ffmpeg::codec::Id,
+    width: i32,
+    height: i32,
+    format: i32,
+    extradata: Vec<u8>,
+}
+
+fn signature(params: &ffmpeg::codec::Parameters) -> StreamSignature {
+    // SAFETY: `params` wraps a valid AVCodecParameters for as long as the borrow lasts; the
+    // extradata pointer and size are read together and copied out.
+    unsafe {
+        let p = &*params.as_ptr();
+        let extradata = if p.extradata.is_null() || p.extradata_size <= 0 {
+            Vec::new()
+        } else {
+            std::slice::from_raw_parts(p.extradata, p.extradata_size as usize).to_vec()
+        };
+        StreamSignature {
+            codec: params.id(),
+            width: p.width,
+            height: p.height,
+            format: p.format,
+            extradata,
+        }
+    }
+}
+
+impl Mp4Concat {
+    /// Starts `path` (written as MP4 whatever its extension); nothing is written before the first
+    /// piece.
+    pub fn create(path: &Path, fps: u32) -> Result<Mp4Concat, VideoError> {
+        init();
+        if fps == 0 {
+            return Err(VideoError::invalid(path, "fps must be positive"));
+        }
+        Ok(Mp4Concat {
+            path: path.to_path_buf(),
+            fps,
+            out: None,
+            frames: 0,
+            bytes: 0,
+        })
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// Bytes of packets written so far.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    fn open_output(
+        &mut self,
+        stream: &ffmpeg::format::stream::Stream,
+    ) -> Result<&mut ConcatOutput, VideoError> {
+        let path = &self.path;
+        let mut octx =
+            ffmpeg::format::output_as(path, "mp4").map_err(VideoError::ff(path, "open output"))?;
+        let tb = ffmpeg::Rational::new(1, self.fps as i32);
+        {
+            let mut ost = octx
+                .add_stream(ffmpeg::encoder::find(ffmpeg::codec::Id::None))
+                .map_err(VideoError::ff(path, "add stream"))?;
+            ost.set_parameters(stream.parameters());
+            // SAFETY: the stream's parameters are owned by `octx`; clearing the codec tag lets the
+            // MP4 muxer choose its own for the codec, as `ffmpeg -c copy` does.
+            // The bit rate is cleared too: a source's is its own file's, and the muxer would copy
+            // it into the output's header, making the output depend on where the pieces came from.
+            unsafe {
+                let p = ost.parameters().as_mut_ptr();
+                (*p).codec_tag = 0;
+                (*p).bit_rate = 0;
+            }
+            ost.set_time_base(tb);
+            ost.set_avg_frame_rate(ffmpeg::Rational::new(self.fps as i32, 1));
+        }
+        octx.write_header()
+            .map_err(VideoError::ff(path, "write header"))?;
+        let stream_time_base = octx
+            .stream(0)
+            .map(|s| s.time_base())
+            .ok_or_else(|| VideoError::invalid(path, "muxer dropped the video stream"))?;
+        Ok(self.out.insert(ConcatOutput {
+            octx,
+            stream_time_base,
+            signature: signature(&stream.parameters()),
+        }))
+    }
+
+    /// Appends `piece.frames` frames of `piece.path`, starting at frame `piece.from_frame` (frame
+    /// `i` of a source file is the one at time `i / fps`).
+    pub fn append(&mut self, piece: &Piece) -> Result<(), VideoError> {
+        let src = &piece.path;
+        if piece.frames == 0 {
+            return Err(VideoError::invalid(src, "a piece of zero frames"));
+        }
+        let mut ictx = ffmpeg::format::input(src).map_err(VideoError::ff(src, "open input"))?;
+        let (index, in_tb) = {
+            let stream = ictx
+                .streams()
+                .best(ffmpeg::media::Type::Video)
+                .ok_or_else(|| VideoError::invalid(src, "no video stream"))?;
+            if self.out.is_none() {
+                self.open_output(&stream)?;
+            }
+            let out = self.out.as_ref().expect("opened above");
+            if signature(&stream.parameters()) != out.signature {
+                return Err(VideoError::invalid(
+                    src,
+                    format!(
+                        "its codec parameters differ from those of {} (codec, size, pixel format or \
+                         extradata), so its packets cannot join that stream without re-encoding",
+                        self.path.display()
+                    ),
+                ));
+            }
+            (stream.index(), stream.time_base())
+        };
+        let fps = self.fps as f64;
+        let tb = in_tb.numerator() as f64 / in_tb.denominator() as f64;
+        let to_frame = |ts: i64| (ts as f64 * tb * fps).round() as i64;
+        let (from, end) = (
+            piece.from_frame as i64,
+            (piece.from_frame + piece.frames) as i64,
+        );
+        let offset = self.frames as i64;
+        let out = self.out.as_mut().expect("opened above");
+        let out_tb = ffmpeg::Rational::new(1, self.fps as i32);
+        let mut copied = 0u64;
+        for (stream, mut packet) in ictx.packets() {
+            if stream.index() != index {
+                continue;
+            }
+            let Some(pts) = packet.pts().or(packet.dts()) else {
+                return Err(VideoError::invalid(src, "a packet without a timestamp"));
+            };
+            let frame = to_frame(pts);
+            if frame < from || frame >= end {
+                continue;
+            }
+            if copied == 0 && !packet.is_key() {
+                return Err(VideoError::invalid(
+                    src,
+                    format!("frame {frame} starts a piece but is not a keyframe"),
+                ));
+            }
+            let dts_shift = packet.dts().map(|d| frame - to_frame(d)).unwrap_or(0);
+            let t = offset + frame - from;
+            packet.set_pts(Some(t));
+            packet.set_dts(Some(t - dts_shift));
+            packet.set_duration(1);
+            packet.set_stream(0);
+            packet.set_position(-1);
+            packet.rescale_ts(out_tb, out.stream_time_base);
+            self.bytes += packet.size() as u64;
+            packet
+                .write_interleaved(&mut out.octx)
+                .map_err(VideoError::ff(&self.path, "write packet"))?;
+            copied += 1;
+        }
+        if copied != piece.frames {
+            return Err(VideoError::invalid(
+                src,
+                format!(
+                    "holds {copied} frames in [{from}, {end}), expected {}",
+                    piece.frames
+                ),
+            ));
+        }
+        self.frames += copied;
+        Ok(())
+    }
+
+    /// Writes the trailer; returns the number of frames.
+    pub fn finish(self) -> Result<u64, VideoError> {
+        let Some(mut out) = self.out else {
+            return Err(VideoError::invalid(&self.path, "no frames to write"));
+        };
+        out.octx
+            .write_trailer()
+            .map_err(VideoError::ff(&self.path, "write trailer"))?;
+        Ok(self.frames)
+    }
+}
+
 fn to_rgb(
     path: &Path,
     scaler: &mut Option<scaling::Context>,
@@ -665,6 +891,71 @@ mod tests {
             err.contains("v.mp4") && err.contains("expected 64x64x3"),
             "{err}"
         );
+    }
+
+    fn encode(path: &Path, config: &EncoderConfig, frames: std::ops::Range<u32>) {
+        let mut w = Mp4Writer::create(path, 96, 64, 10, config).unwrap();
+        for t in frames {
+            w.push_rgb(&gradient(96, 64, t)).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn concatenated_pieces_keep_their_frames_and_exact_times() {
+        for config in [EncoderConfig::default(), EncoderConfig::h264()] {
+            let dir = tempfile::tempdir().unwrap();
+            let (a, b) = (dir.path().join("a.mp4"), dir.path().join("b.mp4"));
+            encode(&a, &config, 0..4);
+            encode(&b, &config, 6..12);
+            let out = dir.path().join("out.mp4");
+            let mut c = Mp4Concat::create(&out, 10).unwrap();
+            let piece = |path: &Path, from_frame, frames| Piece {
+                path: path.to_path_buf(),
+                from_frame,
+                frames,
+            };
+            c.append(&piece(&a, 0, 4)).unwrap();
+            c.append(&piece(&b, 0, 4)).unwrap(); // frames 6..10 of the gradient
+            assert_eq!(c.finish().unwrap(), 8);
+            let mut r = Mp4Reader::open(&out).unwrap();
+            let times = r.frame_times().unwrap();
+            assert_eq!(times.len(), 8);
+            for (i, t) in times.iter().enumerate() {
+                assert!((t - i as f64 / 10.0).abs() < 1e-9, "frame {i} at {t}");
+            }
+            let frames = r.decode_range(0.0, 0.8).unwrap();
+            let source = [0, 1, 2, 3, 6, 7, 8, 9];
+            for (f, &t) in frames.iter().zip(&source) {
+                let d = mean_abs_diff(&f.rgb, &gradient(96, 64, t));
+                assert!(d < 6.0, "output frame at {} is not gradient {t}", f.time_s);
+            }
+            assert_eq!(frames.len(), 8);
+        }
+    }
+
+    #[test]
+    fn concat_refuses_pieces_it_cannot_copy() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.mp4"), dir.path().join("b.mp4"));
+        encode(&a, &EncoderConfig::default(), 0..4);
+        encode(&b, &EncoderConfig::h264(), 0..4);
+        let mut c = Mp4Concat::create(&dir.path().join("out.mp4"), 10).unwrap();
+        let piece = |path: &Path, from_frame, frames| Piece {
+            path: path.to_path_buf(),
+            from_frame,
+            frames,
+        };
+        c.append(&piece(&a, 0, 4)).unwrap();
+        let err = c.append(&piece(&b, 0, 4)).unwrap_err().to_string();
+        assert!(
+            err.contains("b.mp4") && err.contains("codec parameters"),
+            "{err}"
+        );
+        let err = c.append(&piece(&a, 1, 2)).unwrap_err().to_string();
+        assert!(err.contains("not a keyframe"), "{err}");
+        let err = c.append(&piece(&a, 0, 5)).unwrap_err().to_string();
+        assert!(err.contains("expected 5"), "{err}");
     }
 
     #[test]

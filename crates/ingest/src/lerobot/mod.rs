@@ -352,6 +352,19 @@ impl LeRobotDataset {
     /// Reads episode `i` (by position in the episodes metadata): its numeric, string and image
     /// features from parquet and its cameras decoded from MP4.
     pub fn read_episode(&self, i: usize) -> Result<Episode, ReadError> {
+        let mut ep = self.read_episode_data(i)?;
+        let rec = &self.episodes[i];
+        for (key, span) in &rec.videos {
+            let frames = self.decode_span(key, span, ep.length)?;
+            ep.images.insert(key.clone(), frames);
+        }
+        ep.check().map_err(|e| err(&rec.data_path, e.reason))?;
+        Ok(ep)
+    }
+
+    /// Episode `i` without its video cameras (which stay in their MP4 files; `episodes[i].videos`
+    /// says where): everything the parquet data holds.
+    pub fn read_episode_data(&self, i: usize) -> Result<Episode, ReadError> {
         let rec = self.episodes.get(i).ok_or_else(|| {
             err(
                 &self.root,
@@ -460,11 +473,6 @@ impl LeRobotDataset {
                 ),
             ));
         }
-        for (key, span) in &rec.videos {
-            let frames = self.decode_span(key, span, ep.length)?;
-            ep.images.insert(key.clone(), frames);
-        }
-        ep.check().map_err(|e| err(path, e.reason))?;
         Ok(ep)
     }
 

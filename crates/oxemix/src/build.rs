@@ -1,0 +1,1150 @@
+//! `oxemix build`: a mixture manifest in, a corpus of LeRobot v3.0 datasets out.
+//!
+//! The build runs in two stages, so that it can run in parallel, be killed and resumed, and be
+//! spread over machines while its output stays the same:
+//!
+//! 1. **Prepare** (parallel over every episode of every dataset): read the episode, map it into
+//!    the 14-D space and encode its cameras, into `OUT/.oxemix/parts/<dataset>/<episode>/`. Its
+//!    `part.json` is written last and is the journal entry: a part with it is finished, one
+//!    without it is redone. An episode that fails becomes a part that records why (the
+//!    quarantine), unless `--strict`.
+//! 2. **Assemble** (per dataset): the parts in episode order go through the LeRobot writer, which
+//!    copies their video packets into the dataset's MP4 files without re-encoding. The dataset
+//!    directory counts as done once its `meta/info.json` exists; a half-assembled one is
+//!    removed and assembled again. Then the dataset's parts are deleted.
+//!
+//! `OUT/oxemix.json`, the corpus manifest, is written last; then the work directory goes.
+//! Every episode is encoded on its own and assembled in source order, so the output does not
+//! depend on `--jobs`, on interruptions, or (see [`crate::merge`]) on `--shard`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use ingest::rlds::tfrecord::TfRecordReader;
+use ingest::rlds::RldsDataset;
+use ingest::{Column, Dtype, Episode, Values};
+use rayon::prelude::*;
+use serde::Serialize;
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+
+use crate::lerobot_writer::{
+    encode_cameras, write_atomic, CameraStats, DatasetSpec, EncodedCamera, LeRobotWriter,
+    WriteError, WriterOptions,
+};
+use crate::mapping::{map_rlds_episode, ACTION_NAMES};
+use crate::mixture::{sampling_probabilities, Mixture, MixtureDataset};
+use crate::stats::{ChannelCounts, DatasetAccumulators, Moments, NumericAccumulator};
+
+/// The name of a dataset's accumulator of valid (mask 1) action values, per slot.
+pub const VALID_ACTION: &str = "action@valid";
+/// A dataset's quarantine list: one JSON object per skipped episode.
+pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
+/// The corpus manifest at the root of a corpus.
+pub const CORPUS_MANIFEST: &str = "oxemix.json";
+const WORK_DIR: &str = ".oxemix";
+/// Gripper slots (left, right): binary, left out of normalisation.
+pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
+
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(transparent)]
+    Manifest(#[from] crate::manifest::ManifestError),
+    #[error(transparent)]
+    Rlds(#[from] ingest::rlds::RldsError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    #[error(transparent)]
+    Read(#[from] ingest::lerobot::ReadError),
+    #[error("{}: {reason}", .path.display())]
+    File { path: PathBuf, reason: String },
+    /// An episode failed under `--strict`.
+    #[error("{origin}: {reason} (--strict stops at the first bad episode)")]
+    Strict { origin: String, reason: String },
+    #[error("{0}")]
+    Plan(String),
+}
+
+pub(crate) fn io_err(path: &Path, e: impl ToString) -> BuildError {
+    BuildError::File {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+/// This machine's part of a many-machine build: shard `index` of `count` (0-based).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub index: u64,
+    pub count: u64,
+}
+
+impl Shard {
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    /// Parses `i/n`.
+    pub fn parse(s: &str) -> Result<Shard, String> {
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("'{s}' is not i/n"))?;
+        let (index, count): (u64, u64) = (
+            i.trim()
+                .parse()
+                .map_err(|_| format!("'{i}' is not a number"))?,
+            n.trim()
+                .parse()
+                .map_err(|_| format!("'{n}' is not a number"))?,
+        );
+        if count == 0 || index >= count {
+            return Err(format!("shard {index}/{count}: need 0 <= i < n"));
+        }
+        Ok(Shard { index, count })
+    }
+
+    /// This shard's episodes of a dataset of `total`: a contiguous range, so the shards' outputs
+    /// joined in shard order hold the episodes in source order.
+    pub fn range(&self, total: u64) -> (u64, u64) {
+        let at = |i: u64| ((total as u128 * i as u128) / self.count as u128) as u64;
+        (at(self.index), at(self.index + 1))
+    }
+}
+
+/// How the corpus-wide q01/q99 of each action slot are taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GlobalQuantiles {
+    /// Quantiles of every valid value of the mixture, from the merged per-dataset histograms.
+    Merged,
+    /// VLAFlow's: the minimum of the datasets' q01 and the maximum of their q99 (not quantiles
+    /// of anything; offered for reproducing VLAFlow).
+    MinMaxOfDatasets,
+}
+
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    pub mixture: PathBuf,
+    /// A named sub-mixture of the file.
+    pub select: Option<String>,
+    pub data_root: Option<PathBuf>,
+    pub out: PathBuf,
+    pub shard: Shard,
+    /// Continue an interrupted build in `out` (otherwise `out` must be new or empty).
+    pub resume: bool,
+    /// Stop at the first bad episode instead of quarantining it.
+    pub strict: bool,
+    pub writer: WriterOptions,
+    /// Overrides the mixture's alpha.
+    pub alpha: Option<f64>,
+    pub global_quantiles: GlobalQuantiles,
+    /// Draw progress bars (on stderr).
+    pub progress: bool,
+}
+
+/// One dataset of a finished build.
+#[derive(Debug, Clone, Serialize)]
+pub struct DatasetSummary {
+    pub name: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    pub fps: u32,
+    pub hours: f64,
+}
+
+/// What a build did.
+#[derive(Debug, Clone, Serialize)]
+pub struct BuildSummary {
+    pub output: String,
+    pub mixture: String,
+    pub shard: Shard,
+    pub datasets: Vec<DatasetSummary>,
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    /// Episodes prepared by this run (the rest were already done before a resume).
+    pub prepared_now: u64,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// One source dataset, opened, with its share of episodes.
+struct Source<'a> {
+    entry: &'a MixtureDataset,
+    rlds: RldsDataset,
+    /// (file, first episode index, episodes) per shard file.
+    files: Vec<(PathBuf, u64, u64)>,
+    range: (u64, u64),
+}
+
+/// An episode to prepare: its record's bytes, or why it could not be read.
+enum Work {
+    Record {
+        source: usize,
+        episode: u64,
+        file: PathBuf,
+        offset: u64,
+        index_in_file: usize,
+        bytes: Vec<u8>,
+    },
+    Unreadable {
+        source: usize,
+        episode: u64,
+        origin: String,
+        reason: String,
+    },
+}
+
+impl Work {
+    fn place(&self) -> (usize, u64) {
+        match self {
+            Work::Record {
+                source, episode, ..
+            }
+            | Work::Unreadable {
+                source, episode, ..
+            } => (*source, *episode),
+        }
+    }
+}
+
+fn part_dir(parts: &Path, dataset: &str, episode: u64) -> PathBuf {
+    parts.join(dataset).join(format!("{episode:010}"))
+}
+
+/// The records of one shard file that fall in `range` and are not prepared yet, in order; after
+/// a break in the file's framing, every episode it should still have held is unreadable.
+struct FileWork<'a> {
+    source: usize,
+    file: &'a Path,
+    first: u64,
+    count: u64,
+    lo: u64,
+    hi: u64,
+    done: &'a (dyn Fn(u64) -> bool + Sync),
+    reader: Option<std::iter::Enumerate<TfRecordReader<BufReader<File>>>>,
+    next: u64,
+    /// Set once the file can yield no more records: the episodes left, all unreadable.
+    rest: Option<std::vec::IntoIter<Work>>,
+}
+
+impl<'a> FileWork<'a> {
+    fn new(
+        source: usize,
+        (file, first, count): &'a (PathBuf, u64, u64),
+        range: (u64, u64),
+        done: &'a (dyn Fn(u64) -> bool + Sync),
+    ) -> FileWork<'a> {
+        let (lo, hi) = (range.0.max(*first), range.1.min(first + count));
+        let mut w = FileWork {
+            source,
+            file,
+            first: *first,
+            count: *count,
+            lo,
+            hi,
+            done,
+            reader: None,
+            next: *first,
+            rest: None,
+        };
+        if lo < hi {
+            match File::open(file) {
+                Ok(f) => {
+                    w.reader =
+                        Some(TfRecordReader::new(BufReader::with_capacity(1 << 20, f)).enumerate())
+                }
+                Err(e) => w.give_up(lo, format!("cannot open: {e}")),
+            }
+        } else {
+            w.rest = Some(Vec::new().into_iter());
+        }
+        w
+    }
+
+    fn give_up(&mut self, from: u64, reason: String) {
+        let rest: Vec<Work> = (from.max(self.lo)..self.hi)
+            .filter(|&e| !(self.done)(e))
+            .map(|e| Work::Unreadable {
+                source: self.source,
+                episode: e,
+                origin: format!(
+                    "{} (episode {} of the file)",
+                    self.file.display(),
+                    e - self.first
+                ),
+                reason: reason.clone(),
+            })
+            .collect();
+        self.rest = Some(rest.into_iter());
+    }
+}
+
+impl Iterator for FileWork<'_> {
+    type Item = Work;
+
+    fn next(&mut self) -> Option<Work> {
+        loop {
+            if let Some(rest) = self.rest.as_mut() {
+                return rest.next();
+            }
+            if self.next >= self.hi {
+                return None;
+            }
+            let Some((i, rec)) = self.reader.as_mut().and_then(|r| r.next()) else {
+                let reason = format!(
+                    "the file ends after {} records; dataset_info.json lists {}",
+                    self.next - self.first,
+                    self.count
+                );
+                self.give_up(self.next, reason);
+                continue;
+            };
+            let e = self.next;
+            self.next += 1;
+            if e < self.lo || (self.done)(e) {
+                continue;
+            }
+            return Some(match rec {
+                Ok(r) => Work::Record {
+                    source: self.source,
+                    episode: e,
+                    file: self.file.to_path_buf(),
+                    offset: r.offset,
+                    index_in_file: i,
+                    bytes: r.data,
+                },
+                Err(err) if err.recoverable() => Work::Unreadable {
+                    source: self.source,
+                    episode: e,
+                    origin: format!("{} (episode {i} of the file)", self.file.display()),
+                    reason: err.to_string(),
+                },
+                Err(err) => {
+                    let reason = format!("record {i}: {err}; the rest of the file is unreadable");
+                    self.give_up(e, reason);
+                    continue;
+                }
+            });
+        }
+    }
+}
+
+/// The on-disk form of a prepared episode's numeric and string data (`part.json` describes it,
+/// `data.bin` holds the numbers as little-endian bytes, so they come back bit for bit).
+fn write_part(
+    dir: &Path,
+    episode: u64,
+    ep: &Episode,
+    cameras: &[EncodedCamera],
+) -> Result<(), BuildError> {
+    let mut bin = Vec::new();
+    let mut numeric = serde_json::Map::new();
+    for (key, col) in &ep.numeric {
+        let start = bin.len();
+        match &col.values {
+            Values::F32(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::F64(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::I64(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::I32(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::Bool(v) => bin.extend(v.iter().map(|&b| b as u8)),
+        }
+        numeric.insert(
+            key.clone(),
+            json!({"dtype": col.values.dtype().name(), "shape": col.shape, "start": start, "end": bin.len()}),
+        );
+    }
+    let data = dir.join("data.bin");
+    File::create(&data)
+        .and_then(|mut f| f.write_all(&bin).and_then(|_| f.sync_all()))
+        .map_err(|e| io_err(&data, e))?;
+    let cams: Vec<Value> = cameras
+        .iter()
+        .map(|c| {
+            let counts = match &c.stats {
+                CameraStats::Counts(c) => c.to_json(),
+                CameraStats::Episode(_) => Value::Null,
+            };
+            json!({"key": c.key, "frames": c.piece.frames, "codec": c.codec.stream_name(),
+                   "height": c.height, "width": c.width, "counts": counts})
+        })
+        .collect();
+    let part = json!({
+        "episode": episode, "status": "ok", "origin": ep.origin, "length": ep.length,
+        "tasks": ep.tasks, "frame_tasks": ep.frame_tasks, "numeric": numeric,
+        "strings": ep.strings, "cameras": cams,
+    });
+    write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
+    Ok(())
+}
+
+fn write_quarantined(
+    dir: &Path,
+    episode: u64,
+    origin: &str,
+    reason: &str,
+) -> Result<(), BuildError> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    }
+    let part =
+        json!({"episode": episode, "status": "quarantined", "origin": origin, "reason": reason});
+    write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
+    Ok(())
+}
+
+/// A finished part, read back.
+enum Part {
+    Ok {
+        episode: Episode,
+        cameras: Vec<EncodedCamera>,
+    },
+    Quarantined(Value),
+}
+
+fn read_part(dir: &Path) -> Result<Part, BuildError> {
+    let pj = dir.join("part.json");
+    let text = std::fs::read_to_string(&pj).map_err(|e| io_err(&pj, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&pj, e))?;
+    let bad = |what: &str| io_err(&pj, format!("{what} is malformed"));
+    if v["status"] == "quarantined" {
+        return Ok(Part::Quarantined(json!({
+            "episode": v["episode"], "origin": v["origin"], "reason": v["reason"]
+        })));
+    }
+    let data = dir.join("data.bin");
+    let bin = std::fs::read(&data).map_err(|e| io_err(&data, e))?;
+    let length = v["length"].as_u64().ok_or_else(|| bad("length"))? as usize;
+    let mut ep = Episode {
+        origin: v["origin"].as_str().unwrap_or_default().to_string(),
+        length,
+        tasks: serde_json::from_value(v["tasks"].clone()).map_err(|_| bad("tasks"))?,
+        frame_tasks: serde_json::from_value(v["frame_tasks"].clone())
+            .map_err(|_| bad("frame_tasks"))?,
+        strings: serde_json::from_value(v["strings"].clone()).map_err(|_| bad("strings"))?,
+        ..Episode::default()
+    };
+    for (key, d) in v["numeric"].as_object().ok_or_else(|| bad("numeric"))? {
+        let (s, e) = (
+            d["start"].as_u64().ok_or_else(|| bad(key))? as usize,
+            d["end"].as_u64().ok_or_else(|| bad(key))? as usize,
+        );
+        let bytes = bin.get(s..e).ok_or_else(|| bad(key))?;
+        let shape: Vec<usize> = serde_json::from_value(d["shape"].clone()).map_err(|_| bad(key))?;
+        let dtype = d["dtype"]
+            .as_str()
+            .and_then(Dtype::parse)
+            .ok_or_else(|| bad(key))?;
+        let values = match dtype {
+            Dtype::Float32 => Values::F32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect(),
+            ),
+            Dtype::Float64 => Values::F64(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect(),
+            ),
+            Dtype::Int64 => Values::I64(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect(),
+            ),
+            Dtype::Int32 => Values::I32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect(),
+            ),
+            Dtype::Bool => Values::Bool(bytes.iter().map(|&b| b != 0).collect()),
+        };
+        ep.numeric.insert(key.clone(), Column::new(shape, values));
+    }
+    let mut cameras = Vec::new();
+    for c in v["cameras"].as_array().ok_or_else(|| bad("cameras"))? {
+        let key = c["key"]
+            .as_str()
+            .ok_or_else(|| bad("camera key"))?
+            .to_string();
+        let codec = c["codec"]
+            .as_str()
+            .and_then(|s| s.parse::<video::Codec>().ok())
+            .ok_or_else(|| bad("camera codec"))?;
+        let counts = ChannelCounts::from_json(&c["counts"]).ok_or_else(|| bad("camera counts"))?;
+        cameras.push(EncodedCamera {
+            piece: video::Piece {
+                path: dir.join(format!("{key}.mp4")),
+                from_frame: 0,
+                frames: c["frames"].as_u64().ok_or_else(|| bad("camera frames"))?,
+            },
+            key,
+            codec,
+            height: c["height"].as_u64().ok_or_else(|| bad("camera height"))? as u32,
+            width: c["width"].as_u64().ok_or_else(|| bad("camera width"))? as u32,
+            stats: CameraStats::Counts(Box::new(counts)),
+        });
+    }
+    Ok(Part::Ok {
+        episode: ep,
+        cameras,
+    })
+}
+
+/// The spec of a mapped dataset: the features of its first episode, cameras from its encoded
+/// cameras, the 14-D action's slot names and the manifest's state names.
+pub(crate) fn spec_for(
+    ep: &Episode,
+    cameras: &[EncodedCamera],
+    fps: u32,
+    robot_type: Option<String>,
+    state_names: Option<&Vec<String>>,
+) -> DatasetSpec {
+    let mut spec = DatasetSpec::from_episode(ep, fps, robot_type);
+    for c in cameras {
+        spec.features.push(crate::lerobot_writer::video_feature(
+            &c.key, c.height, c.width,
+        ));
+    }
+    spec.set_names("action", json!(ACTION_NAMES));
+    spec.set_names("mask.action", json!(ACTION_NAMES));
+    if let Some(names) = state_names {
+        spec.set_names("observation.state", json!(names));
+    }
+    spec
+}
+
+/// Adds an episode's valid (mask 1) action values, slot by slot, to `acc`.
+pub(crate) fn add_valid_actions(acc: &mut NumericAccumulator, ep: &Episode) {
+    let (Some(action), Some(mask)) = (ep.numeric.get("action"), ep.numeric.get("mask.action"))
+    else {
+        return;
+    };
+    let w = action.width();
+    if w == 0 || mask.width() != w {
+        return;
+    }
+    let mut columns: Vec<Vec<f64>> = vec![Vec::new(); w];
+    for f in 0..ep.length {
+        for (d, col) in columns.iter_mut().enumerate() {
+            let i = f * w + d;
+            if mask.values.get_f64(i) != 0.0 {
+                col.push(action.values.get_f64(i));
+            }
+        }
+    }
+    let moments: Vec<Moments> = columns.iter().map(|c| Moments::of(c)).collect();
+    acc.add_episode(&moments, &columns);
+}
+
+/// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
+fn provenance(entry: &MixtureDataset, rlds: &RldsDataset) -> Value {
+    let m = &entry.manifest;
+    let manifest_sha = std::fs::read(&entry.manifest_path)
+        .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
+        .unwrap_or_default();
+    json!({
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "source": {"format": "rlds", "path": entry.data.display().to_string(), "name": rlds.info.name,
+                   "version": rlds.info.version, "split": entry.split},
+        "manifest": entry.manifest_path.display().to_string(),
+        "manifest_hash": manifest_sha,
+        "dataset": m.name,
+        "reproduces": m.reproduces,
+        "physical_units": m.physical_units,
+        "cameras": m.cameras.iter().map(|(r, k)| (format!("observation.images.{r}"), k.key.clone())).collect::<BTreeMap<_, _>>(),
+        "state": m.state.iter().map(|k| k.key.clone()).collect::<Vec<_>>(),
+        "action": {"names": ACTION_NAMES, "mask": "mask.action", "gripper_slots": GRIPPER_SLOTS},
+    })
+}
+
+/// A finished dataset of the corpus: counts and the accumulators for corpus-wide statistics.
+pub(crate) struct Assembled {
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    pub valid_action: Option<NumericAccumulator>,
+}
+
+/// Reads what a finished dataset directory says about itself.
+pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
+    let info = ingest::lerobot::read_info(root)?;
+    let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
+    let qpath = root.join(QUARANTINE_PATH);
+    let quarantined = match std::fs::read_to_string(&qpath) {
+        Ok(t) => t.lines().filter(|l| !l.trim().is_empty()).count() as u64,
+        Err(_) => 0,
+    };
+    Ok(Assembled {
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        quarantined,
+        valid_action: acc.numeric.get(VALID_ACTION).cloned(),
+    })
+}
+
+pub(crate) fn write_quarantine_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
+    if lines.is_empty() {
+        return Ok(());
+    }
+    let mut text = String::new();
+    for l in lines {
+        text.push_str(&l.to_string());
+        text.push('\n');
+    }
+    write_atomic(&root.join(QUARANTINE_PATH), text.as_bytes())?;
+    Ok(())
+}
+
+fn assemble(
+    source: &Source<'_>,
+    parts: &Path,
+    out: &Path,
+    options: &WriterOptions,
+) -> Result<Assembled, BuildError> {
+    let entry = source.entry;
+    let root = out.join(&entry.name);
+    if root.join("meta/info.json").is_file() {
+        return read_assembled(&root);
+    }
+    if root.exists() {
+        std::fs::remove_dir_all(&root).map_err(|e| io_err(&root, e))?;
+    }
+    let m = &entry.manifest;
+    let mut writer: Option<LeRobotWriter> = None;
+    let mut quarantine = Vec::new();
+    let mut valid = NumericAccumulator::default();
+    for e in source.range.0..source.range.1 {
+        let dir = part_dir(parts, &entry.name, e);
+        match read_part(&dir)? {
+            Part::Quarantined(q) => quarantine.push(q),
+            Part::Ok { episode, cameras } => {
+                if writer.is_none() {
+                    let spec = spec_for(
+                        &episode,
+                        &cameras,
+                        m.fps,
+                        m.robot_type.clone(),
+                        m.state_names.as_ref(),
+                    );
+                    writer = Some(LeRobotWriter::create(&root, spec, options.clone())?);
+                }
+                add_valid_actions(&mut valid, &episode);
+                writer
+                    .as_mut()
+                    .expect("created above")
+                    .append_episode(&episode, &cameras)?;
+            }
+        }
+    }
+    let quarantined = quarantine.len() as u64;
+    let Some(mut writer) = writer else {
+        return Ok(Assembled {
+            episodes: 0,
+            frames: 0,
+            quarantined,
+            valid_action: None,
+        });
+    };
+    write_quarantine_file(&root, &quarantine)?;
+    writer.set_provenance(provenance(entry, &source.rlds));
+    writer.set_extra_accumulator(VALID_ACTION, valid.clone());
+    let info = writer.finish()?;
+    let dir = parts.join(&entry.name);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
+    }
+    Ok(Assembled {
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        quarantined,
+        valid_action: Some(valid),
+    })
+}
+
+/// Corpus-wide statistics of the valid action values of every dataset.
+pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantiles) -> Value {
+    let mut merged = NumericAccumulator::default();
+    let mut per_dataset_q = Vec::new();
+    for d in datasets {
+        if let Some(acc) = &d.valid_action {
+            merged.merge(acc);
+            per_dataset_q.push(acc);
+        }
+    }
+    if merged.moments.is_empty() {
+        return Value::Null;
+    }
+    let opt = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
+    let slots = merged.moments.len();
+    let quantile = |acc: &NumericAccumulator, d: usize, q: f64| {
+        let m = &acc.moments[d];
+        if m.count == 0 {
+            f64::NAN
+        } else {
+            acc.histograms[d].quantile(q, m.min, m.max)
+        }
+    };
+    let (q01, q99): (Vec<Value>, Vec<Value>) = (0..slots)
+        .map(|d| match method {
+            GlobalQuantiles::Merged => (
+                opt(quantile(&merged, d, 0.01)),
+                opt(quantile(&merged, d, 0.99)),
+            ),
+            GlobalQuantiles::MinMaxOfDatasets => {
+                let lo = per_dataset_q
+                    .iter()
+                    .map(|a| quantile(a, d, 0.01))
+                    .filter(|v| v.is_finite())
+                    .fold(f64::INFINITY, f64::min);
+                let hi = per_dataset_q
+                    .iter()
+                    .map(|a| quantile(a, d, 0.99))
+                    .filter(|v| v.is_finite())
+                    .fold(f64::NEG_INFINITY, f64::max);
+                (opt(lo), opt(hi))
+            }
+        })
+        .unzip();
+    let m = &merged.moments;
+    json!({
+        "names": ACTION_NAMES,
+        "over": "frames whose mask.action slot is 1",
+        "quantile_method": method,
+        "quantile_error_bound": "merged: within 6.2e-5 of each slot's range of the exact (numpy linear) quantile",
+        "count": m.iter().map(|m| m.count).collect::<Vec<_>>(),
+        "min": m.iter().map(|m| opt(m.min)).collect::<Vec<_>>(),
+        "max": m.iter().map(|m| opt(m.max)).collect::<Vec<_>>(),
+        "mean": m.iter().map(|m| if m.count > 0 { opt(m.mean) } else { Value::Null }).collect::<Vec<_>>(),
+        "std": m.iter().map(|m| if m.count > 0 { opt(m.std()) } else { Value::Null }).collect::<Vec<_>>(),
+        "q01": q01,
+        "q99": q99,
+        "binary_slots": GRIPPER_SLOTS,
+        "normalization": "a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1; binary_slots are left as they are",
+    })
+}
+
+/// What the corpus manifest says about a dataset besides its counts.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub(crate) struct DatasetRow {
+    pub name: String,
+    pub source: String,
+    pub manifest: String,
+    pub units: String,
+    pub robot_type: Option<String>,
+    pub weight: f64,
+    pub fps: u32,
+}
+
+impl DatasetRow {
+    fn of(m: &MixtureDataset) -> DatasetRow {
+        DatasetRow {
+            name: m.name.clone(),
+            source: m.data.display().to_string(),
+            manifest: m.manifest_path.display().to_string(),
+            units: if m.manifest.physical_units {
+                "physical"
+            } else {
+                "not physical"
+            }
+            .into(),
+            robot_type: m.manifest.robot_type.clone(),
+            weight: m.weight,
+            fps: m.manifest.fps,
+        }
+    }
+}
+
+/// What the corpus manifest says about the mixture as a whole.
+#[derive(Debug, Clone)]
+pub(crate) struct CorpusHead {
+    pub mixture: String,
+    pub manifest: String,
+    pub manifest_hash: String,
+    pub alpha: f64,
+    pub method: GlobalQuantiles,
+}
+
+/// The corpus manifest (`oxemix.json`).
+pub(crate) fn corpus_manifest(
+    head: &CorpusHead,
+    rows: &[DatasetRow],
+    datasets: &[Assembled],
+    shard: Option<Shard>,
+) -> Value {
+    let weights: Vec<f64> = rows.iter().map(|r| r.weight).collect();
+    let frames: Vec<u64> = datasets.iter().map(|a| a.frames).collect();
+    let p = sampling_probabilities(&weights, &frames, head.alpha);
+    let mut total_frames = 0;
+    let mut total_episodes = 0;
+    let mut total_hours = 0.0;
+    let list: Vec<Value> = rows
+        .iter()
+        .zip(datasets)
+        .zip(&p)
+        .map(|((r, a), p)| {
+            let hours = a.frames as f64 / r.fps as f64 / 3600.0;
+            total_frames += a.frames;
+            total_episodes += a.episodes;
+            total_hours += hours;
+            json!({
+                "name": r.name,
+                "path": if a.episodes > 0 { json!(r.name) } else { Value::Null },
+                "source": r.source,
+                "manifest": r.manifest,
+                "units": r.units,
+                "robot_type": r.robot_type,
+                "weight": r.weight,
+                "episodes": a.episodes,
+                "frames": a.frames,
+                "quarantined": a.quarantined,
+                "fps": r.fps,
+                "hours": hours,
+                "probability": p,
+            })
+        })
+        .collect();
+    let mut v = json!({
+        "format": "oxemix-corpus/1",
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "mixture": head.mixture,
+        "manifest": head.manifest,
+        "manifest_hash": head.manifest_hash,
+        "sampling": {"alpha": head.alpha, "rule": "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length"},
+        "datasets": list,
+        "totals": {"episodes": total_episodes, "frames": total_frames, "hours": total_hours},
+        "stats": {"action": global_action_stats(datasets, head.method)},
+    });
+    if let Some(s) = shard {
+        v["shard"] = json!(s);
+    }
+    v
+}
+
+/// What a work directory was started for; a resume must match it.
+fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
+    let enc = &opts.writer.encoder;
+    json!({
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "manifest_hash": mixture.hash,
+        "mixture": mixture.name,
+        "shard": opts.shard,
+        "encoder": {"codec": enc.codec.stream_name(), "gop": enc.gop, "crf": enc.crf, "preset": enc.preset, "x264_preset": enc.x264_preset},
+        "data_files_size_in_mb": opts.writer.data_files_size_in_mb,
+        "video_files_size_in_mb": opts.writer.video_files_size_in_mb,
+        "chunks_size": opts.writer.chunks_size,
+    })
+}
+
+fn open_sources<'a>(mixture: &'a Mixture, shard: Shard) -> Result<Vec<Source<'a>>, BuildError> {
+    let mut sources = Vec::new();
+    for entry in &mixture.datasets {
+        let rlds = RldsDataset::open(&entry.data)?;
+        entry.manifest.check_against(&rlds.leaves)?;
+        let split = rlds
+            .info
+            .splits
+            .iter()
+            .find(|s| s.name == entry.split)
+            .ok_or_else(|| {
+                BuildError::Plan(format!(
+                    "{}: no split '{}'",
+                    entry.data.display(),
+                    entry.split
+                ))
+            })?
+            .clone();
+        if split.shard_lengths.is_empty() {
+            return Err(io_err(
+                &entry.data.join("dataset_info.json"),
+                format!(
+                    "split '{}' lists no shardLengths, so its episodes cannot be counted",
+                    entry.split
+                ),
+            ));
+        }
+        let paths = rlds.shards(&entry.split)?;
+        let mut files = Vec::new();
+        let mut first = 0;
+        for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
+            files.push((p, first, n));
+            first += n;
+        }
+        sources.push(Source {
+            entry,
+            rlds,
+            files,
+            range: shard.range(first),
+        });
+    }
+    Ok(sources)
+}
+
+fn bar_style() -> ProgressStyle {
+    ProgressStyle::with_template(
+        "{prefix:>22} [{bar:30}] {pos}/{len} episodes, {msg} {elapsed} ETA {eta}",
+    )
+    .expect("static template")
+    .progress_chars("=> ")
+}
+
+/// Builds (or, with `resume`, finishes building) the corpus a mixture manifest describes.
+pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
+    let start = Instant::now();
+    let mixture = Mixture::load(
+        &opts.mixture,
+        opts.select.as_deref(),
+        opts.data_root.as_deref(),
+    )?;
+    let alpha = opts.alpha.unwrap_or(mixture.alpha);
+    let out = &opts.out;
+    let work = out.join(WORK_DIR);
+    let parts = work.join("parts");
+    let key = plan_key(&mixture, opts);
+    let plan_path = work.join("build.json");
+    if out.join(CORPUS_MANIFEST).is_file() {
+        return Err(io_err(out, "already holds a finished corpus (oxemix.json)"));
+    }
+    let non_empty = out.exists()
+        && std::fs::read_dir(out)
+            .map_err(|e| io_err(out, e))?
+            .next()
+            .is_some();
+    if non_empty {
+        if !opts.resume {
+            return Err(io_err(
+                out,
+                "is not empty; pass --resume to continue a build there",
+            ));
+        }
+        let text = std::fs::read_to_string(&plan_path)
+            .map_err(|e| io_err(&plan_path, format!("cannot resume: {e}")))?;
+        let was: Value = serde_json::from_str(&text).map_err(|e| io_err(&plan_path, e))?;
+        if was != key {
+            return Err(io_err(
+                &plan_path,
+                format!("cannot resume: the build there was started with other settings\n  there: {was}\n  now:   {key}"),
+            ));
+        }
+    } else {
+        write_atomic(&plan_path, key.to_string().as_bytes())?;
+    }
+    let sources = open_sources(&mixture, opts.shard)?;
+
+    let multi = MultiProgress::with_draw_target(if opts.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    });
+    let bars: Vec<ProgressBar> = sources
+        .iter()
+        .map(|s| {
+            let b = multi.add(ProgressBar::new(s.range.1 - s.range.0));
+            b.set_style(bar_style());
+            b.set_prefix(s.entry.name.clone());
+            b
+        })
+        .collect();
+    let overall = multi.add(ProgressBar::new(
+        sources.iter().map(|s| s.range.1 - s.range.0).sum(),
+    ));
+    overall.set_style(bar_style());
+    overall.set_prefix("all (prepare)");
+
+    // Stage 1: prepare every episode not yet prepared, in parallel.
+    let done = |name: &str, e: u64| part_dir(&parts, name, e).join("part.json").is_file();
+    for (s, src) in sources.iter().enumerate() {
+        let already = (src.range.0..src.range.1)
+            .filter(|&e| done(&src.entry.name, e))
+            .count() as u64;
+        bars[s].inc(already);
+        overall.inc(already);
+    }
+    let frames_now = AtomicU64::new(0);
+    let prepared_now = AtomicU64::new(0);
+    let done_in: Vec<Box<dyn Fn(u64) -> bool + Sync>> = sources
+        .iter()
+        .map(|src| {
+            let name = src.entry.name.clone();
+            let done = &done;
+            Box::new(move |e| done(&name, e)) as Box<dyn Fn(u64) -> bool + Sync>
+        })
+        .collect();
+    let work_items = sources.iter().enumerate().flat_map(|(s, src)| {
+        let done = done_in[s].as_ref();
+        src.files
+            .iter()
+            .flat_map(move |f| FileWork::new(s, f, src.range, done))
+    });
+    let prepare = |item: Work| -> Result<(), BuildError> {
+        let (s, e) = item.place();
+        let src = &sources[s];
+        let dir = part_dir(&parts, &src.entry.name, e);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
+        }
+        std::fs::create_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
+        let outcome: Result<u64, (String, String)> = match item {
+            Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
+            Work::Record {
+                file,
+                offset,
+                index_in_file,
+                bytes,
+                ..
+            } => {
+                let origin = format!(
+                    "{}: byte {offset} (episode {index_in_file} of the file)",
+                    file.display()
+                );
+                let mapped = src
+                    .rlds
+                    .decode_record(&file, offset, index_in_file, &bytes)
+                    .map_err(|err| err.to_string())
+                    .and_then(|rec| {
+                        map_rlds_episode(&src.entry.manifest, &rec).map_err(|err| err.to_string())
+                    });
+                drop(bytes);
+                match mapped {
+                    Err(reason) => Err((origin, reason)),
+                    Ok(ep) => {
+                        match ep.check().map_err(|err| err.reason).and_then(|_| {
+                            encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder)
+                                .map_err(|err| err.to_string())
+                        }) {
+                            Err(reason) => Err((origin, reason)),
+                            Ok(cameras) => {
+                                write_part(&dir, e, &ep, &cameras)?;
+                                Ok(ep.length as u64)
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        match outcome {
+            Ok(frames) => {
+                let total = frames_now.fetch_add(frames, Ordering::Relaxed) + frames;
+                let rate = total as f64 / start.elapsed().as_secs_f64().max(1e-9);
+                overall.set_message(format!("{rate:.0} frames/s"));
+            }
+            Err((origin, reason)) => {
+                if opts.strict {
+                    let _ = std::fs::remove_dir_all(&dir);
+                    return Err(BuildError::Strict { origin, reason });
+                }
+                multi.suspend(|| eprintln!("quarantined {origin}: {reason}"));
+                write_quarantined(&dir, e, &origin, &reason)?;
+            }
+        }
+        prepared_now.fetch_add(1, Ordering::Relaxed);
+        bars[s].inc(1);
+        overall.inc(1);
+        Ok(())
+    };
+    work_items.par_bridge().try_for_each(prepare)?;
+
+    // Stage 2: assemble each dataset from its parts, in episode order.
+    overall.set_prefix("all (assemble)");
+    let assembled: Vec<Assembled> = sources
+        .par_iter()
+        .enumerate()
+        .map(|(s, src)| {
+            bars[s].set_message("assembling");
+            let a = assemble(src, &parts, out, &opts.writer);
+            bars[s].finish_with_message("done");
+            a
+        })
+        .collect::<Result<_, _>>()?;
+    overall.finish_and_clear();
+    for b in &bars {
+        b.finish_and_clear();
+    }
+
+    let rows: Vec<DatasetRow> = sources.iter().map(|s| DatasetRow::of(s.entry)).collect();
+    let head = CorpusHead {
+        mixture: mixture.name.clone(),
+        manifest: mixture.path.display().to_string(),
+        manifest_hash: mixture.hash.clone(),
+        alpha,
+        method: opts.global_quantiles,
+    };
+    let shard = (opts.shard.count > 1).then_some(opts.shard);
+    let manifest = corpus_manifest(&head, &rows, &assembled, shard);
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
+    write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;
+    std::fs::remove_dir_all(&work).map_err(|e| io_err(&work, e))?;
+
+    let seconds = start.elapsed().as_secs_f64();
+    let datasets = dataset_summaries(&rows, &assembled);
+    let frames: u64 = datasets.iter().map(|d| d.frames).sum();
+    let now = frames_now.load(Ordering::Relaxed);
+    Ok(BuildSummary {
+        output: out.display().to_string(),
+        mixture: mixture.name.clone(),
+        shard: opts.shard,
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        frames,
+        datasets,
+        prepared_now: prepared_now.load(Ordering::Relaxed),
+        seconds,
+        frames_per_second: now as f64 / seconds.max(1e-9),
+    })
+}
+
+pub(crate) fn dataset_summaries(
+    rows: &[DatasetRow],
+    assembled: &[Assembled],
+) -> Vec<DatasetSummary> {
+    rows.iter()
+        .zip(assembled)
+        .map(|(r, a)| DatasetSummary {
+            name: r.name.clone(),
+            episodes: a.episodes,
+            frames: a.frames,
+            quarantined: a.quarantined,
+            fps: r.fps,
+            hours: a.frames as f64 / r.fps as f64 / 3600.0,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_every_dataset_into_contiguous_ranges_that_cover_it() {
+        for total in [0u64, 1, 2, 7, 100] {
+            for count in 1..5u64 {
+                let mut next = 0;
+                for index in 0..count {
+                    let (lo, hi) = Shard { index, count }.range(total);
+                    assert_eq!(lo, next);
+                    assert!(hi >= lo);
+                    next = hi;
+                }
+                assert_eq!(next, total);
+            }
+        }
+        assert_eq!(Shard::parse("1/3"), Ok(Shard { index: 1, count: 3 }));
+        assert!(Shard::parse("3/3").is_err());
+        assert!(Shard::parse("x").is_err());
+    }
+}
