@@ -918,14 +918,22 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let key = plan_key(&mixture, opts);
     let plan_path = work.join("build.json");
     if out.join(CORPUS_MANIFEST).is_file() {
+        if opts.resume {
+            return finished_summary(out, opts.shard, start);
+        }
         return Err(io_err(out, "already holds a finished corpus (oxemix.json)"));
     }
-    let non_empty = out.exists()
-        && std::fs::read_dir(out)
-            .map_err(|e| io_err(out, e))?
-            .next()
-            .is_some();
-    if non_empty {
+    let entries: Vec<std::ffi::OsString> = match std::fs::read_dir(out) {
+        Ok(rd) => rd
+            .map(|e| e.map(|e| e.file_name()))
+            .collect::<Result<_, _>>()
+            .map_err(|e| io_err(out, e))?,
+        Err(_) => Vec::new(),
+    };
+    // A build killed before its plan was written left at most an empty work directory.
+    let fresh =
+        entries.is_empty() || (entries == [WORK_DIR] && !plan_path.exists() && !parts.exists());
+    if !fresh {
         if !opts.resume {
             return Err(io_err(
                 out,
@@ -1105,6 +1113,37 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         prepared_now: prepared_now.load(Ordering::Relaxed),
         seconds,
         frames_per_second: now as f64 / seconds.max(1e-9),
+    })
+}
+
+/// The summary of a build that had already finished (a `--resume` with nothing left to do).
+fn finished_summary(out: &Path, shard: Shard, start: Instant) -> Result<BuildSummary, BuildError> {
+    let path = out.join(CORPUS_MANIFEST);
+    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let bad = || io_err(&path, "not an oxemix corpus manifest");
+    let mut datasets = Vec::new();
+    for d in v["datasets"].as_array().ok_or_else(bad)? {
+        datasets.push(DatasetSummary {
+            name: d["name"].as_str().ok_or_else(bad)?.to_string(),
+            episodes: d["episodes"].as_u64().ok_or_else(bad)?,
+            frames: d["frames"].as_u64().ok_or_else(bad)?,
+            quarantined: d["quarantined"].as_u64().unwrap_or(0),
+            fps: d["fps"].as_u64().ok_or_else(bad)? as u32,
+            hours: d["hours"].as_f64().unwrap_or(0.0),
+        });
+    }
+    Ok(BuildSummary {
+        output: out.display().to_string(),
+        mixture: v["mixture"].as_str().unwrap_or_default().to_string(),
+        shard,
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        frames: datasets.iter().map(|d| d.frames).sum(),
+        quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        datasets,
+        prepared_now: 0,
+        seconds: start.elapsed().as_secs_f64(),
+        frames_per_second: 0.0,
     })
 }
 

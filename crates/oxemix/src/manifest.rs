@@ -196,6 +196,14 @@ impl SourceManifest {
             line,
             reason,
         };
+        if let Some(at) = text.lines().position(|l| l.trim() == "[mixture]") {
+            return Err(err(
+                at + 1,
+                "this is a mixture manifest (it names datasets); use it with `oxemix build \
+                 --manifest`, and give `convert` a source manifest"
+                    .into(),
+            ));
+        }
         let file: ManifestFile = toml::from_str(text).map_err(|e| {
             let line = e.span().map(|s| line_of(text, s.start)).unwrap_or(0);
             err(line, e.message().to_string())

@@ -92,6 +92,25 @@ pub struct Mixture {
     pub hash: String,
 }
 
+/// `a/b/../c` as `a/c`, without touching the file system (so the paths recorded in a corpus say
+/// where the data is, whatever the working directory's links).
+fn lexical(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir
+                if matches!(out.components().next_back(), Some(Component::Normal(_))) =>
+            {
+                out.pop();
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 impl Mixture {
     /// Loads `path`; `select` picks a named sub-mixture from its `[mixtures.*]` tables;
     /// `data_root` replaces `{data_root}` in data paths.
@@ -137,7 +156,7 @@ impl Mixture {
         let mut hasher = Sha256::new();
         hasher.update(text.as_bytes());
         for entry in &file.dataset {
-            let mpath = base.join(entry.manifest.get_ref());
+            let mpath = lexical(&base.join(entry.manifest.get_ref()));
             let manifest = SourceManifest::load(&mpath).map_err(|e| {
                 if e.line == 0 {
                     fail(entry.manifest.span().start, e.to_string())
@@ -159,7 +178,7 @@ impl Mixture {
                 };
                 PathBuf::from(raw.replace("{data_root}", &root.to_string_lossy()))
             } else {
-                base.join(raw)
+                lexical(&base.join(raw))
             };
             let weight = match &entry.weight {
                 Some(w) if !(w.get_ref().is_finite() && *w.get_ref() >= 0.0) => {
@@ -306,7 +325,9 @@ mod tests {
 
         let bad = good.replace("weight = 2.0", "weight = -1.0");
         let p = write(dir.path(), "bad.toml", &bad);
-        let err = Mixture::load(&p, None, None).unwrap_err().to_string();
+        let err = Mixture::load(&p, None, Some(Path::new("/d")))
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("bad.toml:7:") && err.contains("weight"),
             "{err}"
@@ -314,7 +335,9 @@ mod tests {
 
         let bad = good.replace("weight = 2.0", "wieght = 2.0");
         let p = write(dir.path(), "typo.toml", &bad);
-        let err = Mixture::load(&p, None, None).unwrap_err().to_string();
+        let err = Mixture::load(&p, None, Some(Path::new("/d")))
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("typo.toml:7:") && err.contains("wieght"),
             "{err}"
@@ -322,7 +345,9 @@ mod tests {
 
         let bad = good.replace("bridge_orig.toml", "nope.toml");
         let p = write(dir.path(), "missing.toml", &bad);
-        let err = Mixture::load(&p, None, None).unwrap_err().to_string();
+        let err = Mixture::load(&p, None, Some(Path::new("/d")))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nope.toml"), "{err}");
 
         let sub = format!("{good}\n[mixtures.x]\ndatasets = [\"bridge_orig\", \"fractal\"]\n");

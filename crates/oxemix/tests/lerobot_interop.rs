@@ -228,6 +228,25 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
         .unwrap();
         roots.push(out);
     }
+    // The bundled sample corpus, as `oxemix build` makes it (episodes assembled by packet copy).
+    let corpus = dir.path().join("corpus");
+    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture: fixtures.join("../../manifests/sample.toml"),
+        select: None,
+        data_root: None,
+        out: corpus.clone(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict: true,
+        writer: WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap();
+    for d in &summary.datasets {
+        roots.push(corpus.join(&d.name));
+    }
     for root in &roots {
         let report = oxemix::validate::validate(root);
         assert!(

@@ -1,4 +1,4 @@
-//! Every shipped manifest loads, and every one whose dataset is only known by its recorded
+//! Every shipped manifest loads (source manifests and mixtures), and every source manifest whose dataset is only known by its recorded
 //! schema (manifests/schemas/<name>.txt, TFDS's printed feature structure) fits that schema:
 //! keys exist, cameras are images, widths add up (3 + 3 + 1 per arm, names = state width).
 
@@ -13,9 +13,19 @@ use oxemix::manifest::SourceManifest;
 fn manifests_with_recorded_schemas_fit_them() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
     let mut checked = 0;
+    let mut mixtures = 0;
     for e in std::fs::read_dir(&dir).unwrap() {
         let p = e.unwrap().path();
         if p.extension().is_none_or(|x| x != "toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&p).unwrap();
+        if text.lines().any(|l| l.trim() == "[mixture]") {
+            // A mixture manifest: it and every source manifest it names load.
+            let mix = oxemix::mixture::Mixture::load(&p, None, Some(Path::new("/data")))
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert!(!mix.datasets.is_empty());
+            mixtures += 1;
             continue;
         }
         let m = SourceManifest::load(&p).unwrap_or_else(|e| panic!("{e}"));
@@ -30,6 +40,10 @@ fn manifests_with_recorded_schemas_fit_them() {
         assert!(!m.cameras.is_empty(), "{}: no camera", p.display());
         checked += 1;
     }
+    assert!(
+        mixtures >= 2,
+        "manifests/sample.toml and manifests/oxemix.toml"
+    );
     assert!(
         checked >= 3,
         "only {checked} manifests were checked against a recorded schema"

@@ -95,7 +95,13 @@ fn every_shipped_manifest_loads_and_the_fixture_ones_fit_their_features_json() {
     let mut names = Vec::new();
     for e in std::fs::read_dir(root().join("manifests")).unwrap() {
         let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "toml") {
+        let is_mixture = || {
+            std::fs::read_to_string(&p)
+                .unwrap()
+                .lines()
+                .any(|l| l.trim() == "[mixture]")
+        };
+        if p.extension().is_some_and(|x| x == "toml") && !is_mixture() {
             SourceManifest::load(&p).unwrap_or_else(|e| panic!("{e}"));
             names.push(p.file_stem().unwrap().to_string_lossy().to_string());
         }
