@@ -743,6 +743,8 @@ pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantile
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub(crate) struct DatasetRow {
     pub name: String,
+    #[serde(default)]
+    pub group: String,
     pub source: String,
     pub manifest: String,
     pub units: String,
@@ -755,6 +757,7 @@ impl DatasetRow {
     fn of(m: &MixtureDataset) -> DatasetRow {
         DatasetRow {
             name: m.name.clone(),
+            group: m.group.clone(),
             source: m.data.display().to_string(),
             manifest: m.manifest_path.display().to_string(),
             units: if m.manifest.physical_units {
@@ -804,6 +807,7 @@ pub(crate) fn corpus_manifest(
             total_hours += hours;
             json!({
                 "name": r.name,
+                "group": r.group,
                 "path": if a.episodes > 0 { json!(r.name) } else { Value::Null },
                 "source": r.source,
                 "manifest": r.manifest,

@@ -29,6 +29,7 @@ pub mod manifest;
 pub mod mapping;
 pub mod merge;
 pub mod mixture;
+pub mod report;
 pub mod stats;
 pub mod synthetic;
 pub mod validate;

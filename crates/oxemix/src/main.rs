@@ -119,6 +119,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Show what a corpus is made of: hours and trajectories per dataset and group, as markdown
+    /// (printed and written to DIR/report.md) and an SVG bar chart (DIR/report.svg), and what
+    /// was quarantined.
+    Report {
+        /// A corpus directory (with oxemix.json).
+        corpus: PathBuf,
+        /// Where to write the chart (default: CORPUS/report.svg).
+        #[arg(long)]
+        svg: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -428,6 +440,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     summary.frames
                 );
                 print_datasets(&summary.datasets);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Report { corpus, svg, json } => {
+            let report = oxemix::report::report(&corpus)?;
+            let md = report.markdown();
+            let svg = svg.unwrap_or_else(|| corpus.join("report.svg"));
+            oxemix::lerobot_writer::write_atomic(&svg, report.svg().as_bytes())?;
+            oxemix::lerobot_writer::write_atomic(&corpus.join("report.md"), md.as_bytes())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{md}");
+                println!("\nchart: {}", svg.display());
             }
             Ok(ExitCode::SUCCESS)
         }

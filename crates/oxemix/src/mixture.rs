@@ -47,6 +47,10 @@ struct DatasetEntry {
     name: Option<Spanned<String>>,
     #[serde(default)]
     split: Option<String>,
+    /// The group `oxemix report` counts it under: DROID, OXE, OXE-AugE, RoboCOIN or any name;
+    /// by default DROID for a manifest named droid and OXE otherwise.
+    #[serde(default)]
+    group: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -75,6 +79,7 @@ pub struct MixtureDataset {
     pub weight: f64,
     pub data: PathBuf,
     pub split: String,
+    pub group: String,
     pub manifest_path: PathBuf,
     pub manifest: SourceManifest,
 }
@@ -213,6 +218,14 @@ impl Mixture {
                 weight,
                 data,
                 split: entry.split.clone().unwrap_or_else(|| "train".into()),
+                group: entry.group.clone().unwrap_or_else(|| {
+                    if manifest.name == "droid" {
+                        "DROID"
+                    } else {
+                        "OXE"
+                    }
+                    .to_string()
+                }),
                 manifest_path: mpath,
                 manifest,
             });

@@ -474,6 +474,25 @@ fn bad_episodes_are_quarantined_with_their_place_and_strict_stops_at_the_first()
     let report = oxemix::validate::validate(&out.join("bridge_orig"));
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 
+    // The report lists the composition and what was left out, and draws it.
+    let md = ok(oxemix(&["report", out.to_str().unwrap()]));
+    assert!(md.contains("| bridge_orig | OXE | 4 |"), "{md}");
+    assert!(md.contains("2 episode(s) left out"), "{md}");
+    assert!(
+        md.contains("bridge_orig episode 5:") && md.contains("tfrecord-00002-of-00003"),
+        "{md}"
+    );
+    let svg = std::fs::read_to_string(out.join("report.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg")
+            && svg.trim_end().ends_with("</svg>")
+            && svg.contains(">bridge_orig<")
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("report.md")).unwrap(),
+        md.split("\nchart:").next().unwrap()
+    );
+
     let strict = dir.path().join("strict");
     let out = oxemix(&[
         "build",
