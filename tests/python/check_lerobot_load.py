@@ -5,7 +5,8 @@ Usage: check_lerobot_load.py DATASET_DIR [DATASET_DIR ...]
 Each DATASET_DIR may hold `oxemix_expected.json` (written by the Rust test beside the dataset,
 outside meta/) with sampled frames: their action values, task and raw camera pixels. The check:
   * LeRobotDataset(repo_id, root=...) loads offline and len() equals total_frames;
-  * every item decodes, with every camera as a (3, H, W) tensor and the task as a string;
+  * every item decodes, with every camera as a (3, H, W) tensor and the task and every string
+    feature (the action descriptions of `oxemix verbalize`) as a string;
   * sampled frames hold the expected action and task, and each camera frame is closer to the
     original frame than to its neighbours (so no frame is shifted), within codec tolerance;
   * a delta_timestamps chunk of 16 future actions has shape (16, D) with padding at the end;
@@ -35,12 +36,16 @@ def check(root, backend):
     if len(ds) != info["total_frames"]:
         fail(root, f"len {len(ds)} != total_frames {info['total_frames']}")
     cams = [k for k, v in info["features"].items() if v["dtype"] == "video"]
+    strings = [k for k, v in info["features"].items() if v["dtype"] == "string"]
     for i in range(len(ds)):
         item = ds[i]
         if int(item["index"]) != i:
             fail(root, f"item {i} has index {int(item['index'])}")
         if not isinstance(item["task"], str):
             fail(root, f"item {i}: task is {type(item['task'])}, not str")
+        for k in strings:
+            if not isinstance(item[k], str):
+                fail(root, f"item {i}: {k} is {type(item[k])}, not str")
         for c in cams:
             h, w, _ = info["features"][c]["shape"]
             if tuple(item[c].shape) != (3, h, w):

@@ -485,7 +485,7 @@ impl LeRobotWriter {
         &self.spec
     }
 
-    fn parquet_props() -> WriterProperties {
+    pub(crate) fn parquet_props() -> WriterProperties {
         WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .set_max_row_group_row_count(None)
@@ -1205,7 +1205,7 @@ impl LeRobotWriter {
 
 /// The `huggingface` schema metadata lerobot's writer leaves in data parquet files (the
 /// `datasets` 4.x feature description of each column).
-fn huggingface_features(fields: &[Field]) -> Value {
+pub(crate) fn huggingface_features(fields: &[Field]) -> Value {
     let value = |dt: &DataType| {
         let name = match dt {
             DataType::Float32 => "float32",

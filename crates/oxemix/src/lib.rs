@@ -33,3 +33,5 @@ pub mod report;
 pub mod stats;
 pub mod synthetic;
 pub mod validate;
+pub mod verbalize;
+pub mod verbalize_corpus;

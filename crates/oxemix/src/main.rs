@@ -119,6 +119,33 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Add LAP-style descriptions of each frame's 16-step action chunk to every dataset of a
+    /// corpus (annotation.action_text in cm and degrees, annotation.action_int as 1000-bin
+    /// integers), or, with --parse, turn a description back into numbers.
+    Verbalize {
+        /// The corpus directory (with oxemix.json).
+        #[arg(long, required_unless_present = "parse")]
+        corpus: Option<PathBuf>,
+        /// Parse a description (either form) and print its numbers as JSON.
+        #[arg(long, conflicts_with = "corpus")]
+        parse: Option<String>,
+        /// 1000 (uniform bins) or 1001 (LAP's and VLAFlow's rounding to 1001 levels).
+        #[arg(long, default_value_t = 1000)]
+        int_levels: u32,
+        /// Round rotations to multiples of this many degrees (the paper: 5; LAP: 10).
+        #[arg(long, default_value_t = 5.0)]
+        rot_step: f64,
+        /// Describe both arms ("Left arm: ... Right arm: ...") where the left arm has data.
+        #[arg(long)]
+        bimanual: bool,
+        /// Normalise with the corpus's q01/q99 (what the trainer uses) or each dataset's own.
+        #[arg(long, default_value = "corpus", value_parser = ["corpus", "dataset"])]
+        stats: String,
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what a corpus is made of: hours and trajectories per dataset and group, as markdown
     /// (printed and written to DIR/report.md) and an SVG bar chart (DIR/report.svg), and what
     /// was quarantined.
@@ -440,6 +467,71 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     summary.frames
                 );
                 print_datasets(&summary.datasets);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Verbalize {
+            parse: Some(text),
+            int_levels,
+            ..
+        } => {
+            let t = text.trim();
+            let out = if !t.is_empty() && t.chars().all(|c| c.is_ascii_digit() || c.is_whitespace())
+            {
+                serde_json::json!({"form": "int", "levels": int_levels,
+                    "normalized": oxemix::verbalize::parse_int(t, int_levels)?})
+            } else {
+                let (left, right) = oxemix::verbalize::parse_text(t)?;
+                serde_json::json!({"form": "text", "left": left, "right": right})
+            };
+            println!("{}", serde_json::to_string_pretty(&out)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Verbalize {
+            corpus,
+            int_levels,
+            rot_step,
+            bimanual,
+            stats,
+            jobs,
+            json,
+            ..
+        } => {
+            let corpus = corpus.context("--corpus or --parse is required")?;
+            let opts = oxemix::verbalize::Options {
+                int_levels,
+                rot_step,
+                bimanual,
+                stats: if stats == "dataset" {
+                    oxemix::verbalize::StatsSource::Dataset
+                } else {
+                    oxemix::verbalize::StatsSource::Corpus
+                },
+            };
+            let summary = pool(jobs)?
+                .install(|| oxemix::verbalize_corpus::verbalize_corpus(&corpus, &opts, !json))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                println!(
+                    "verbalized {}: {} frames in {:.2} s ({:.0} descriptions/s)",
+                    summary.corpus,
+                    summary.frames,
+                    summary.seconds,
+                    summary.descriptions_per_second
+                );
+                for d in &summary.datasets {
+                    println!(
+                        "  {:<28} {:>9} frames  {}",
+                        d.name,
+                        d.frames,
+                        match (d.unchanged, d.text) {
+                            (true, _) => "unchanged (already verbalized with these options)",
+                            (false, true) => "text and integers",
+                            (false, false) => "integers only (actions not physical)",
+                        }
+                    );
+                }
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -244,6 +244,13 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
         progress: false,
     })
     .unwrap();
+    // ... with the action descriptions added by `oxemix verbalize`.
+    oxemix::verbalize_corpus::verbalize_corpus(
+        &corpus,
+        &oxemix::verbalize::Options::default(),
+        false,
+    )
+    .unwrap();
     for d in &summary.datasets {
         roots.push(corpus.join(&d.name));
     }

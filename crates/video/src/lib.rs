@@ -148,11 +148,25 @@ fn init() {
     });
 }
 
+/// Serialises opening and closing encoders. SVT-AV1 1.4 (Debian 12) sets up process-wide state
+/// in `svt_av1_enc_init_handle` and tears it down again, and two encoders doing so at once
+/// corrupt the heap (seen: SIGSEGV in its init under `oxemix build --jobs 4`, one run in eight).
+/// Encoding itself runs unlocked.
+static ENCODER_LIFECYCLE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn lifecycle_lock() -> std::sync::MutexGuard<'static, ()> {
+    // A panic while holding it leaves nothing half-done that the next holder could trip on.
+    ENCODER_LIFECYCLE
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// Writes RGB24 frames into one MP4 file with one video stream; frame `i` gets pts `i / fps`.
 pub struct Mp4Writer {
     path: PathBuf,
     octx: ffmpeg::format::context::Output,
-    encoder: ffmpeg::encoder::Video,
+    /// Dropped by hand, under the lifecycle lock (see [`ENCODER_LIFECYCLE`]).
+    encoder: std::mem::ManuallyDrop<ffmpeg::encoder::Video>,
     scaler: scaling::Context,
     rgb: ffmpeg::frame::Video,
     yuv: ffmpeg::frame::Video,
@@ -180,6 +194,9 @@ impl Drop for Mp4Writer {
             let mut packet = ffmpeg::Packet::empty();
             while self.encoder.receive_packet(&mut packet).is_ok() {}
         }
+        let _lock = lifecycle_lock();
+        // SAFETY: dropped exactly once, here, and never used again.
+        unsafe { std::mem::ManuallyDrop::drop(&mut self.encoder) };
     }
 }
 
@@ -258,9 +275,11 @@ impl Mp4Writer {
                 }
             }
         }
-        let encoder = enc
-            .open_as_with(codec, opts)
-            .map_err(VideoError::ff(path, "open encoder"))?;
+        let encoder = {
+            let _lock = lifecycle_lock();
+            enc.open_as_with(codec, opts)
+                .map_err(VideoError::ff(path, "open encoder"))?
+        };
         {
             let mut ost = octx
                 .add_stream(codec)
@@ -288,7 +307,7 @@ impl Mp4Writer {
         Ok(Mp4Writer {
             path: path.to_path_buf(),
             octx,
-            encoder,
+            encoder: std::mem::ManuallyDrop::new(encoder),
             scaler,
             rgb: ffmpeg::frame::Video::new(Pixel::RGB24, width, height),
             yuv: ffmpeg::frame::Video::new(Pixel::YUV420P, width, height),

@@ -1,0 +1,277 @@
+//! `oxemix verbalize` on the built sample corpus: the descriptions of a Bridge-shaped fixture
+//! episode equal strings worked out independently (numpy, from the parquet values and the
+//! corpus's q01/q99); the result validates; a second run changes nothing; a run killed at any
+//! stage of its swap is finished by the next; unphysical datasets get integers only.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::{copy_dir, files};
+use ingest::lerobot::LeRobotDataset;
+use serde_json::Value;
+
+fn oxemix(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_oxemix"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn built_sample(dir: &Path) -> PathBuf {
+    let out = dir.join("corpus");
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests/sample.toml");
+    oxemix(&[
+        "build",
+        "--manifest",
+        sample.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    out
+}
+
+fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
+    files(root)
+        .into_iter()
+        .map(|f| {
+            (
+                f.strip_prefix(root).unwrap().display().to_string(),
+                std::fs::read(&f).unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn strings(root: &Path, episode: usize, key: &str) -> Vec<String> {
+    let ds = LeRobotDataset::open(root).unwrap();
+    ds.read_episode_data(episode).unwrap().strings[key].clone()
+}
+
+/// Bridge fixture episode 0 (10 frames), corpus statistics, 5-degree rotations: computed by an
+/// independent numpy implementation of SPEC section 6 from the parquet values.
+const BRIDGE_EPISODE_0: [&str; 10] = [
+    "move back 150 cm, move up 10 cm, move right 13 cm, tilt right 235 degrees, tilt back 90 degrees, rotate counterclockwise 200 degrees, open gripper.",
+    "move back 177 cm, move up 196 cm, move right 11 cm, tilt right 200 degrees, tilt back 100 degrees, rotate counterclockwise 110 degrees, open gripper.",
+    "move back 144 cm, move up 161 cm, move left 19 cm, tilt right 30 degrees, tilt back 120 degrees, rotate counterclockwise 60 degrees, open gripper.",
+    "move back 130 cm, move up 23 cm, move left 154 cm, tilt left 140 degrees, tilt back 115 degrees, rotate counterclockwise 210 degrees, open gripper.",
+    "move back 107 cm, move down 53 cm, move left 119 cm, tilt left 180 degrees, tilt back 95 degrees, rotate counterclockwise 330 degrees, open gripper.",
+    "move back 151 cm, move up 32 cm, move right 40 cm, tilt left 90 degrees, tilt back 100 degrees, rotate counterclockwise 175 degrees, open gripper.",
+    "move back 168 cm, move up 240 cm, move left 139 cm, tilt left 60 degrees, tilt back 20 degrees, rotate counterclockwise 75 degrees, open gripper.",
+    "move back 120 cm, move up 53 cm, move left 206 cm, tilt left 140 degrees, rotate counterclockwise 5 degrees, open gripper.",
+    "move forward 58 cm, move up 108 cm, move left 46 cm, tilt left 140 degrees, tilt back 55 degrees, rotate clockwise 10 degrees, open gripper.",
+    // The last frame: its translation and rotation are masked (no next state), the gripper is not.
+    "open gripper.",
+];
+
+#[test]
+fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = built_sample(dir.path());
+    let summary: Value = serde_json::from_str(&oxemix(&[
+        "verbalize",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(summary["frames"], 112);
+    for d in ["bridge_orig", "fractal20220817_data", "droid"] {
+        let report = oxemix::validate::validate(&corpus.join(d));
+        assert!(report.problems.is_empty(), "{d}: {:?}", report.problems);
+    }
+    let bridge = corpus.join("bridge_orig");
+    assert_eq!(
+        strings(&bridge, 0, "annotation.action_text"),
+        BRIDGE_EPISODE_0
+    );
+
+    // The integer form: the valid slots of the chunk, time-major, 1000 bins of the normalised
+    // value; frame 9 has only its gripper (value 1, binary, bin 999).
+    let ints = strings(&bridge, 0, "annotation.action_int");
+    assert_eq!(ints[9], "999");
+    let m: Value =
+        serde_json::from_str(&std::fs::read_to_string(corpus.join("oxemix.json")).unwrap())
+            .unwrap();
+    let ds = LeRobotDataset::open(&bridge).unwrap();
+    let ep = ds.read_episode_data(0).unwrap();
+    let (a, mk) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+    let q = |k: &str, s: usize| m["stats"]["action"][k][s].as_f64().unwrap();
+    let mut want = Vec::new();
+    for t in 8..10 {
+        for s in 0..14 {
+            if mk.values.get_f64(t * 14 + s) != 0.0 {
+                let v = a.values.get_f64(t * 14 + s);
+                let n = if s == 13 {
+                    v
+                } else {
+                    2.0 * (v - q("q01", s)) / (q("q99", s) - q("q01", s) + 1e-6) - 1.0
+                };
+                want.push(
+                    (((n.clamp(-1.0, 1.0) + 1.0) / 2.0 * 1000.0).floor() as u32)
+                        .min(999)
+                        .to_string(),
+                );
+            }
+        }
+    }
+    assert_eq!(ints[8], want.join(" "));
+    for s in &ints {
+        let back = oxemix::verbalize::parse_int(s, 1000).unwrap();
+        assert!(back.iter().all(|v| (-1.0..=1.0).contains(v)));
+    }
+
+    // DROID's manifest declares normalised velocities (not physical): integers only.
+    let droid = corpus.join("droid");
+    assert!(strings(&droid, 0, "annotation.action_text")
+        .iter()
+        .all(String::is_empty));
+    assert!(strings(&droid, 0, "annotation.action_int")
+        .iter()
+        .all(|s| !s.is_empty()));
+    let prov: Value =
+        serde_json::from_str(&std::fs::read_to_string(droid.join("meta/oxemix.json")).unwrap())
+            .unwrap();
+    assert!(
+        prov["verbalize"]["action_text"]
+            .as_str()
+            .unwrap()
+            .starts_with("empty"),
+        "{prov}"
+    );
+
+    // Idempotent: the same options again change no byte.
+    let before = tree(&corpus);
+    let again: Value = serde_json::from_str(&oxemix(&[
+        "verbalize",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(again["frames"], 0);
+    assert_eq!(tree(&corpus), before);
+
+    // Other options rewrite the columns in place of the old ones (LAP's 10-degree step).
+    oxemix(&[
+        "verbalize",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--rot-step",
+        "10",
+        "--int-levels",
+        "1001",
+    ]);
+    let text = strings(&bridge, 0, "annotation.action_text");
+    assert_eq!(
+        text[7],
+        // roll 138.9 -> 140, pitch 1.0 -> 0, yaw 7.43 -> 10 (it was 5 at the 5-degree step)
+        "move back 120 cm, move up 53 cm, move left 206 cm, tilt left 140 degrees, rotate counterclockwise 10 degrees, open gripper."
+    );
+    assert_eq!(strings(&bridge, 0, "annotation.action_int")[9], "1000");
+    let report = oxemix::validate::validate(&bridge);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    // The videos were linked, never rewritten.
+    for (k, v) in tree(&corpus) {
+        if k.ends_with(".mp4") {
+            assert_eq!(&v, &before[&k], "{k}");
+        }
+    }
+}
+
+#[test]
+fn a_run_killed_at_any_stage_is_finished_by_the_next() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = built_sample(dir.path());
+    // The reference: an uninterrupted run on a copy.
+    let reference = dir.path().join("reference");
+    copy_dir(&corpus, &reference);
+    oxemix(&["verbalize", "--corpus", reference.to_str().unwrap()]);
+    let work = corpus.join(".oxemix-verbalize/bridge_orig");
+    let stage = |name: &str| {
+        std::fs::create_dir_all(&work).unwrap();
+        copy_dir(&reference.join("bridge_orig"), &work.join(name));
+    };
+    type Crash<'a> = (&'a str, Box<dyn Fn() + 'a>);
+    let states: Vec<Crash> = vec![
+        // Killed while staging: a partial copy, no marker. The dataset is as it was.
+        (
+            "staging",
+            Box::new(|| {
+                stage("new");
+                std::fs::remove_dir_all(work.join("new/data")).unwrap();
+            }),
+        ),
+        // Killed after the marker, before the swap.
+        (
+            "staged",
+            Box::new(|| {
+                stage("new");
+                std::fs::write(work.join("staged"), "complete\n").unwrap();
+            }),
+        ),
+        // Killed between the two renames: the dataset is only under `old`.
+        (
+            "half-swapped",
+            Box::new(|| {
+                stage("new");
+                std::fs::write(work.join("staged"), "complete\n").unwrap();
+                std::fs::rename(corpus.join("bridge_orig"), work.join("old")).unwrap();
+            }),
+        ),
+    ];
+    for (what, make) in &states {
+        make();
+        if *what == "staging" {
+            // Until the next run the dataset is as it was: no descriptions declared, valid.
+            let info = std::fs::read_to_string(corpus.join("bridge_orig/meta/info.json")).unwrap();
+            assert!(!info.contains("annotation.action_text"));
+            assert!(oxemix::validate::validate(&corpus.join("bridge_orig"))
+                .problems
+                .is_empty());
+        }
+        oxemix(&["verbalize", "--corpus", corpus.to_str().unwrap()]);
+        assert!(!corpus.join(".oxemix-verbalize").exists(), "{what}");
+        assert_eq!(tree(&corpus), tree(&reference), "{what}");
+    }
+}
+
+#[test]
+fn parse_turns_either_form_back_into_numbers() {
+    let v: Value = serde_json::from_str(&oxemix(&[
+        "verbalize",
+        "--parse",
+        "move forward 12 cm, move up 8 cm, close gripper.",
+    ]))
+    .unwrap();
+    assert_eq!(v["form"], "text");
+    assert_eq!(v["right"]["translation_m"][0], 0.12);
+    assert_eq!(v["right"]["translation_m"][2], 0.08);
+    assert_eq!(v["right"]["gripper"], 0.0);
+    let v: Value = serde_json::from_str(&oxemix(&["verbalize", "--parse", "0 999 500"])).unwrap();
+    assert_eq!(v["form"], "int");
+    let n = |i: usize| v["normalized"][i].as_f64().unwrap();
+    assert!(
+        (n(0) + 0.999).abs() < 1e-12
+            && (n(1) - 0.999).abs() < 1e-12
+            && (n(2) - 0.001).abs() < 1e-12
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_oxemix"))
+        .args(["verbalize", "--parse", "move sideways 3 cm."])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("move sideways 3 cm"));
+}
