@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole-build benchmark: `oxemix build` at --jobs 1 and 2 against the Python path (TFDS
 # reading + the same mapping + lerobot's writer, bench/python_port.py) on the same Bridge-sized
-# RLDS dataset (256x256 JPEG cameras, 8 shards, written by TFDS's own builder).
+# RLDS dataset (256x256 JPEG cameras, 8 shards, written by TFDS's own builder); then
+# `oxemix verbalize` on the built corpus.
 # Usage: bench/run_build.sh [EPISODES]   (default 120). Needs a Python >= 3.12 with lerobot 0.6.1,
 # tensorflow-cpu and tensorflow-datasets: set PORT_PYTHON to it.
 set -euo pipefail
@@ -30,5 +31,7 @@ for jobs in 1 2; do
   time "$bin" build --manifest "$work/mixture.toml" --out "$work/corpus" --jobs "$jobs" --json > "$work/summary.json"
   grep -E '"(episodes|frames)"' "$work/summary.json" | head -2
 done
+echo "== oxemix verbalize (on the --jobs 2 corpus)"
+time "$bin" verbalize --corpus "$work/corpus" --json | grep -E '"(frames|descriptions_per_second)"' | tail -2
 echo "== python: tensorflow-datasets + lerobot writer"
 "$py" bench/python_port.py "$data" "$work/port"

@@ -25,6 +25,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use ingest::lerobot::LeRobotDataset;
 use ingest::rlds::tfrecord::TfRecordReader;
 use ingest::rlds::RldsDataset;
 use ingest::{Column, Dtype, Episode, Values};
@@ -37,7 +38,8 @@ use crate::lerobot_writer::{
     encode_cameras, write_atomic, CameraStats, DatasetSpec, EncodedCamera, LeRobotWriter,
     WriteError, WriterOptions,
 };
-use crate::mapping::{map_rlds_episode, ACTION_NAMES};
+use crate::manifest::SourceKind;
+use crate::mapping::{map_episode, map_rlds_episode, ACTION_NAMES};
 use crate::mixture::{sampling_probabilities, Mixture, MixtureDataset};
 use crate::stats::{ChannelCounts, DatasetAccumulators, Moments, NumericAccumulator};
 
@@ -175,10 +177,33 @@ pub struct BuildSummary {
 /// One source dataset, opened, with its share of episodes.
 struct Source<'a> {
     entry: &'a MixtureDataset,
-    rlds: RldsDataset,
-    /// (file, first episode index, episodes) per shard file.
-    files: Vec<(PathBuf, u64, u64)>,
+    kind: SourceData,
     range: (u64, u64),
+}
+
+enum SourceData {
+    Rlds {
+        rlds: RldsDataset,
+        /// (file, first episode index, episodes) per shard file.
+        files: Vec<(PathBuf, u64, u64)>,
+    },
+    LeRobot {
+        /// Which build opened it: the key of the workers' own handles (see [`read_lerobot`]).
+        generation: u64,
+        version: String,
+        name: String,
+    },
+}
+
+/// Builds started in this process, so workers' cached LeRobot handles of an earlier build are
+/// never reused for a later one.
+static GENERATION: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Each worker's open LeRobot datasets (a handle keeps its video files open and is not
+    /// shareable between threads), by (build generation, source index).
+    static LEROBOT_HANDLES: std::cell::RefCell<BTreeMap<(u64, usize), LeRobotDataset>> =
+        const { std::cell::RefCell::new(BTreeMap::new()) };
 }
 
 /// An episode to prepare: its record's bytes, or why it could not be read.
@@ -197,6 +222,8 @@ enum Work {
         origin: String,
         reason: String,
     },
+    /// An episode of a LeRobot source, read by the worker.
+    LeRobot { source: usize, episode: u64 },
 }
 
 impl Work {
@@ -207,7 +234,8 @@ impl Work {
             }
             | Work::Unreadable {
                 source, episode, ..
-            } => (*source, *episode),
+            }
+            | Work::LeRobot { source, episode } => (*source, *episode),
         }
     }
 }
@@ -553,15 +581,22 @@ pub(crate) fn add_valid_actions(acc: &mut NumericAccumulator, ep: &Episode) {
 }
 
 /// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
-fn provenance(entry: &MixtureDataset, rlds: &RldsDataset) -> Value {
+fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
     let m = &entry.manifest;
+    let source = match data {
+        SourceData::Rlds { rlds, .. } => {
+            json!({"format": "rlds", "path": entry.data.display().to_string(),
+            "name": rlds.info.name, "version": rlds.info.version, "split": entry.split})
+        }
+        SourceData::LeRobot { version, name, .. } => json!({"format": "lerobot",
+            "path": entry.data.display().to_string(), "name": name, "version": version}),
+    };
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
         .unwrap_or_default();
     json!({
         "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        "source": {"format": "rlds", "path": entry.data.display().to_string(), "name": rlds.info.name,
-                   "version": rlds.info.version, "split": entry.split},
+        "source": source,
         "manifest": entry.manifest_path.display().to_string(),
         "manifest_hash": manifest_sha,
         "dataset": m.name,
@@ -662,7 +697,7 @@ fn assemble(
         });
     };
     write_quarantine_file(&root, &quarantine)?;
-    writer.set_provenance(provenance(entry, &source.rlds));
+    writer.set_provenance(provenance(entry, &source.kind));
     writer.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = writer.finish()?;
     let dir = parts.join(&entry.name);
@@ -857,46 +892,86 @@ fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
 
 fn open_sources<'a>(mixture: &'a Mixture, shard: Shard) -> Result<Vec<Source<'a>>, BuildError> {
     let mut sources = Vec::new();
+    let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
     for entry in &mixture.datasets {
-        let rlds = RldsDataset::open(&entry.data)?;
-        entry.manifest.check_against(&rlds.leaves)?;
-        let split = rlds
-            .info
-            .splits
-            .iter()
-            .find(|s| s.name == entry.split)
-            .ok_or_else(|| {
-                BuildError::Plan(format!(
-                    "{}: no split '{}'",
-                    entry.data.display(),
-                    entry.split
-                ))
-            })?
-            .clone();
-        if split.shard_lengths.is_empty() {
-            return Err(io_err(
-                &entry.data.join("dataset_info.json"),
-                format!(
-                    "split '{}' lists no shardLengths, so its episodes cannot be counted",
-                    entry.split
-                ),
-            ));
-        }
-        let paths = rlds.shards(&entry.split)?;
-        let mut files = Vec::new();
-        let mut first = 0;
-        for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
-            files.push((p, first, n));
-            first += n;
-        }
+        let (kind, total) = match entry.manifest.source {
+            SourceKind::Rlds => open_rlds(entry)?,
+            SourceKind::LeRobot => {
+                let ds = LeRobotDataset::open(&entry.data)?;
+                entry
+                    .manifest
+                    .check_against(&crate::lerobot_source::leaves(&ds))?;
+                let total = ds.num_episodes() as u64;
+                let kind = SourceData::LeRobot {
+                    generation,
+                    version: ds.info.codebase_version.clone(),
+                    name: entry
+                        .data
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                };
+                (kind, total)
+            }
+        };
         sources.push(Source {
             entry,
-            rlds,
-            files,
-            range: shard.range(first),
+            kind,
+            range: shard.range(total),
         });
     }
     Ok(sources)
+}
+
+fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
+    let rlds = RldsDataset::open(&entry.data)?;
+    entry.manifest.check_against(&rlds.leaves)?;
+    let split = rlds
+        .info
+        .splits
+        .iter()
+        .find(|s| s.name == entry.split)
+        .ok_or_else(|| {
+            BuildError::Plan(format!(
+                "{}: no split '{}'",
+                entry.data.display(),
+                entry.split
+            ))
+        })?
+        .clone();
+    if split.shard_lengths.is_empty() {
+        return Err(io_err(
+            &entry.data.join("dataset_info.json"),
+            format!(
+                "split '{}' lists no shardLengths, so its episodes cannot be counted",
+                entry.split
+            ),
+        ));
+    }
+    let paths = rlds.shards(&entry.split)?;
+    let mut files = Vec::new();
+    let mut first = 0;
+    for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
+        files.push((p, first, n));
+        first += n;
+    }
+    Ok((SourceData::Rlds { rlds, files }, first))
+}
+
+/// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
+fn read_lerobot(src: &Source<'_>, s: usize, generation: u64, e: u64) -> Result<Episode, String> {
+    let read = LEROBOT_HANDLES.with(|cell| {
+        let mut handles = cell.borrow_mut();
+        handles.retain(|(g, _), _| *g == generation);
+        if let std::collections::btree_map::Entry::Vacant(v) = handles.entry((generation, s)) {
+            v.insert(LeRobotDataset::open(&src.entry.data).map_err(|err| err.to_string())?);
+        }
+        handles[&(generation, s)]
+            .read_episode(e as usize)
+            .map_err(|err| err.to_string())
+    })?;
+    let (input, decoded) = crate::lerobot_source::mapper_input(read, &src.entry.data, e as usize);
+    map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
 }
 
 fn bar_style() -> ProgressStyle {
@@ -999,9 +1074,19 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         .collect();
     let work_items = sources.iter().enumerate().flat_map(|(s, src)| {
         let done = done_in[s].as_ref();
-        src.files
-            .iter()
-            .flat_map(move |f| FileWork::new(s, f, src.range, done))
+        let items: Box<dyn Iterator<Item = Work> + Send + '_> = match &src.kind {
+            SourceData::Rlds { files, .. } => Box::new(
+                files
+                    .iter()
+                    .flat_map(move |f| FileWork::new(s, f, src.range, done)),
+            ),
+            SourceData::LeRobot { .. } => Box::new(
+                (src.range.0..src.range.1)
+                    .filter(move |&e| !done(e))
+                    .map(move |episode| Work::LeRobot { source: s, episode }),
+            ),
+        };
+        items
     });
     let prepare = |item: Work| -> Result<(), BuildError> {
         let (s, e) = item.place();
@@ -1011,8 +1096,32 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
             std::fs::remove_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
         }
         std::fs::create_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
-        let outcome: Result<u64, (String, String)> = match item {
+        type Outcome = Result<u64, (String, String)>;
+        let finish =
+            |mapped: Result<Episode, String>, origin: String| -> Result<Outcome, BuildError> {
+                match mapped {
+                    Err(reason) => Ok(Err((origin, reason))),
+                    Ok(ep) => match ep.check().map_err(|err| err.reason).and_then(|_| {
+                        encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder)
+                            .map_err(|err| err.to_string())
+                    }) {
+                        Err(reason) => Ok(Err((origin, reason))),
+                        Ok(cameras) => {
+                            write_part(&dir, e, &ep, &cameras)?;
+                            Ok(Ok(ep.length as u64))
+                        }
+                    },
+                }
+            };
+        let outcome: Outcome = match item {
             Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
+            Work::LeRobot { .. } => {
+                let SourceData::LeRobot { generation, .. } = &src.kind else {
+                    unreachable!("LeRobot work comes from LeRobot sources")
+                };
+                let origin = format!("{} episode {e}", src.entry.data.display());
+                finish(read_lerobot(src, s, *generation, e), origin)?
+            }
             Work::Record {
                 file,
                 offset,
@@ -1024,29 +1133,17 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
                     "{}: byte {offset} (episode {index_in_file} of the file)",
                     file.display()
                 );
-                let mapped = src
-                    .rlds
+                let SourceData::Rlds { rlds, .. } = &src.kind else {
+                    unreachable!("records come from RLDS sources")
+                };
+                let mapped = rlds
                     .decode_record(&file, offset, index_in_file, &bytes)
                     .map_err(|err| err.to_string())
                     .and_then(|rec| {
                         map_rlds_episode(&src.entry.manifest, &rec).map_err(|err| err.to_string())
                     });
                 drop(bytes);
-                match mapped {
-                    Err(reason) => Err((origin, reason)),
-                    Ok(ep) => {
-                        match ep.check().map_err(|err| err.reason).and_then(|_| {
-                            encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder)
-                                .map_err(|err| err.to_string())
-                        }) {
-                            Err(reason) => Err((origin, reason)),
-                            Ok(cameras) => {
-                                write_part(&dir, e, &ep, &cameras)?;
-                                Ok(ep.length as u64)
-                            }
-                        }
-                    }
-                }
+                finish(mapped, origin)?
             }
         };
         match outcome {

@@ -153,11 +153,21 @@ pub struct Arm {
     pub gripper_ops: Vec<String>,
 }
 
+/// What a source manifest reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SourceKind {
+    /// A TFDS/RLDS version directory (features.json, dataset_info.json, TFRecord shards).
+    Rlds,
+    /// A LeRobot v2.1 or v3.0 dataset; keys are its feature names, plus `task`.
+    LeRobot,
+}
+
 /// A checked source manifest.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SourceManifest {
     pub path: PathBuf,
     pub name: String,
+    pub source: SourceKind,
     pub fps: u32,
     pub robot_type: Option<String>,
     pub physical_units: bool,
@@ -213,12 +223,16 @@ impl SourceManifest {
             parse_keyref(s.get_ref(), line(&s.span())).map_err(|r| err(line(&s.span()), r))
         };
         let d = &file.dataset;
-        if d.source.get_ref() != "rlds" {
-            return Err(err(
-                line(&d.source.span()),
-                format!("unknown source '{}' (expected rlds)", d.source.get_ref()),
-            ));
-        }
+        let source = match d.source.get_ref().as_str() {
+            "rlds" => SourceKind::Rlds,
+            "lerobot" => SourceKind::LeRobot,
+            other => {
+                return Err(err(
+                    line(&d.source.span()),
+                    format!("unknown source '{other}' (expected rlds or lerobot)"),
+                ))
+            }
+        };
         let physical_units = match d.units.get_ref().as_str() {
             "physical" => true,
             "joint" | "unitless" => false,
@@ -292,6 +306,7 @@ impl SourceManifest {
         Ok(SourceManifest {
             path: path.to_path_buf(),
             name: d.name.clone(),
+            source,
             fps: d.fps,
             robot_type: d.robot_type.clone(),
             physical_units,

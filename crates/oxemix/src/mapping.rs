@@ -7,6 +7,8 @@
 //! source for are 0 with mask 0, and so is the last step of a delta computed from consecutive
 //! poses (there is no next pose).
 
+use std::collections::BTreeMap;
+
 use ingest::rlds::{decode_image, RldsEpisode, TfData};
 use ingest::{Column, Episode, ImageStream, Values};
 
@@ -230,6 +232,16 @@ fn map_arm(
 
 /// Applies a manifest to one RLDS episode.
 pub fn map_rlds_episode(m: &SourceManifest, ep: &RldsEpisode) -> Result<Episode, MapError> {
+    map_episode(m, ep, &BTreeMap::new())
+}
+
+/// Applies a manifest to one episode in the mapper's form; cameras whose key is in `decoded`
+/// come already decoded (LeRobot sources), the others are decoded from their image bytes.
+pub fn map_episode(
+    m: &SourceManifest,
+    ep: &RldsEpisode,
+    decoded: &BTreeMap<String, ImageStream>,
+) -> Result<Episode, MapError> {
     let origin = format!(
         "{}: byte {} (episode {} of the shard)",
         ep.shard.display(),
@@ -334,6 +346,19 @@ pub fn map_rlds_episode(m: &SourceManifest, ep: &RldsEpisode) -> Result<Episode,
             .insert("observation.state".into(), Column::f32(width, state));
     }
     for (role, k) in &m.cameras {
+        if let Some(cam) = decoded.get(&k.key) {
+            if cam.frames() != n {
+                return Err(fail(format!(
+                    "camera '{}' has {} frames for {n} steps",
+                    k.key,
+                    cam.frames()
+                )));
+            }
+            let mut c = ImageStream::new(cam.height, cam.width);
+            c.pixels = cam.pixels[keep.start * cam.frame_bytes()..].to_vec();
+            out.images.insert(format!("observation.images.{role}"), c);
+            continue;
+        }
         let t = ep
             .values
             .get(&k.key)

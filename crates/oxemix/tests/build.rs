@@ -116,7 +116,7 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("corpus");
     let summary: Value = serde_json::from_str(&build(&out, &[])).unwrap();
-    assert_eq!(summary["episodes"], 14);
+    assert_eq!(summary["episodes"], 17);
     assert_eq!(summary["quarantined"], 0);
     assert!(
         !out.join(".oxemix").exists(),
@@ -131,8 +131,18 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
         .iter()
         .map(|d| d["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["bridge_orig", "fractal20220817_data", "droid"]);
+    assert_eq!(
+        names,
+        [
+            "bridge_orig",
+            "fractal20220817_data",
+            "droid",
+            "robocoin_cobot_magic"
+        ]
+    );
     // p_i = w_i n_i / sum (alpha 1); sample.toml weighs droid 2.
+    assert_eq!(datasets[3]["group"], "RoboCOIN");
+    assert_eq!(datasets[2]["group"], "DROID");
     let wn: Vec<f64> = datasets
         .iter()
         .map(|d| d["weight"].as_f64().unwrap() * d["frames"].as_f64().unwrap())
@@ -187,8 +197,12 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
             );
         }
     }
-    // The left arm is never valid in single-arm data; the right arm's translation is.
-    assert!(stats["q01"][0].is_null());
+    // Only the bimanual dataset fills the left arm.
+    assert_eq!(
+        stats["count"][0].as_u64().unwrap(),
+        32 - 3,
+        "RoboCOIN's frames but each episode's last"
+    );
     assert!(stats["count"][7].as_u64().unwrap() > 0);
 
     // VLAFlow's option: min over datasets of their q01, max of their q99.
@@ -196,7 +210,7 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
     build(&vla, &["--global-quantiles", "min-max-of-datasets"]);
     let stats = corpus_manifest(&vla)["stats"]["action"].clone();
     assert_eq!(stats["quantile_method"], "min_max_of_datasets");
-    for slot in 7..14 {
+    for slot in 0..14 {
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
         let mut bound: f64 = 0.0;
@@ -401,7 +415,7 @@ fn a_build_killed_at_any_point_and_resumed_equals_an_uninterrupted_one() {
     // A resume of a finished build has nothing to do and says so.
     let again: Value = serde_json::from_str(&build(&reference, &["--resume"])).unwrap();
     assert_eq!(again["prepared_now"], 0);
-    assert_eq!(again["episodes"], 14);
+    assert_eq!(again["episodes"], 17);
 }
 
 /// A mixture of one bridge-shaped dataset whose data lies at `data`.

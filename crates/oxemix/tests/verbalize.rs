@@ -60,18 +60,19 @@ fn strings(root: &Path, episode: usize, key: &str) -> Vec<String> {
     ds.read_episode_data(episode).unwrap().strings[key].clone()
 }
 
-/// Bridge fixture episode 0 (10 frames), corpus statistics, 5-degree rotations: computed by an
-/// independent numpy implementation of SPEC section 6 from the parquet values.
+/// Bridge fixture episode 0 (10 frames), the sample corpus's statistics, 5-degree rotations:
+/// computed by an independent numpy implementation of SPEC section 6 from the parquet values and
+/// oxemix.json's q01/q99 (the fixture's random actions reach past them, so clipping shows).
 const BRIDGE_EPISODE_0: [&str; 10] = [
-    "move back 150 cm, move up 10 cm, move right 13 cm, tilt right 235 degrees, tilt back 90 degrees, rotate counterclockwise 200 degrees, open gripper.",
-    "move back 177 cm, move up 196 cm, move right 11 cm, tilt right 200 degrees, tilt back 100 degrees, rotate counterclockwise 110 degrees, open gripper.",
-    "move back 144 cm, move up 161 cm, move left 19 cm, tilt right 30 degrees, tilt back 120 degrees, rotate counterclockwise 60 degrees, open gripper.",
-    "move back 130 cm, move up 23 cm, move left 154 cm, tilt left 140 degrees, tilt back 115 degrees, rotate counterclockwise 210 degrees, open gripper.",
-    "move back 107 cm, move down 53 cm, move left 119 cm, tilt left 180 degrees, tilt back 95 degrees, rotate counterclockwise 330 degrees, open gripper.",
-    "move back 151 cm, move up 32 cm, move right 40 cm, tilt left 90 degrees, tilt back 100 degrees, rotate counterclockwise 175 degrees, open gripper.",
-    "move back 168 cm, move up 240 cm, move left 139 cm, tilt left 60 degrees, tilt back 20 degrees, rotate counterclockwise 75 degrees, open gripper.",
-    "move back 120 cm, move up 53 cm, move left 206 cm, tilt left 140 degrees, rotate counterclockwise 5 degrees, open gripper.",
-    "move forward 58 cm, move up 108 cm, move left 46 cm, tilt left 140 degrees, tilt back 55 degrees, rotate clockwise 10 degrees, open gripper.",
+    "move back 141 cm, move up 13 cm, move right 15 cm, tilt right 230 degrees, tilt back 90 degrees, rotate counterclockwise 200 degrees, open gripper.",
+    "move back 168 cm, move up 198 cm, move right 13 cm, tilt right 200 degrees, tilt back 100 degrees, rotate counterclockwise 110 degrees, open gripper.",
+    "move back 135 cm, move up 163 cm, move left 17 cm, tilt right 30 degrees, tilt back 115 degrees, rotate counterclockwise 60 degrees, open gripper.",
+    "move back 120 cm, move up 26 cm, move left 153 cm, tilt left 135 degrees, tilt back 115 degrees, rotate counterclockwise 210 degrees, open gripper.",
+    "move back 98 cm, move down 51 cm, move left 117 cm, tilt left 175 degrees, tilt back 95 degrees, rotate counterclockwise 330 degrees, open gripper.",
+    "move back 142 cm, move up 35 cm, move right 41 cm, tilt left 85 degrees, tilt back 100 degrees, rotate counterclockwise 175 degrees, open gripper.",
+    "move back 159 cm, move up 236 cm, move left 138 cm, tilt left 55 degrees, tilt back 20 degrees, rotate counterclockwise 75 degrees, open gripper.",
+    "move back 111 cm, move up 53 cm, move left 205 cm, tilt left 135 degrees, rotate counterclockwise 5 degrees, open gripper.",
+    "move forward 58 cm, move up 108 cm, move left 46 cm, tilt left 135 degrees, tilt back 55 degrees, rotate clockwise 10 degrees, open gripper.",
     // The last frame: its translation and rotation are masked (no next state), the gripper is not.
     "open gripper.",
 ];
@@ -87,8 +88,13 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         "--json",
     ]))
     .unwrap();
-    assert_eq!(summary["frames"], 112);
-    for d in ["bridge_orig", "fractal20220817_data", "droid"] {
+    assert_eq!(summary["frames"], 144);
+    for d in [
+        "bridge_orig",
+        "fractal20220817_data",
+        "droid",
+        "robocoin_cobot_magic",
+    ] {
         let report = oxemix::validate::validate(&corpus.join(d));
         assert!(report.problems.is_empty(), "{d}: {:?}", report.problems);
     }
@@ -177,12 +183,33 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
     let text = strings(&bridge, 0, "annotation.action_text");
     assert_eq!(
         text[7],
-        // roll 138.9 -> 140, pitch 1.0 -> 0, yaw 7.43 -> 10 (it was 5 at the 5-degree step)
-        "move back 120 cm, move up 53 cm, move left 206 cm, tilt left 140 degrees, rotate counterclockwise 10 degrees, open gripper."
+        // roll 135.4 -> 140 (135 at the 5-degree step), pitch 1.0 -> 0, yaw 7.4 -> 10 (5 before)
+        "move back 111 cm, move up 53 cm, move left 205 cm, tilt left 140 degrees, rotate counterclockwise 10 degrees, open gripper."
     );
     assert_eq!(strings(&bridge, 0, "annotation.action_int")[9], "1000");
     let report = oxemix::validate::validate(&bridge);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
+    // Both arms of the bimanual dataset with --bimanual; single-arm data stays right-arm only.
+    oxemix(&[
+        "verbalize",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--bimanual",
+    ]);
+    let robocoin = strings(
+        &corpus.join("robocoin_cobot_magic"),
+        0,
+        "annotation.action_text",
+    );
+    assert!(
+        robocoin[0].starts_with("Left arm: ") && robocoin[0].contains(". Right arm: "),
+        "{}",
+        robocoin[0]
+    );
+    assert_eq!(
+        strings(&bridge, 0, "annotation.action_text")[9],
+        "open gripper."
+    );
     // The videos were linked, never rewritten.
     for (k, v) in tree(&corpus) {
         if k.ends_with(".mp4") {

@@ -273,6 +273,13 @@ impl Mp4Writer {
                 if let Some(p) = &config.x264_preset {
                     opts.set("preset", p);
                 }
+                // One thread, no lookahead, no macroblock tree: with them x264's output for the
+                // same frames changed with what had run in the process before (seen after
+                // SVT-AV1 encodes, 4 in 60), which would break reproducible builds.
+                opts.set(
+                    "x264-params",
+                    "threads=1:lookahead-threads=1:sync-lookahead=0:sliced-threads=0:rc-lookahead=0:mbtree=0",
+                );
             }
         }
         let encoder = {
@@ -304,13 +311,22 @@ impl Mp4Writer {
             scaling::Flags::BILINEAR,
         )
         .map_err(VideoError::ff(path, "create RGB->YUV converter"))?;
+        // Zeroed, padding included: FFmpeg leaves frame buffers uninitialised, and the converter
+        // and encoder should never see bytes that differ from run to run.
+        let mut rgb = ffmpeg::frame::Video::new(Pixel::RGB24, width, height);
+        let mut yuv = ffmpeg::frame::Video::new(Pixel::YUV420P, width, height);
+        for f in [&mut rgb, &mut yuv] {
+            for plane in 0..f.planes() {
+                f.data_mut(plane).fill(0);
+            }
+        }
         Ok(Mp4Writer {
             path: path.to_path_buf(),
             octx,
             encoder: std::mem::ManuallyDrop::new(encoder),
             scaler,
-            rgb: ffmpeg::frame::Video::new(Pixel::RGB24, width, height),
-            yuv: ffmpeg::frame::Video::new(Pixel::YUV420P, width, height),
+            rgb,
+            yuv,
             enc_time_base,
             stream_time_base,
             width,
@@ -975,6 +991,36 @@ mod tests {
         assert!(err.contains("not a keyframe"), "{err}");
         let err = c.append(&piece(&a, 0, 5)).unwrap_err().to_string();
         assert!(err.contains("expected 5"), "{err}");
+    }
+
+    /// The same frames give the same H.264 bytes whatever ran in the process before (with x264's
+    /// lookahead and macroblock tree on they did not after SVT-AV1 encodes: 4 in 60 differed).
+    #[test]
+    fn h264_output_does_not_depend_on_what_ran_before() {
+        let dir = tempfile::tempdir().unwrap();
+        let frames: Vec<Vec<u8>> = (0..20).map(|t| gradient(64, 36, t)).collect();
+        let encode = |name: &str, config: &EncoderConfig, w: u32, h: u32, frames: &[Vec<u8>]| {
+            let p = dir.path().join(name);
+            let mut m = Mp4Writer::create(&p, w, h, 15, config).unwrap();
+            for f in frames {
+                m.push_rgb(f).unwrap();
+            }
+            m.finish().unwrap();
+            std::fs::read(&p).unwrap()
+        };
+        let reference = encode("ref.mp4", &EncoderConfig::h264(), 64, 36, &frames);
+        let av1: Vec<Vec<u8>> = (0..20).map(|t| gradient(64, 64, t * 3)).collect();
+        for i in 0..12 {
+            encode("av1.mp4", &EncoderConfig::default(), 64, 64, &av1);
+            let again = encode(
+                &format!("h{i}.mp4"),
+                &EncoderConfig::h264(),
+                64,
+                36,
+                &frames,
+            );
+            assert!(again == reference, "encode {i} differs");
+        }
     }
 
     #[test]

@@ -1,0 +1,179 @@
+//! LeRobot datasets as build sources: a RoboCOIN-shaped bimanual dataset written by lerobot
+//! 0.3.3's own v2.1 writer (tests/fixtures/generate_robocoin_fixture.py), mapped by
+//! manifests/robocoin_cobot_magic.toml. Every mapped value is checked against the values the
+//! generator handed lerobot, with the expected deltas worked out here independently (rotations
+//! through quaternions, not the rotation matrices the mapper uses).
+
+#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
+
+use std::path::{Path, PathBuf};
+
+use ingest::lerobot::LeRobotDataset;
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+type Quat = [f64; 4]; // w, x, y, z
+
+fn quat_rpy(r: f64, p: f64, y: f64) -> Quat {
+    // Extrinsic x, then y, then z: q = qz(y) * qy(p) * qx(r).
+    let (cr, sr) = ((r / 2.0).cos(), (r / 2.0).sin());
+    let (cp, sp) = ((p / 2.0).cos(), (p / 2.0).sin());
+    let (cy, sy) = ((y / 2.0).cos(), (y / 2.0).sin());
+    [
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    ]
+}
+
+fn mul(a: Quat, b: Quat) -> Quat {
+    [
+        a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+        a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+        a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+        a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+    ]
+}
+
+fn rpy_of(q: Quat) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    [
+        (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y)),
+        (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin(),
+        (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z)),
+    ]
+}
+
+/// The rotation from pose a to pose b in a's frame, R_a^T R_b, as roll, pitch, yaw.
+fn relative(a: &[f64], b: &[f64]) -> [f64; 3] {
+    let qa = quat_rpy(a[0], a[1], a[2]);
+    let qb = quat_rpy(b[0], b[1], b[2]);
+    rpy_of(mul([qa[0], -qa[1], -qa[2], -qa[3]], qb))
+}
+
+#[test]
+fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let mixture = dir.path().join("mixture.toml");
+    std::fs::write(
+        &mixture,
+        format!(
+            "[mixture]\nname = \"robocoin\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\ngroup = \"RoboCOIN\"\n",
+            repo().join("manifests/robocoin_cobot_magic.toml").display(),
+            repo().join("tests/fixtures/robocoin_like").display()
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("corpus");
+    oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture,
+        select: None,
+        data_root: None,
+        out: out.clone(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict: true,
+        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap();
+    let root = out.join("robocoin_cobot_magic");
+    let report = oxemix::validate::validate(&root);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    let expected: Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("tests/fixtures/robocoin_like.expected.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let info = &ds.info;
+    for cam in ["primary", "wrist_left", "wrist_right"] {
+        assert!(
+            info.features
+                .contains_key(&format!("observation.images.{cam}")),
+            "{cam}"
+        );
+    }
+    let eps = expected["episodes"].as_array().unwrap();
+    assert_eq!(ds.num_episodes(), eps.len());
+    let mut crossed = false;
+    for (i, want) in eps.iter().enumerate() {
+        let ep = ds.read_episode(i).unwrap();
+        let n = want["length"].as_u64().unwrap() as usize;
+        assert_eq!(ep.length, n);
+        assert_eq!(ep.tasks, vec![want["task"].as_str().unwrap().to_string()]);
+        let pose: Vec<Vec<f64>> =
+            serde_json::from_value(want["eef_sim_pose_action"].clone()).unwrap();
+        let grip: Vec<Vec<f64>> =
+            serde_json::from_value(want["gripper_open_scale_action"].clone()).unwrap();
+        let state: Vec<Vec<f64>> = serde_json::from_value(want["state"].clone()).unwrap();
+        let (a, m) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+        let s = &ep.numeric["observation.state"];
+        let at = |t: usize, slot: usize| a.values.get_f64(t * 14 + slot);
+        let valid = |t: usize, slot: usize| m.values.get_f64(t * 14 + slot) == 1.0;
+        for t in 0..n {
+            for j in 0..14 {
+                assert_eq!(
+                    s.values.get_f64(t * 14 + j),
+                    state[t][j],
+                    "state ep {i} t {t}"
+                );
+            }
+            for (arm, base, pose_at) in [("left", 0, 0), ("right", 7, 6)] {
+                // The gripper opening as commanded, 1 = open, on every frame.
+                assert!(valid(t, base + 6));
+                let g = grip[t][usize::from(arm == "right")];
+                assert_eq!(at(t, base + 6), g, "{arm} gripper ep {i} t {t}");
+                if t + 1 == n {
+                    for k in 0..6 {
+                        assert!(!valid(t, base + k), "the last frame has no next pose");
+                        assert_eq!(at(t, base + k), 0.0);
+                    }
+                    continue;
+                }
+                for k in 0..3 {
+                    assert!(valid(t, base + k));
+                    let d = pose[t + 1][pose_at + k] - pose[t][pose_at + k];
+                    assert!(
+                        (at(t, base + k) - d).abs() < 1e-6,
+                        "{arm} translation {k} ep {i} t {t}"
+                    );
+                }
+                let r = relative(
+                    &pose[t][pose_at + 3..pose_at + 6],
+                    &pose[t + 1][pose_at + 3..pose_at + 6],
+                );
+                for k in 0..3 {
+                    assert!(valid(t, base + 3 + k));
+                    assert!(
+                        (at(t, base + 3 + k) - r[k]).abs() < 1e-5,
+                        "{arm} rotation {k} ep {i} t {t}: {} vs {}",
+                        at(t, base + 3 + k),
+                        r[k]
+                    );
+                }
+                // Where the left yaw wraps from +pi to -pi the delta is small, not -2 pi.
+                if arm == "left" && pose[t][5] > 3.0 && pose[t + 1][5] < -3.0 {
+                    crossed = true;
+                    assert!(
+                        at(t, 5).abs() < 0.1,
+                        "yaw delta {} across the wrap",
+                        at(t, 5)
+                    );
+                }
+            }
+        }
+    }
+    assert!(crossed, "the fixture's left yaw crosses pi somewhere");
+    let prov: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/oxemix.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["source"]["format"], "lerobot");
+    assert_eq!(prov["source"]["version"], "v2.1");
+}
