@@ -192,6 +192,8 @@ enum SourceData {
         generation: u64,
         version: String,
         name: String,
+        /// Where info.json disagreed with the data (the data was believed).
+        notes: Vec<String>,
     },
 }
 
@@ -588,8 +590,14 @@ fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
             json!({"format": "rlds", "path": entry.data.display().to_string(),
             "name": rlds.info.name, "version": rlds.info.version, "split": entry.split})
         }
-        SourceData::LeRobot { version, name, .. } => json!({"format": "lerobot",
-            "path": entry.data.display().to_string(), "name": name, "version": version}),
+        SourceData::LeRobot {
+            version,
+            name,
+            notes,
+            ..
+        } => json!({"format": "lerobot",
+            "path": entry.data.display().to_string(), "name": name, "version": version,
+            "notes": notes}),
     };
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
@@ -902,8 +910,12 @@ fn open_sources<'a>(mixture: &'a Mixture, shard: Shard) -> Result<Vec<Source<'a>
                     .manifest
                     .check_against(&crate::lerobot_source::leaves(&ds))?;
                 let total = ds.num_episodes() as u64;
+                for note in &ds.shape_notes {
+                    eprintln!("{}: {note}", entry.data.display());
+                }
                 let kind = SourceData::LeRobot {
                     generation,
+                    notes: ds.shape_notes.clone(),
                     version: ds.info.codebase_version.clone(),
                     name: entry
                         .data

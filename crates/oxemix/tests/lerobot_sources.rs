@@ -177,3 +177,125 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
     assert_eq!(prov["source"]["format"], "lerobot");
     assert_eq!(prov["source"]["version"], "v2.1");
 }
+
+fn build_robocoin(dir: &Path, data: &Path) -> (PathBuf, Value) {
+    let mixture = dir.join("mixture.toml");
+    std::fs::write(
+        &mixture,
+        format!(
+            "[mixture]\nname = \"robocoin\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\n",
+            repo().join("manifests/robocoin_cobot_magic.toml").display(),
+            data.display()
+        ),
+    )
+    .unwrap();
+    let out = dir.join("corpus");
+    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture,
+        select: None,
+        data_root: None,
+        out: out.clone(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict: false,
+        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap();
+    (out, serde_json::to_value(summary).unwrap())
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_declared_shape_the_data_contradicts_is_reported_and_the_data_believed() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("robocoin");
+    copy_dir(&repo().join("tests/fixtures/robocoin_like"), &data);
+    // As RoboCOIN's R1_Lite card does: declare a wider vector than the parquet holds.
+    let info_path = data.join("meta/info.json");
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"]["eef_sim_pose_action"]["shape"] = serde_json::json!([18]);
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let (out, summary) = build_robocoin(dir.path(), &data);
+    assert_eq!(summary["episodes"], 3);
+    let prov: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("robocoin_cobot_magic/meta/oxemix.json")).unwrap(),
+    )
+    .unwrap();
+    let notes = prov["source"]["notes"].as_array().unwrap();
+    assert_eq!(notes.len(), 1, "{notes:?}");
+    let note = notes[0].as_str().unwrap();
+    assert!(
+        note.contains("eef_sim_pose_action") && note.contains("[18]") && note.contains("using 12"),
+        "{note}"
+    );
+}
+
+#[test]
+fn a_missing_video_or_a_parquet_without_a_declared_column_costs_only_its_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("robocoin");
+    copy_dir(&repo().join("tests/fixtures/robocoin_like"), &data);
+    let video = data.join("videos/chunk-000/observation.images.cam_high_rgb/episode_000001.mp4");
+    std::fs::remove_file(&video).unwrap();
+    // Episode 2's parquet loses a column info.json declares.
+    let pq = data.join("data/chunk-000/episode_000002.parquet");
+    let file = std::fs::File::open(&pq).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<arrow_array::RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    let schema = batches[0].schema();
+    let keep: Vec<usize> = (0..schema.fields().len())
+        .filter(|&i| schema.field(i).name() != "gripper_open_scale_action")
+        .collect();
+    let trimmed: Vec<arrow_array::RecordBatch> =
+        batches.iter().map(|b| b.project(&keep).unwrap()).collect();
+    let out = std::fs::File::create(&pq).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(out, trimmed[0].schema(), None).unwrap();
+    for b in &trimmed {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+
+    let (out, summary) = build_robocoin(dir.path(), &data);
+    assert_eq!(summary["episodes"], 1, "{summary}");
+    assert_eq!(summary["quarantined"], 2, "{summary}");
+    let q = std::fs::read_to_string(out.join("robocoin_cobot_magic/meta/oxemix_quarantine.jsonl"))
+        .unwrap();
+    let lines: Vec<Value> = q
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines[0]["episode"], 1);
+    assert!(
+        lines[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("episode_000001.mp4"),
+        "{q}"
+    );
+    assert_eq!(lines[1]["episode"], 2);
+    let reason = lines[1]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("episode_000002.parquet") && reason.contains("gripper_open_scale_action"),
+        "{q}"
+    );
+    let report = oxemix::validate::validate(&out.join("robocoin_cobot_magic"));
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+}

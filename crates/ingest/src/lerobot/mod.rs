@@ -66,6 +66,9 @@ pub struct LeRobotDataset {
     /// Task strings by task index.
     pub tasks: Vec<String>,
     pub episodes: Vec<EpisodeRecord>,
+    /// Where `info.json` disagrees with the data and the data was believed (a declared vector
+    /// width that the stored fixed-size lists do not have), one sentence each.
+    pub shape_notes: Vec<String>,
     video_cache: std::cell::RefCell<BTreeMap<String, (PathBuf, video::Mp4Reader)>>,
 }
 
@@ -136,6 +139,7 @@ impl LeRobotDataset {
             features,
             tasks: Vec::new(),
             episodes: Vec::new(),
+            shape_notes: Vec::new(),
             video_cache: Default::default(),
         };
         match version {
@@ -148,7 +152,44 @@ impl LeRobotDataset {
                 ds.episodes = ds.read_episodes_v21()?;
             }
         }
+        ds.believe_the_data()?;
         Ok(ds)
+    }
+
+    /// Some published cards declare a vector feature wider or narrower than what their parquet
+    /// files hold (RoboCOIN's R1_Lite declares an 18-wide action and names 16). The stored
+    /// fixed-size list width is the truth: the feature's shape becomes it, and a note says so.
+    fn believe_the_data(&mut self) -> Result<(), ReadError> {
+        let Some(first) = self.episodes.first() else {
+            return Ok(());
+        };
+        let path = first.data_path.clone();
+        let file = File::open(&path).map_err(|e| err(&path, e.to_string()))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| err(&path, format!("not a readable parquet file: {e}")))?;
+        let schema = builder.schema().clone();
+        for f in self.features.iter_mut() {
+            if f.is_visual() || f.is_string() {
+                continue;
+            }
+            let Some(field) = schema.fields().iter().find(|x| x.name() == &f.key) else {
+                continue;
+            };
+            if let arrow_schema::DataType::FixedSizeList(_, n) = field.data_type() {
+                let declared: usize = f.shape.iter().product::<usize>().max(1);
+                if *n as usize != declared {
+                    self.shape_notes.push(format!(
+                        "feature '{}': info.json declares shape {:?}, {} holds {n} values per frame; using {n}",
+                        f.key,
+                        f.shape,
+                        path.display()
+                    ));
+                    f.shape = vec![*n as usize];
+                    f.names = serde_json::Value::Null;
+                }
+            }
+        }
+        Ok(())
     }
 
     pub fn num_episodes(&self) -> usize {
