@@ -24,6 +24,7 @@ pub mod bench;
 pub mod build;
 pub mod convert;
 pub mod inspect;
+pub mod latents_corpus;
 pub mod lerobot_source;
 pub mod lerobot_writer;
 pub mod manifest;

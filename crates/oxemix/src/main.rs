@@ -146,6 +146,45 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Precompute V-JEPA 2 latents of one camera of every frame, and the frame `--offset` ahead,
+    /// beside each dataset of a corpus (<dataset>/latents/: safetensors shards + index.parquet).
+    Latents {
+        #[arg(long)]
+        corpus: PathBuf,
+        /// HuggingFace VJEPA2Model safetensors (e.g. facebook/vjepa2-vitl-fpc64-256's
+        /// model.safetensors); its config.json beside it is used unless --model names a preset.
+        #[arg(long)]
+        weights: PathBuf,
+        /// vitl, vith, vitg or vitg-384 (default: config.json beside the weights, else vitl).
+        #[arg(long)]
+        model: Option<String>,
+        #[arg(long, default_value_t = 8)]
+        offset: usize,
+        /// The camera role (primary, secondary, wrist, ...).
+        #[arg(long, default_value = "primary")]
+        view: String,
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        /// none, avg4 (every 4 adjacent tokens averaged: 256 -> 64) or avg16.
+        #[arg(long, default_value = "none", value_parser = oxemix::latents_corpus::Pool::parse)]
+        pool: oxemix::latents_corpus::Pool,
+        /// bf16, f16 or f32 (compute and storage).
+        #[arg(long, default_value = "bf16")]
+        dtype: String,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// cpu or cuda:N (cuda needs a build with --features cuda).
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// robot (largest centred square, V-JEPA 2-AC) or eval (short side, centre crop).
+        #[arg(long, default_value = "robot")]
+        preprocess: String,
+        /// Rows per safetensors shard.
+        #[arg(long, default_value_t = 4096)]
+        shard_rows: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what a corpus is made of: hours and trajectories per dataset and group, as markdown
     /// (printed and written to DIR/report.md) and an SVG bar chart (DIR/report.svg), and what
     /// was quarantined.
@@ -530,6 +569,90 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                             (false, true) => "text and integers",
                             (false, false) => "integers only (actions not physical)",
                         }
+                    );
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Latents {
+            corpus,
+            weights,
+            model,
+            offset,
+            view,
+            stride,
+            pool,
+            dtype,
+            batch,
+            device,
+            preprocess,
+            shard_rows,
+            json,
+        } => {
+            let config = match model {
+                Some(m) => latents::Config::preset(&m).with_context(|| {
+                    format!("unknown --model '{m}' (vitl, vith, vitg, vitg-384)")
+                })?,
+                None => {
+                    let c = weights.with_file_name("config.json");
+                    if c.is_file() {
+                        serde_json::from_str(&std::fs::read_to_string(&c)?)
+                            .with_context(|| format!("{}: not a V-JEPA 2 config", c.display()))?
+                    } else {
+                        latents::Config::vit_large()
+                    }
+                }
+            };
+            let device = match device.as_str() {
+                "cpu" => candle_core::Device::Cpu,
+                d => {
+                    let n: usize = d
+                        .strip_prefix("cuda:")
+                        .and_then(|n| n.parse().ok())
+                        .with_context(|| format!("--device '{d}': use cpu or cuda:N"))?;
+                    candle_core::Device::new_cuda(n).with_context(|| {
+                        format!("--device {d} (was oxemix built with --features cuda?)")
+                    })?
+                }
+            };
+            let opts = oxemix::latents_corpus::LatentsOptions {
+                corpus,
+                weights,
+                config,
+                offset,
+                view,
+                stride,
+                pool,
+                dtype: oxemix::latents_corpus::parse_dtype(&dtype).map_err(anyhow::Error::msg)?,
+                batch,
+                device,
+                pipeline: match preprocess.as_str() {
+                    "robot" => latents::preprocess::Pipeline::Robot,
+                    "eval" => latents::preprocess::Pipeline::Eval,
+                    p => anyhow::bail!("--preprocess '{p}': use robot or eval"),
+                },
+                shard_rows,
+                progress: !json,
+            };
+            let s = oxemix::latents_corpus::latents_corpus(&opts)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                println!(
+                    "latents for {}: {} frames encoded, {:.1} MB, in {:.1} s ({:.1} frames/s)",
+                    s.corpus,
+                    s.encoded,
+                    s.bytes as f64 / 1e6,
+                    s.seconds,
+                    s.frames_per_second
+                );
+                for d in &s.datasets {
+                    println!(
+                        "  {:<28} {:>9} frames {:>9} encoded{}",
+                        d.name,
+                        d.frames,
+                        d.encoded,
+                        if d.unchanged { "  (unchanged)" } else { "" }
                     );
                 }
             }

@@ -403,6 +403,23 @@ impl LeRobotDataset {
         Ok(ep)
     }
 
+    /// One video camera of episode `i`, decoded.
+    pub fn read_camera(&self, i: usize, key: &str) -> Result<ImageStream, ReadError> {
+        let rec = self.episodes.get(i).ok_or_else(|| {
+            err(
+                &self.root,
+                format!("no episode {i} (the dataset has {})", self.episodes.len()),
+            )
+        })?;
+        let span = rec.videos.get(key).ok_or_else(|| {
+            err(
+                &self.root.join("meta/info.json"),
+                format!("no video feature '{key}'"),
+            )
+        })?;
+        self.decode_span(key, span, rec.length as usize)
+    }
+
     /// Episode `i` without its video cameras (which stay in their MP4 files; `episodes[i].videos`
     /// says where): everything the parquet data holds.
     pub fn read_episode_data(&self, i: usize) -> Result<Episode, ReadError> {

@@ -1,0 +1,175 @@
+//! `oxemix latents` on the built sample corpus with a small V-JEPA 2 (the two-tubelet reference
+//! weights, 32 px crops, 4 tokens a frame): every indexed row holds the encoder's output for its
+//! frame computed independently here, futures point `--offset` frames ahead or are null past the
+//! episode's end, shards split where asked, and a second run changes nothing.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::Int64Type;
+use arrow_array::Array;
+use candle_core::{DType, Device, Tensor};
+use ingest::lerobot::LeRobotDataset;
+use latents::preprocess::{preprocess, Pipeline};
+use latents::{Config, Encoder};
+use oxemix::latents_corpus::{latents_corpus, LatentsOptions, Pool};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn options(corpus: &Path, pool: Pool) -> LatentsOptions {
+    let dir = repo().join("tests/fixtures/latents/two_tubelets");
+    let config: Config =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    LatentsOptions {
+        corpus: corpus.to_path_buf(),
+        weights: dir.join("model.safetensors"),
+        config,
+        offset: 2,
+        view: "primary".into(),
+        stride: 1,
+        pool,
+        dtype: DType::F32,
+        batch: 3,
+        device: Device::Cpu,
+        pipeline: Pipeline::Robot,
+        shard_rows: 16,
+        progress: false,
+    }
+}
+
+#[test]
+fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    let mut mixture = std::fs::read_to_string(repo().join("manifests/sample.toml")).unwrap();
+    mixture = mixture.replace("\"../tests/", &format!("\"{}/tests/", repo().display()));
+    mixture = mixture.replace(
+        "manifest = \"",
+        &format!("manifest = \"{}/manifests/", repo().display()),
+    );
+    let mpath = dir.path().join("sample.toml");
+    std::fs::write(&mpath, mixture).unwrap();
+    oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture: mpath,
+        select: Some("bridge_rt_1".into()),
+        data_root: None,
+        out: corpus.clone(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict: true,
+        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap();
+    let o = options(&corpus, Pool::None);
+    let summary = latents_corpus(&o).unwrap();
+    assert_eq!(
+        summary.encoded,
+        49 + 29,
+        "every frame of bridge_orig and fractal20220817_data"
+    );
+
+    let root = corpus.join("bridge_orig");
+    let lat = root.join("latents");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(lat.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["offset"], 2);
+    assert_eq!(meta["tokens_per_frame"], 4);
+    let shards: Vec<Tensor> = (0..4)
+        .map(|i| lat.join(format!("shard-{i:05}.safetensors")))
+        .take_while(|p| p.is_file())
+        .map(|p| candle_core::safetensors::load(&p, &Device::Cpu).unwrap()["latents"].clone())
+        .collect();
+    assert_eq!(shards.len(), 4, "49 rows in shards of 16");
+    assert_eq!(shards[0].dims(), &[16, 4, 48]);
+    assert_eq!(shards[3].dims(), &[1, 4, 48]);
+
+    let batch = ingest::lerobot::read_parquet(&lat.join("index.parquet"))
+        .unwrap()
+        .remove(0);
+    let col = |n: &str| {
+        batch
+            .column_by_name(n)
+            .unwrap()
+            .as_primitive::<Int64Type>()
+            .clone()
+    };
+    let (ep, fr, sh, row) = (
+        col("episode_index"),
+        col("frame_index"),
+        col("shard"),
+        col("row"),
+    );
+    let (ffr, fsh, frow) = (
+        col("future_frame_index"),
+        col("future_shard"),
+        col("future_row"),
+    );
+    assert_eq!(batch.num_rows(), 49);
+
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let enc = Encoder::load(o.config.clone(), &o.weights, DType::F32, &Device::Cpu).unwrap();
+    let lookup = |s: i64, r: i64| shards[s as usize].get(r as usize).unwrap();
+    for i in 0..batch.num_rows() {
+        let (e, t) = (ep.value(i) as usize, fr.value(i) as usize);
+        let len = ds.episodes[e].length as usize;
+        if t + 2 < len {
+            assert_eq!(ffr.value(i) as usize, t + 2);
+            // The future row is the row of frame t + 2.
+            let j = (0..batch.num_rows())
+                .find(|&j| ep.value(j) as usize == e && fr.value(j) as usize == t + 2)
+                .unwrap();
+            assert_eq!((fsh.value(i), frow.value(i)), (sh.value(j), row.value(j)));
+        } else {
+            assert!(
+                ffr.is_null(i) && fsh.is_null(i) && frow.is_null(i),
+                "episode {e} frame {t}: no future"
+            );
+        }
+        if i % 7 == 0 {
+            let cam = ds.read_camera(e, "observation.images.primary").unwrap();
+            let x = preprocess(
+                cam.frame(t),
+                cam.height as usize,
+                cam.width as usize,
+                32,
+                Pipeline::Robot,
+            );
+            let x = Tensor::from_vec(x, (1, 1, 3, 32, 32), &Device::Cpu).unwrap();
+            let want = enc.forward(&x).unwrap().get(0).unwrap();
+            let got = lookup(sh.value(i), row.value(i));
+            let err = (&got - &want)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(err < 1e-4, "episode {e} frame {t}: {err}");
+        }
+    }
+
+    // The same settings again: nothing to do. Pooled latents are another set.
+    let again = latents_corpus(&o).unwrap();
+    assert_eq!(again.encoded, 0);
+    assert!(again.datasets.iter().all(|d| d.unchanged));
+    let pooled = latents_corpus(&options(&corpus, Pool::Avg4)).unwrap();
+    assert_eq!(pooled.encoded, 78);
+    let t =
+        candle_core::safetensors::load(lat.join("shard-00000.safetensors"), &Device::Cpu).unwrap();
+    assert_eq!(
+        t["latents"].dims(),
+        &[16, 1, 48],
+        "4 tokens averaged into 1"
+    );
+    assert!(!root.join("latents.partial").exists());
+    let report = oxemix::validate::validate(&root);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+}
