@@ -156,6 +156,31 @@ fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
         }
     }
 
+    // Python reads them back with safetensors and pyarrow alone.
+    match std::env::var("OXEMIX_PYTHON") {
+        Ok(py) => {
+            let out = std::process::Command::new(&py)
+                .arg(repo().join("tests/python/read_latents.py"))
+                .arg(&root)
+                .arg("2")
+                .output()
+                .unwrap();
+            let text = format!(
+                "{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+            assert!(
+                out.status.success() && text.starts_with("ok 49 4 48"),
+                "{text}"
+            );
+        }
+        Err(_) if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") => {}
+        Err(_) => {
+            panic!("OXEMIX_PYTHON is not set (scripts/test sets it; OXEMIX_SKIP_PYTHON=1 skips)")
+        }
+    }
+
     // The same settings again: nothing to do. Pooled latents are another set.
     let again = latents_corpus(&o).unwrap();
     assert_eq!(again.encoded, 0);
