@@ -206,6 +206,22 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Time the V-JEPA 2 encoder on random single-frame inputs (frames/s), for comparing with
+    /// transformers (bench/latents_cpu.py) on the same weights.
+    Latents {
+        /// HuggingFace VJEPA2Model safetensors with its config.json beside it.
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Timed batches (after one warm-up batch).
+        #[arg(long, default_value_t = 3)]
+        iters: usize,
+        #[arg(long, default_value = "f32")]
+        dtype: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// Read and fully decode a TFDS/RLDS split (every feature, every image), shards in parallel.
     ReadRlds {
         /// The TFDS dataset version directory.
@@ -678,6 +694,47 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", oxemix::inspect::render(&report));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Latents {
+                    weights,
+                    batch,
+                    iters,
+                    dtype,
+                    json,
+                },
+        } => {
+            let c = weights.with_file_name("config.json");
+            let config: latents::Config = serde_json::from_str(&std::fs::read_to_string(&c)?)
+                .with_context(|| format!("{}: not a V-JEPA 2 config", c.display()))?;
+            let dtype = oxemix::latents_corpus::parse_dtype(&dtype).map_err(anyhow::Error::msg)?;
+            let dev = candle_core::Device::Cpu;
+            let enc = latents::Encoder::load(config.clone(), &weights, dtype, &dev)?;
+            let s = config.crop_size;
+            let x = candle_core::Tensor::randn(0f32, 1f32, (batch, 1, 3, s, s), &dev)?;
+            enc.forward(&x)?;
+            let (t0, c0) = (std::time::Instant::now(), oxemix::bench::cpu_seconds());
+            for _ in 0..iters {
+                enc.forward(&x)?;
+            }
+            let (wall, cpu) = (
+                t0.elapsed().as_secs_f64(),
+                oxemix::bench::cpu_seconds() - c0,
+            );
+            let frames = (batch * iters) as f64;
+            let r = serde_json::json!({
+                "hidden": config.hidden_size, "layers": config.num_hidden_layers, "crop": s,
+                "tokens_per_frame": (s / config.patch_size).pow(2), "batch": batch, "frames": frames,
+                "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+                "wall_s": wall, "cpu_s": cpu, "frames_per_s": frames / wall, "frames_per_cpu_s": frames / cpu,
+            });
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{r}");
             }
             Ok(ExitCode::SUCCESS)
         }
