@@ -274,8 +274,9 @@ fn dataset_latents(
     let mut at: BTreeMap<(u64, u64), (usize, usize)> = BTreeMap::new();
     let mut listed: Vec<Listed> = Vec::new();
     let mut frames = 0u64;
-    for (i, rec) in ds.episodes.iter().enumerate() {
-        let cam = ds.read_camera(i, &key)?;
+    // Which frames each episode needs: every stride-th, and the future of each.
+    let mut plan: Vec<Vec<usize>> = Vec::with_capacity(ds.episodes.len());
+    for rec in &ds.episodes {
         let n = rec.length as usize;
         frames += n as u64;
         let mut need = vec![false; n];
@@ -290,19 +291,60 @@ fn dataset_latents(
                 need[t + o.offset] = true;
             }
         }
-        for (t, _) in need.iter().enumerate().filter(|(_, &x)| x) {
-            let x = preprocess(
-                cam.frame(t),
-                cam.height as usize,
-                cam.width as usize,
-                s,
-                o.pipeline,
-            );
-            let place = w.push(x)?;
-            at.insert((rec.episode_index, t as u64), place);
-        }
-        bar.inc(1);
+        plan.push((0..n).filter(|&t| need[t]).collect());
     }
+    // Decoding and pre-processing run on a thread of their own (with its own dataset handle)
+    // a few batches ahead, so the encoder (the GPU, with --device cuda) is not kept waiting.
+    type Decoded = Result<(u64, usize, Vec<f32>), BuildError>;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Decoded>(4 * o.batch);
+    std::thread::scope(|scope| -> Result<(), BuildError> {
+        let plan = &plan;
+        let key = &key;
+        scope.spawn(move || {
+            let ds = match LeRobotDataset::open(root) {
+                Ok(ds) => ds,
+                Err(e) => {
+                    let _ = tx.send(Err(e.into()));
+                    return;
+                }
+            };
+            for (i, rec) in ds.episodes.iter().enumerate() {
+                let cam = match ds.read_camera(i, key) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into()));
+                        return;
+                    }
+                };
+                for &t in &plan[i] {
+                    let x = preprocess(
+                        cam.frame(t),
+                        cam.height as usize,
+                        cam.width as usize,
+                        s,
+                        o.pipeline,
+                    );
+                    if tx.send(Ok((rec.episode_index, t, x))).is_err() {
+                        return; // the encoder side stopped on an error
+                    }
+                }
+            }
+        });
+        let mut last_episode = None;
+        for item in rx {
+            let (episode, t, x) = item?;
+            let place = w.push(x)?;
+            at.insert((episode, t as u64), place);
+            if last_episode != Some(episode) {
+                if last_episode.is_some() {
+                    bar.inc(1);
+                }
+                last_episode = Some(episode);
+            }
+        }
+        bar.inc(u64::from(last_episode.is_some()));
+        Ok(())
+    })?;
     w.flush()?;
     w.close_shard()?;
     let encoded = at.len() as u64;
