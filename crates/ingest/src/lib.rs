@@ -15,6 +15,7 @@
 
 pub mod episode;
 pub mod lerobot;
+pub mod mcap;
 pub mod rlds;
 
 pub use episode::{Column, Dtype, Episode, EpisodeError, Frame, ImageStream, Values};

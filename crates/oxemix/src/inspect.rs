@@ -1,6 +1,7 @@
 //! `oxemix inspect`: what a source holds, without converting it. A TFDS/RLDS directory shows
 //! its feature tree (keys, dtypes, shapes, encodings), splits and shards and a summary of the
-//! first episode; a LeRobot directory shows the same from `meta/info.json`.
+//! first episode; a LeRobot directory shows the same from `meta/info.json`; an MCAP file shows
+//! its topics, schemas, message counts and rates.
 
 use std::path::Path;
 
@@ -10,13 +11,16 @@ use serde_json::{json, Value};
 
 /// Inspects `path` and returns the report as JSON (see [`render`] for text).
 pub fn inspect(path: &Path) -> anyhow::Result<Value> {
-    if path.join("features.json").is_file() {
+    if path.is_file() && path.extension().is_some_and(|e| e == "mcap") {
+        let topics = ingest::mcap::summarize(path)?;
+        Ok(json!({"format": "mcap", "path": path.display().to_string(), "topics": topics}))
+    } else if path.join("features.json").is_file() {
         inspect_tfds(path)
     } else if path.join("meta/info.json").is_file() {
         inspect_lerobot(path)
     } else {
         anyhow::bail!(
-            "{}: neither a TFDS dataset directory (features.json) nor a LeRobot dataset (meta/info.json)",
+            "{}: neither a TFDS dataset directory (features.json), a LeRobot dataset (meta/info.json) nor an .mcap file",
             path.display()
         )
     }
@@ -114,6 +118,24 @@ pub fn render(r: &Value) -> String {
             .unwrap_or_else(|| v.to_string())
     };
     match r["format"].as_str() {
+        Some("mcap") => {
+            out += &format!("{} (MCAP)\n", s(&r["path"]));
+            for t in r["topics"].as_array().into_iter().flatten() {
+                out += &format!(
+                    "  {:<32} {:<34} {:>6} messages {:>8.2} Hz  {}{}\n",
+                    s(&t["topic"]),
+                    s(&t["schema"]),
+                    t["messages"],
+                    t["rate_hz"].as_f64().unwrap_or(0.0),
+                    s(&t["message_encoding"]),
+                    if t["supported"] == true {
+                        ""
+                    } else {
+                        "  (not decoded by oxemix)"
+                    }
+                );
+            }
+        }
         Some("tfds") => {
             out += &format!(
                 "{} (TFDS {} {})\n",

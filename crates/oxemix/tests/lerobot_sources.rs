@@ -299,3 +299,25 @@ fn a_missing_video_or_a_parquet_without_a_declared_column_costs_only_its_episode
     let report = oxemix::validate::validate(&out.join("robocoin_cobot_magic"));
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 }
+
+#[test]
+fn inspect_lists_an_mcap_files_topics_schemas_counts_and_rates() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_oxemix"))
+        .arg("inspect")
+        .arg(repo().join("tests/fixtures/mcap/robot_zstd.mcap"))
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["format"], "mcap");
+    let topics = v["topics"].as_array().unwrap();
+    assert_eq!(topics.len(), 4);
+    assert_eq!(topics[3]["topic"], "/joint_states");
+    assert_eq!(topics[3]["schema"], "sensor_msgs/msg/JointState");
+    assert_eq!(topics[3]["messages"], 40);
+}

@@ -1,0 +1,287 @@
+//! ROS 2 recordings in MCAP (chunked or not; zstd, lz4 or uncompressed chunks, every chunk's CRC
+//! checked): a file's topics and rates, and its messages of the types oxemix
+//! maps decoded from CDR: `sensor_msgs/msg/JointState`, `geometry_msgs/msg/PoseStamped`,
+//! `sensor_msgs/msg/CompressedImage`, `std_msgs/msg/Float32`. Messages of other types are
+//! counted and left alone.
+//!
+//! Every error names the file and the place (topic, message number, log time) and the reason.
+
+pub mod cdr;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use cdr::Cdr;
+use serde::Serialize;
+
+/// A problem with an MCAP file, naming it and where in it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {place}: {reason}", .path.display())]
+pub struct McapError {
+    pub path: PathBuf,
+    pub place: String,
+    pub reason: String,
+}
+
+/// A decoded message.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "type")]
+pub enum Decoded {
+    JointState {
+        names: Vec<String>,
+        position: Vec<f64>,
+        velocity: Vec<f64>,
+        effort: Vec<f64>,
+    },
+    Pose {
+        position: [f64; 3],
+        /// x, y, z, w.
+        orientation: [f64; 4],
+    },
+    Image {
+        format: String,
+        data: Vec<u8>,
+    },
+    Float32(f32),
+}
+
+/// One message of a supported type.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Message {
+    pub topic: String,
+    pub log_time_ns: u64,
+    /// The header stamp, where the type has a header.
+    pub stamp_ns: Option<u64>,
+    pub value: Decoded,
+}
+
+/// What `oxemix inspect` shows of a topic.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TopicSummary {
+    pub topic: String,
+    pub schema: String,
+    pub schema_encoding: String,
+    pub message_encoding: String,
+    pub messages: u64,
+    pub first_ns: u64,
+    pub last_ns: u64,
+    /// Messages per second over the topic's span.
+    pub rate_hz: f64,
+    /// Whether oxemix decodes this type.
+    pub supported: bool,
+}
+
+/// The supported schema names.
+pub const SUPPORTED: [&str; 4] = [
+    "sensor_msgs/msg/JointState",
+    "geometry_msgs/msg/PoseStamped",
+    "sensor_msgs/msg/CompressedImage",
+    "std_msgs/msg/Float32",
+];
+
+fn header(c: &mut Cdr) -> Result<u64, String> {
+    let sec = c.i32()?;
+    let nanosec = c.u32()?;
+    let _frame_id = c.string()?;
+    if sec < 0 {
+        return Err(format!("a negative stamp ({sec} s)"));
+    }
+    Ok(sec as u64 * 1_000_000_000 + nanosec as u64)
+}
+
+/// A decoded message and its header stamp (for types with a header).
+pub type Stamped = (Option<u64>, Decoded);
+
+/// Decodes one CDR message of a supported type; `None` for other types.
+pub fn decode(schema: &str, data: &[u8]) -> Option<Result<Stamped, String>> {
+    let run = |f: &dyn Fn(&mut Cdr) -> Result<Stamped, String>| {
+        let mut c = Cdr::new(data)?;
+        let out = f(&mut c)?;
+        if c.left() > 3 {
+            return Err(format!(
+                "{} bytes left over: the message does not match its schema",
+                c.left()
+            ));
+        }
+        Ok(out)
+    };
+    Some(match schema {
+        "sensor_msgs/msg/JointState" => run(&|c| {
+            let stamp = header(c)?;
+            let names = c.string_seq()?;
+            let position = c.f64_seq()?;
+            let velocity = c.f64_seq()?;
+            let effort = c.f64_seq()?;
+            Ok((
+                Some(stamp),
+                Decoded::JointState {
+                    names,
+                    position,
+                    velocity,
+                    effort,
+                },
+            ))
+        }),
+        "geometry_msgs/msg/PoseStamped" => run(&|c| {
+            let stamp = header(c)?;
+            let position = [c.f64()?, c.f64()?, c.f64()?];
+            let orientation = [c.f64()?, c.f64()?, c.f64()?, c.f64()?];
+            Ok((
+                Some(stamp),
+                Decoded::Pose {
+                    position,
+                    orientation,
+                },
+            ))
+        }),
+        "sensor_msgs/msg/CompressedImage" => run(&|c| {
+            let stamp = header(c)?;
+            let format = c.string()?;
+            let data = c.bytes()?;
+            Ok((Some(stamp), Decoded::Image { format, data }))
+        }),
+        "std_msgs/msg/Float32" => run(&|c| Ok((None, Decoded::Float32(c.f32()?)))),
+        _ => return None,
+    })
+}
+
+/// Checks the CRC of every uncompressed chunk (compressed ones are checked by their
+/// decompressor, which fails on corrupted input, and by the CRC when `mcap` validates it).
+fn check_chunk_crcs(path: &Path, buf: &[u8]) -> Result<(), McapError> {
+    let fail = |place: String, reason: String| McapError {
+        path: path.to_path_buf(),
+        place,
+        reason,
+    };
+    let reader =
+        mcap::read::LinearReader::new(buf).map_err(|e| fail("header".into(), e.to_string()))?;
+    for (i, rec) in reader.enumerate() {
+        let rec = match rec {
+            Ok(r) => r,
+            // Truncation and other framing errors are reported by the message pass, with its place.
+            Err(_) => return Ok(()),
+        };
+        if let mcap::records::Record::Chunk { header, data } = rec {
+            if header.compression.is_empty() && header.uncompressed_crc != 0 {
+                let crc = crc32fast::hash(&data);
+                if crc != header.uncompressed_crc {
+                    return Err(fail(
+                        format!(
+                            "record {i} (a chunk of messages logged {}..{} ns)",
+                            header.message_start_time, header.message_end_time
+                        ),
+                        format!(
+                            "chunk CRC mismatch: stored {:#010x}, computed {crc:#010x}",
+                            header.uncompressed_crc
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, McapError> {
+    std::fs::read(path).map_err(|e| McapError {
+        path: path.to_path_buf(),
+        place: "file".into(),
+        reason: e.to_string(),
+    })
+}
+
+/// Every message of a supported type, in file order; header stamps must not go backwards on a
+/// topic. Other types are skipped.
+pub fn read_messages(path: &Path) -> Result<Vec<Message>, McapError> {
+    let buf = read_file(path)?;
+    check_chunk_crcs(path, &buf)?;
+    let fail = |place: String, reason: String| McapError {
+        path: path.to_path_buf(),
+        place,
+        reason,
+    };
+    let stream =
+        mcap::MessageStream::new(&buf).map_err(|e| fail("header".into(), e.to_string()))?;
+    let mut out = Vec::new();
+    let mut last_stamp: BTreeMap<String, u64> = BTreeMap::new();
+    for (i, m) in stream.enumerate() {
+        let m = m.map_err(|e| fail(format!("record after message {i}"), e.to_string()))?;
+        let topic = m.channel.topic.clone();
+        let place = || format!("message {i} on {topic} (log time {} ns)", m.log_time);
+        let Some(schema) = m.channel.schema.as_ref() else {
+            continue;
+        };
+        if m.channel.message_encoding != "cdr" {
+            continue;
+        }
+        let Some(decoded) = decode(&schema.name, &m.data) else {
+            continue;
+        };
+        let (stamp, value) = decoded.map_err(|e| fail(place(), format!("{}: {e}", schema.name)))?;
+        if let Some(s) = stamp {
+            if let Some(&prev) = last_stamp.get(&topic) {
+                if s < prev {
+                    return Err(fail(place(), format!("header stamp {s} ns is before the previous one on this topic ({prev} ns)")));
+                }
+            }
+            last_stamp.insert(topic.clone(), s);
+        }
+        out.push(Message {
+            topic,
+            log_time_ns: m.log_time,
+            stamp_ns: stamp,
+            value,
+        });
+    }
+    Ok(out)
+}
+
+/// A file's topics with their schemas, counts and rates (from reading every message record).
+pub fn summarize(path: &Path) -> Result<Vec<TopicSummary>, McapError> {
+    let buf = read_file(path)?;
+    let fail = |place: String, reason: String| McapError {
+        path: path.to_path_buf(),
+        place,
+        reason,
+    };
+    let stream =
+        mcap::MessageStream::new(&buf).map_err(|e| fail("header".into(), e.to_string()))?;
+    let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
+    for (i, m) in stream.enumerate() {
+        let m = m.map_err(|e| fail(format!("record after message {i}"), e.to_string()))?;
+        let (schema, enc) = m
+            .channel
+            .schema
+            .as_ref()
+            .map(|s| (s.name.clone(), s.encoding.clone()))
+            .unwrap_or_default();
+        let t = topics
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| TopicSummary {
+                topic: m.channel.topic.clone(),
+                supported: SUPPORTED.contains(&schema.as_str()),
+                schema,
+                schema_encoding: enc,
+                message_encoding: m.channel.message_encoding.clone(),
+                messages: 0,
+                first_ns: m.log_time,
+                last_ns: m.log_time,
+                rate_hz: 0.0,
+            });
+        t.messages += 1;
+        t.first_ns = t.first_ns.min(m.log_time);
+        t.last_ns = t.last_ns.max(m.log_time);
+    }
+    Ok(topics
+        .into_values()
+        .map(|mut t| {
+            let span = (t.last_ns - t.first_ns) as f64 / 1e9;
+            t.rate_hz = if span > 0.0 {
+                (t.messages - 1) as f64 / span
+            } else {
+                0.0
+            };
+            t
+        })
+        .collect())
+}
