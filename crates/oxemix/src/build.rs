@@ -195,6 +195,10 @@ enum SourceData {
         /// Where info.json disagreed with the data (the data was believed).
         notes: Vec<String>,
     },
+    Mcap {
+        /// One recording per episode, in file-name order.
+        files: Vec<PathBuf>,
+    },
 }
 
 /// Builds started in this process, so workers' cached LeRobot handles of an earlier build are
@@ -226,6 +230,8 @@ enum Work {
     },
     /// An episode of a LeRobot source, read by the worker.
     LeRobot { source: usize, episode: u64 },
+    /// A recording of an MCAP source, read by the worker.
+    Mcap { source: usize, episode: u64 },
 }
 
 impl Work {
@@ -237,7 +243,8 @@ impl Work {
             | Work::Unreadable {
                 source, episode, ..
             }
-            | Work::LeRobot { source, episode } => (*source, *episode),
+            | Work::LeRobot { source, episode }
+            | Work::Mcap { source, episode } => (*source, *episode),
         }
     }
 }
@@ -598,6 +605,10 @@ fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
         } => json!({"format": "lerobot",
             "path": entry.data.display().to_string(), "name": name, "version": version,
             "notes": notes}),
+        SourceData::Mcap { files } => json!({"format": "mcap",
+            "path": entry.data.display().to_string(), "recordings": files.len(),
+            "resampling": format!("zero-order hold onto {} fps; a topic more than {} frames behind refuses the episode",
+                entry.manifest.fps, crate::mcap_source::GAP_FRAMES)}),
     };
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
@@ -904,6 +915,14 @@ fn open_sources<'a>(mixture: &'a Mixture, shard: Shard) -> Result<Vec<Source<'a>
     for entry in &mixture.datasets {
         let (kind, total) = match entry.manifest.source {
             SourceKind::Rlds => open_rlds(entry)?,
+            SourceKind::Mcap => {
+                let files =
+                    crate::mcap_source::episode_files(&entry.data).map_err(BuildError::Plan)?;
+                let leaves = crate::mcap_source::leaves(&files[0]).map_err(BuildError::Plan)?;
+                entry.manifest.check_against(&leaves)?;
+                let total = files.len() as u64;
+                (SourceData::Mcap { files }, total)
+            }
             SourceKind::LeRobot => {
                 let ds = LeRobotDataset::open(&entry.data)?;
                 entry
@@ -1097,6 +1116,11 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
                     .filter(move |&e| !done(e))
                     .map(move |episode| Work::LeRobot { source: s, episode }),
             ),
+            SourceData::Mcap { .. } => Box::new(
+                (src.range.0..src.range.1)
+                    .filter(move |&e| !done(e))
+                    .map(move |episode| Work::Mcap { source: s, episode }),
+            ),
         };
         items
     });
@@ -1127,6 +1151,19 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
             };
         let outcome: Outcome = match item {
             Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
+            Work::Mcap { .. } => {
+                let SourceData::Mcap { files } = &src.kind else {
+                    unreachable!("MCAP work comes from MCAP sources")
+                };
+                let file = &files[e as usize];
+                let mapped =
+                    crate::mcap_source::mapper_input(file, e as usize, src.entry.manifest.fps)
+                        .and_then(|(input, decoded)| {
+                            map_episode(&src.entry.manifest, &input, &decoded)
+                                .map_err(|err| err.reason)
+                        });
+                finish(mapped, file.display().to_string())?
+            }
             Work::LeRobot { .. } => {
                 let SourceData::LeRobot { generation, .. } = &src.kind else {
                     unreachable!("LeRobot work comes from LeRobot sources")

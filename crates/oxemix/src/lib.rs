@@ -29,6 +29,7 @@ pub mod lerobot_source;
 pub mod lerobot_writer;
 pub mod manifest;
 pub mod mapping;
+pub mod mcap_source;
 pub mod merge;
 pub mod mixture;
 pub mod report;

@@ -160,6 +160,8 @@ pub enum SourceKind {
     Rlds,
     /// A LeRobot v2.1 or v3.0 dataset; keys are its feature names, plus `task`.
     LeRobot,
+    /// A directory of ROS 2 MCAP recordings, one episode each; keys are topic fields.
+    Mcap,
 }
 
 /// A checked source manifest.
@@ -226,10 +228,11 @@ impl SourceManifest {
         let source = match d.source.get_ref().as_str() {
             "rlds" => SourceKind::Rlds,
             "lerobot" => SourceKind::LeRobot,
+            "mcap" => SourceKind::Mcap,
             other => {
                 return Err(err(
                     line(&d.source.span()),
-                    format!("unknown source '{other}' (expected rlds or lerobot)"),
+                    format!("unknown source '{other}' (expected rlds, lerobot or mcap)"),
                 ))
             }
         };

@@ -321,3 +321,132 @@ fn inspect_lists_an_mcap_files_topics_schemas_counts_and_rates() {
     assert_eq!(topics[3]["schema"], "sensor_msgs/msg/JointState");
     assert_eq!(topics[3]["messages"], 40);
 }
+
+/// The latest message of `topic` at or before `t` (ns), by header stamp where there is one.
+fn held<'a>(msgs: &'a [Value], topic: &str, t: u64) -> &'a Value {
+    let time = |m: &Value| {
+        let s = &m["message"]["header"]["stamp"];
+        if s.is_null() {
+            m["log_time"].as_u64().unwrap()
+        } else {
+            s["sec"].as_u64().unwrap() * 1_000_000_000 + s["nanosec"].as_u64().unwrap()
+        }
+    };
+    msgs.iter()
+        .rev()
+        .find(|m| m["topic"] == topic && time(m) <= t)
+        .unwrap()
+}
+
+#[test]
+fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("recordings");
+    std::fs::create_dir_all(&data).unwrap();
+    let fixtures = repo().join("tests/fixtures/mcap");
+    std::fs::copy(fixtures.join("robot_zstd.mcap"), data.join("a.mcap")).unwrap();
+    std::fs::copy(fixtures.join("robot_lz4.mcap"), data.join("b.mcap")).unwrap();
+    std::fs::copy(fixtures.join("out_of_order.mcap"), data.join("c.mcap")).unwrap();
+    let mixture = dir.path().join("mixture.toml");
+    std::fs::write(
+        &mixture,
+        format!(
+            "[mixture]\nname = \"mcap\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\n",
+            repo().join("manifests/mcap_example.toml").display(),
+            data.display()
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("corpus");
+    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture,
+        select: None,
+        data_root: None,
+        out: out.clone(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict: false,
+        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap();
+    assert_eq!((summary.episodes, summary.quarantined), (2, 1));
+    let root = out.join("mcap_example");
+    let q = std::fs::read_to_string(root.join("meta/oxemix_quarantine.jsonl")).unwrap();
+    assert!(
+        q.contains("c.mcap") && q.contains("/ee_pose") && q.contains("before the previous one"),
+        "{q}"
+    );
+    let report = oxemix::validate::validate(&root);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+
+    let msgs: Vec<Value> = serde_json::from_str(
+        &std::fs::read_to_string(fixtures.join("robot.expected.json")).unwrap(),
+    )
+    .unwrap();
+    let t_base: u64 = 1_700_000_000_000_000_000;
+    // Every topic has a message from the camera's first (t0 + 10 ms) to the camera's last
+    // (t0 + 1810 ms): 10 frames at 5 fps.
+    let t0 = t_base + 10_000_000;
+    let ds = LeRobotDataset::open(&root).unwrap();
+    for e in 0..2 {
+        let ep = ds.read_episode(e).unwrap();
+        assert_eq!(ep.length, 10);
+        let (a, m) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+        let s = &ep.numeric["observation.state"];
+        for k in 0..10 {
+            let t = t0 + k as u64 * 200_000_000;
+            let joints = held(&msgs, "/joint_states", t);
+            for j in 0..7 {
+                let want = joints["message"]["position"][j].as_f64().unwrap();
+                assert!(
+                    (s.values.get_f64(k * 7 + j) - want).abs() < 1e-6,
+                    "state frame {k}"
+                );
+            }
+            let g = held(&msgs, "/gripper", t)["message"]["data"]
+                .as_f64()
+                .unwrap();
+            assert_eq!(a.values.get_f64(k * 14 + 13), g, "gripper frame {k}");
+            if k == 9 {
+                assert_eq!(
+                    m.values.get_f64(k * 14 + 7),
+                    0.0,
+                    "the last frame has no next pose"
+                );
+                continue;
+            }
+            let pose = |t: u64| {
+                let p = &held(&msgs, "/ee_pose", t)["message"]["pose"];
+                let q = &p["orientation"];
+                let yaw = 2.0 * q["z"].as_f64().unwrap().atan2(q["w"].as_f64().unwrap());
+                [
+                    p["position"]["x"].as_f64().unwrap(),
+                    p["position"]["y"].as_f64().unwrap(),
+                    p["position"]["z"].as_f64().unwrap(),
+                    yaw,
+                ]
+            };
+            let (p0, p1) = (pose(t), pose(t + 200_000_000));
+            for i in 0..3 {
+                assert!(
+                    (a.values.get_f64(k * 14 + 7 + i) - (p1[i] - p0[i])).abs() < 1e-6,
+                    "translation {i} frame {k}"
+                );
+            }
+            // Pure yaw poses: the relative rotation is the yaw difference.
+            assert!(
+                (a.values.get_f64(k * 14 + 12) - (p1[3] - p0[3])).abs() < 1e-6,
+                "yaw frame {k}"
+            );
+            assert!(
+                a.values.get_f64(k * 14 + 10).abs() < 1e-6
+                    && a.values.get_f64(k * 14 + 11).abs() < 1e-6
+            );
+        }
+        let cam = &ep.images["observation.images.primary"];
+        assert_eq!((cam.height, cam.width, cam.frames()), (48, 64, 10));
+    }
+}

@@ -1,0 +1,245 @@
+//! ROS 2 recordings in MCAP as build sources: a directory of `.mcap` files, one episode each
+//! (in file-name order), resampled onto the manifest's frame rate and handed to the generic
+//! mapper.
+//!
+//! Keys (what a manifest names): for a `JointState` topic `T`, `T/position`, `T/velocity`,
+//! `T/effort`; for a `PoseStamped` topic, `T/position` (x, y, z), `T/orientation` (x, y, z, w)
+//! and `T/rpy` (the orientation as roll, pitch, yaw, extrinsic x-y-z); for a `Float32` topic,
+//! `T/data`; a `CompressedImage` topic is the camera `T`; and `task`, empty.
+//!
+//! Resampling: a message's time is its header stamp (its log time for types without a header).
+//! Frame `k` is at `t0 + k / fps`, from `t0`, the first time every topic has a message, to the
+//! last time every topic still has one. Each frame takes each topic's latest message at or
+//! before its time (zero-order hold). If that message is older than the gap limit, 3 frames
+//! (`3 / fps`), the episode is refused with the topic and the time: a dropped sensor is never
+//! papered over with a stale value.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use ingest::mcap::{read_messages, Decoded, Message};
+use ingest::rlds::tfds::{Leaf, TensorEncoding, TfDtype, TfdsFeature};
+use ingest::rlds::{decode_image, RldsEpisode, TfData, TfTensor};
+use ingest::ImageStream;
+
+/// Frames a topic may fall behind before the episode is refused.
+pub const GAP_FRAMES: f64 = 3.0;
+
+/// The `.mcap` files of a source directory, sorted.
+pub fn episode_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(format!("{}: no .mcap files", dir.display()));
+    }
+    Ok(files)
+}
+
+fn time_of(m: &Message) -> u64 {
+    m.stamp_ns.unwrap_or(m.log_time_ns)
+}
+
+/// Roll, pitch, yaw of a unit quaternion (x, y, z, w), extrinsic x-y-z (R = Rz Ry Rx).
+pub fn quat_to_rpy(q: &[f64; 4]) -> [f64; 3] {
+    let [x, y, z, w] = *q;
+    [
+        (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y)),
+        (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin(),
+        (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z)),
+    ]
+}
+
+/// The numeric keys one message gives, with their values.
+fn fields(topic: &str, v: &Decoded) -> Vec<(String, Vec<f64>)> {
+    match v {
+        Decoded::JointState {
+            position,
+            velocity,
+            effort,
+            ..
+        } => vec![
+            (format!("{topic}/position"), position.clone()),
+            (format!("{topic}/velocity"), velocity.clone()),
+            (format!("{topic}/effort"), effort.clone()),
+        ],
+        Decoded::Pose {
+            position,
+            orientation,
+        } => vec![
+            (format!("{topic}/position"), position.to_vec()),
+            (format!("{topic}/orientation"), orientation.to_vec()),
+            (format!("{topic}/rpy"), quat_to_rpy(orientation).to_vec()),
+        ],
+        Decoded::Float32(x) => vec![(format!("{topic}/data"), vec![*x as f64])],
+        Decoded::Image { .. } => Vec::new(),
+    }
+    .into_iter()
+    .filter(|(_, v)| !v.is_empty())
+    .collect()
+}
+
+/// The manifest-checkable leaves of a recording (its first file's topics and widths).
+pub fn leaves(first: &Path) -> Result<Vec<Leaf>, String> {
+    let msgs = read_messages(first).map_err(|e| e.to_string())?;
+    let mut out = vec![Leaf {
+        key: "task".into(),
+        per_step: true,
+        feature: TfdsFeature::Text,
+    }];
+    let mut seen = std::collections::BTreeSet::new();
+    for m in &msgs {
+        if !seen.insert(m.topic.clone()) {
+            continue;
+        }
+        if let Decoded::Image { .. } = m.value {
+            out.push(Leaf {
+                key: m.topic.clone(),
+                per_step: true,
+                feature: TfdsFeature::Image {
+                    shape: vec![None, None, Some(3)],
+                    dtype: TfDtype::Uint8,
+                    format: None,
+                },
+            });
+        }
+        for (key, v) in fields(&m.topic, &m.value) {
+            out.push(Leaf {
+                key,
+                per_step: true,
+                feature: TfdsFeature::Tensor {
+                    shape: if v.len() == 1 {
+                        vec![]
+                    } else {
+                        vec![Some(v.len())]
+                    },
+                    dtype: TfDtype::Float64,
+                    encoding: TensorEncoding::None,
+                },
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// One recording resampled onto `fps` in the mapper's form (cameras decoded).
+pub fn mapper_input(
+    path: &Path,
+    index: usize,
+    fps: u32,
+) -> Result<(RldsEpisode, BTreeMap<String, ImageStream>), String> {
+    let msgs = read_messages(path).map_err(|e| e.to_string())?;
+    let mut by_topic: BTreeMap<String, Vec<&Message>> = BTreeMap::new();
+    for m in &msgs {
+        by_topic.entry(m.topic.clone()).or_default().push(m);
+    }
+    if by_topic.is_empty() {
+        return Err(format!(
+            "{}: no messages of a type oxemix decodes",
+            path.display()
+        ));
+    }
+    for list in by_topic.values_mut() {
+        list.sort_by_key(|m| time_of(m));
+    }
+    let t0 = by_topic
+        .values()
+        .map(|l| time_of(l[0]))
+        .max()
+        .expect("non-empty");
+    let t_end = by_topic
+        .values()
+        .map(|l| time_of(l[l.len() - 1]))
+        .min()
+        .expect("non-empty");
+    if t_end < t0 {
+        return Err(format!(
+            "{}: the topics never overlap in time",
+            path.display()
+        ));
+    }
+    let step = 1e9 / fps as f64;
+    let n = ((t_end - t0) as f64 / step).floor() as usize + 1;
+    let gap = (GAP_FRAMES * step) as u64;
+    let mut numeric: BTreeMap<String, (usize, Vec<f64>)> = BTreeMap::new();
+    let mut images: BTreeMap<String, ImageStream> = BTreeMap::new();
+    for (topic, list) in &by_topic {
+        let mut j = 0;
+        for k in 0..n {
+            let t = t0 + (k as f64 * step).round() as u64;
+            while j + 1 < list.len() && time_of(list[j + 1]) <= t {
+                j += 1;
+            }
+            let m = list[j];
+            if t - time_of(m) > gap {
+                return Err(format!(
+                    "{}: {topic} has no message in the {:.3} s before frame {k} (t = {t} ns); the last is {:.3} s older",
+                    path.display(),
+                    gap as f64 / 1e9,
+                    (t - time_of(m)) as f64 / 1e9
+                ));
+            }
+            if let Decoded::Image { data, .. } = &m.value {
+                let (h, w, px) = decode_image(data)
+                    .map_err(|e| format!("{}: {topic} frame {k}: {e}", path.display()))?;
+                let cam = images
+                    .entry(topic.clone())
+                    .or_insert_with(|| ImageStream::new(h, w));
+                if (cam.height, cam.width) != (h, w) {
+                    return Err(format!(
+                        "{}: {topic} changes size at frame {k}",
+                        path.display()
+                    ));
+                }
+                cam.push_frame(&px);
+            }
+            for (key, v) in fields(topic, &m.value) {
+                let e = numeric
+                    .entry(key.clone())
+                    .or_insert_with(|| (v.len(), Vec::new()));
+                if e.0 != v.len() {
+                    return Err(format!(
+                        "{}: {key} has {} values at frame {k}, earlier {}",
+                        path.display(),
+                        v.len(),
+                        e.0
+                    ));
+                }
+                e.1.extend(v);
+            }
+        }
+    }
+    let mut values = BTreeMap::new();
+    for (key, (w, v)) in numeric {
+        let shape = if w == 1 { vec![n] } else { vec![n, w] };
+        values.insert(
+            key,
+            TfTensor {
+                dtype: TfDtype::Float64,
+                shape,
+                data: TfData::F64(v),
+            },
+        );
+    }
+    values.insert(
+        "task".into(),
+        TfTensor {
+            dtype: TfDtype::String,
+            shape: vec![n],
+            data: TfData::Bytes(vec![Vec::new(); n]),
+        },
+    );
+    Ok((
+        RldsEpisode {
+            shard: path.to_path_buf(),
+            offset: 0,
+            index_in_shard: index,
+            steps: n,
+            values,
+        },
+        images,
+    ))
+}
