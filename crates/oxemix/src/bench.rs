@@ -270,3 +270,74 @@ pub fn read_rlds_bench(dir: &Path, split: &str, threads: usize) -> anyhow::Resul
         steps_per_cpu_s: steps as f64 / cpu_s.max(1e-9),
     })
 }
+
+/// What reading a source took.
+#[derive(Debug, Clone, Serialize)]
+pub struct SourceReadBench {
+    pub source: String,
+    pub episodes: u64,
+    pub frames: u64,
+    /// Camera frames decoded (LeRobot) or messages decoded (MCAP).
+    pub decoded: u64,
+    pub bytes: u64,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub per_s: f64,
+    pub per_cpu_s: f64,
+}
+
+/// Reads every episode of a LeRobot dataset, parquet rows and every camera frame decoded to RGB,
+/// on one thread (the floor is the video decoder's speed).
+pub fn read_lerobot_bench(dir: &Path) -> anyhow::Result<SourceReadBench> {
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let ds = ingest::lerobot::LeRobotDataset::open(dir)?;
+    let (mut frames, mut decoded, mut bytes) = (0u64, 0u64, 0u64);
+    for i in 0..ds.num_episodes() {
+        let ep = ds.read_episode(i)?;
+        frames += ep.length as u64;
+        for cam in ep.images.values() {
+            decoded += cam.frames() as u64;
+            bytes += cam.pixels.len() as u64;
+        }
+    }
+    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+    Ok(SourceReadBench {
+        source: dir.display().to_string(),
+        episodes: ds.num_episodes() as u64,
+        frames,
+        decoded,
+        bytes,
+        wall_s,
+        cpu_s,
+        per_s: decoded as f64 / wall_s.max(1e-9),
+        per_cpu_s: decoded as f64 / cpu_s.max(1e-9),
+    })
+}
+
+/// Reads and CDR-decodes every supported message of MCAP files, `repeat` times over.
+pub fn read_mcap_bench(files: &[PathBuf], repeat: usize) -> anyhow::Result<SourceReadBench> {
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let (mut decoded, mut bytes) = (0u64, 0u64);
+    for _ in 0..repeat.max(1) {
+        for f in files {
+            decoded += ingest::mcap::read_messages(f)?.len() as u64;
+            bytes += std::fs::metadata(f)?.len();
+        }
+    }
+    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+    Ok(SourceReadBench {
+        source: files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" "),
+        episodes: (files.len() * repeat.max(1)) as u64,
+        frames: 0,
+        decoded,
+        bytes,
+        wall_s,
+        cpu_s,
+        per_s: decoded as f64 / wall_s.max(1e-9),
+        per_cpu_s: decoded as f64 / cpu_s.max(1e-9),
+    })
+}

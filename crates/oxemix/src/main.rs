@@ -206,6 +206,22 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Read every episode of a LeRobot dataset, every camera frame decoded (one thread).
+    ReadLerobot {
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Read and CDR-decode every supported message of MCAP files.
+    ReadMcap {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Read the files this many times over.
+        #[arg(long, default_value_t = 1)]
+        repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Time the V-JEPA 2 encoder on random single-frame inputs (frames/s), for comparing with
     /// transformers (bench/latents_cpu.py) on the same weights.
     Latents {
@@ -694,6 +710,46 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", oxemix::inspect::render(&report));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            which: BenchCommand::ReadLerobot { dir, json },
+        } => {
+            let r = oxemix::bench::read_lerobot_bench(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} episodes, {} frames, {} camera frames decoded in {:.2} s wall, {:.2} s cpu: \
+                     {:.0} camera frames/s, {:.0} per cpu-s",
+                    r.source, r.episodes, r.frames, r.decoded, r.wall_s, r.cpu_s, r.per_s, r.per_cpu_s
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            which:
+                BenchCommand::ReadMcap {
+                    files,
+                    repeat,
+                    json,
+                },
+        } => {
+            let r = oxemix::bench::read_mcap_bench(&files, repeat)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} files, {} messages decoded, {:.1} MB in {:.2} s wall, {:.2} s cpu: {:.0} messages/s, {:.1} MB/s",
+                    r.episodes,
+                    r.decoded,
+                    r.bytes as f64 / 1e6,
+                    r.wall_s,
+                    r.cpu_s,
+                    r.per_s,
+                    r.bytes as f64 / 1e6 / r.wall_s.max(1e-9)
+                );
             }
             Ok(ExitCode::SUCCESS)
         }
