@@ -236,7 +236,7 @@ fn link_tree(from: &Path, to: &Path, skip: &dyn Fn(&Path) -> bool) -> Result<(),
     Ok(())
 }
 
-/// Finishes a swap a killed run left half done; returns whether one was pending.
+/// Finishes a swap a killed run left half done, and clears the work directory.
 fn finish_swap(root: &Path, work: &Path) -> Result<(), BuildError> {
     let (new, old) = (work.join("new"), work.join("old"));
     if work.join("staged").is_file() {

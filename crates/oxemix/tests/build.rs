@@ -7,12 +7,11 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use common::{copy_dir, files};
+use common::{copy_dir, files, tree};
 use ingest::lerobot::LeRobotDataset;
 use oxemix::stats::exact_quantile;
 use serde_json::Value;
@@ -55,19 +54,6 @@ fn build(out: &Path, extra: &[&str]) -> String {
     ];
     args.extend_from_slice(extra);
     ok(oxemix(&args))
-}
-
-/// Every file of a directory tree by relative path, with its bytes.
-fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
-    files(root)
-        .into_iter()
-        .map(|f| {
-            (
-                f.strip_prefix(root).unwrap().display().to_string(),
-                std::fs::read(&f).unwrap(),
-            )
-        })
-        .collect()
 }
 
 fn assert_same_tree(a: &Path, b: &Path) {

@@ -5,6 +5,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use arrow_array::cast::AsArray;
@@ -53,20 +55,7 @@ fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
     );
     let mpath = dir.path().join("sample.toml");
     std::fs::write(&mpath, mixture).unwrap();
-    oxemix::build::build(&oxemix::build::BuildOptions {
-        mixture: mpath,
-        select: Some("bridge_rt_1".into()),
-        data_root: None,
-        out: corpus.clone(),
-        shard: oxemix::build::Shard::WHOLE,
-        resume: false,
-        strict: true,
-        writer: oxemix::lerobot_writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
-        progress: false,
-    })
-    .unwrap();
+    common::build(&mpath, Some("bridge_rt_1"), &corpus, true);
     let o = options(&corpus, Pool::None);
     let summary = latents_corpus(&o).unwrap();
     assert_eq!(

@@ -7,6 +7,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -230,20 +232,12 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
     }
     // The bundled sample corpus, as `oxemix build` makes it (episodes assembled by packet copy).
     let corpus = dir.path().join("corpus");
-    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
-        mixture: fixtures.join("../../manifests/sample.toml"),
-        select: None,
-        data_root: None,
-        out: corpus.clone(),
-        shard: oxemix::build::Shard::WHOLE,
-        resume: false,
-        strict: true,
-        writer: WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
-        progress: false,
-    })
-    .unwrap();
+    let summary = common::build(
+        &fixtures.join("../../manifests/sample.toml"),
+        None,
+        &corpus,
+        true,
+    );
     // ... with the action descriptions added by `oxemix verbalize`.
     oxemix::verbalize_corpus::verbalize_corpus(
         &corpus,

@@ -6,14 +6,13 @@
 
 #![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::{build, copy_dir, one_dataset_mixture, repo};
 use ingest::lerobot::LeRobotDataset;
 use serde_json::Value;
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 type Quat = [f64; 4]; // w, x, y, z
 
@@ -58,31 +57,13 @@ fn relative(a: &[f64], b: &[f64]) -> [f64; 3] {
 #[test]
 fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
     let dir = tempfile::tempdir().unwrap();
-    let mixture = dir.path().join("mixture.toml");
-    std::fs::write(
-        &mixture,
-        format!(
-            "[mixture]\nname = \"robocoin\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\ngroup = \"RoboCOIN\"\n",
-            repo().join("manifests/robocoin_cobot_magic.toml").display(),
-            repo().join("tests/fixtures/robocoin_like").display()
-        ),
-    )
-    .unwrap();
+    let mixture = one_dataset_mixture(
+        dir.path(),
+        "robocoin_cobot_magic.toml",
+        &repo().join("tests/fixtures/robocoin_like"),
+    );
     let out = dir.path().join("corpus");
-    oxemix::build::build(&oxemix::build::BuildOptions {
-        mixture,
-        select: None,
-        data_root: None,
-        out: out.clone(),
-        shard: oxemix::build::Shard::WHOLE,
-        resume: false,
-        strict: true,
-        writer: oxemix::lerobot_writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
-        progress: false,
-    })
-    .unwrap();
+    build(&mixture, None, &out, true);
     let root = out.join("robocoin_cobot_magic");
     let report = oxemix::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
@@ -179,44 +160,10 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
 }
 
 fn build_robocoin(dir: &Path, data: &Path) -> (PathBuf, Value) {
-    let mixture = dir.join("mixture.toml");
-    std::fs::write(
-        &mixture,
-        format!(
-            "[mixture]\nname = \"robocoin\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\n",
-            repo().join("manifests/robocoin_cobot_magic.toml").display(),
-            data.display()
-        ),
-    )
-    .unwrap();
+    let mixture = one_dataset_mixture(dir, "robocoin_cobot_magic.toml", data);
     let out = dir.join("corpus");
-    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
-        mixture,
-        select: None,
-        data_root: None,
-        out: out.clone(),
-        shard: oxemix::build::Shard::WHOLE,
-        resume: false,
-        strict: false,
-        writer: oxemix::lerobot_writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
-        progress: false,
-    })
-    .unwrap();
+    let summary = build(&mixture, None, &out, false);
     (out, serde_json::to_value(summary).unwrap())
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to.join(e.file_name()));
-        } else {
-            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-        }
-    }
 }
 
 #[test]
@@ -347,31 +294,9 @@ fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
     std::fs::copy(fixtures.join("robot_zstd.mcap"), data.join("a.mcap")).unwrap();
     std::fs::copy(fixtures.join("robot_lz4.mcap"), data.join("b.mcap")).unwrap();
     std::fs::copy(fixtures.join("out_of_order.mcap"), data.join("c.mcap")).unwrap();
-    let mixture = dir.path().join("mixture.toml");
-    std::fs::write(
-        &mixture,
-        format!(
-            "[mixture]\nname = \"mcap\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\n",
-            repo().join("manifests/mcap_example.toml").display(),
-            data.display()
-        ),
-    )
-    .unwrap();
+    let mixture = one_dataset_mixture(dir.path(), "mcap_example.toml", &data);
     let out = dir.path().join("corpus");
-    let summary = oxemix::build::build(&oxemix::build::BuildOptions {
-        mixture,
-        select: None,
-        data_root: None,
-        out: out.clone(),
-        shard: oxemix::build::Shard::WHOLE,
-        resume: false,
-        strict: false,
-        writer: oxemix::lerobot_writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
-        progress: false,
-    })
-    .unwrap();
+    let summary = build(&mixture, None, &out, false);
     assert_eq!((summary.episodes, summary.quarantined), (2, 1));
     let root = out.join("mcap_example");
     let q = std::fs::read_to_string(root.join("meta/oxemix_quarantine.jsonl")).unwrap();

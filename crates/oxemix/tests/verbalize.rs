@@ -7,11 +7,10 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{copy_dir, files};
+use common::{copy_dir, tree};
 use ingest::lerobot::LeRobotDataset;
 use serde_json::Value;
 
@@ -41,18 +40,6 @@ fn built_sample(dir: &Path) -> PathBuf {
         "--json",
     ]);
     out
-}
-
-fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
-    files(root)
-        .into_iter()
-        .map(|f| {
-            (
-                f.strip_prefix(root).unwrap().display().to_string(),
-                std::fs::read(&f).unwrap(),
-            )
-        })
-        .collect()
 }
 
 fn strings(root: &Path, episode: usize, key: &str) -> Vec<String> {

@@ -32,3 +32,60 @@ pub fn files(dir: &Path) -> Vec<PathBuf> {
     out.sort();
     out
 }
+
+/// The repository's root.
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Every file of a directory tree by relative path, with its bytes.
+pub fn tree(root: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    files(root)
+        .into_iter()
+        .map(|f| {
+            (
+                f.strip_prefix(root).unwrap().display().to_string(),
+                std::fs::read(&f).unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Writes a one-dataset mixture manifest in `dir` naming `manifest` (under manifests/) and `data`.
+pub fn one_dataset_mixture(dir: &Path, manifest: &str, data: &Path) -> PathBuf {
+    let path = dir.join("mixture.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[mixture]\nname = \"test\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{}\"\n",
+            repo().join("manifests").join(manifest).display(),
+            data.display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// Builds `mixture` (optionally one named sub-mixture of it) into `out` in-process, with
+/// lerobot's writer settings and no progress bars.
+pub fn build(
+    mixture: &Path,
+    select: Option<&str>,
+    out: &Path,
+    strict: bool,
+) -> oxemix::build::BuildSummary {
+    oxemix::build::build(&oxemix::build::BuildOptions {
+        mixture: mixture.to_path_buf(),
+        select: select.map(String::from),
+        data_root: None,
+        out: out.to_path_buf(),
+        shard: oxemix::build::Shard::WHOLE,
+        resume: false,
+        strict,
+        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        progress: false,
+    })
+    .unwrap()
+}
