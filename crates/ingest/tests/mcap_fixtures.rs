@@ -148,7 +148,7 @@ fn a_bad_chunk_crc_a_truncated_file_and_backward_stamps_are_errors_naming_the_pl
         "{err}"
     );
     // A header stamp earlier than the previous one on its topic.
-    let err = read_messages(&dir().join("out_of_order.mcap"))
+    let err = read_messages(&dir().join("../mcap_faults/out_of_order.mcap"))
         .unwrap_err()
         .to_string();
     assert!(

@@ -102,7 +102,7 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("corpus");
     let summary: Value = serde_json::from_str(&build(&out, &[])).unwrap();
-    assert_eq!(summary["episodes"], 17);
+    assert_eq!(summary["episodes"], 20);
     assert_eq!(summary["quarantined"], 0);
     assert!(
         !out.join(".oxemix").exists(),
@@ -123,12 +123,14 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
             "bridge_orig",
             "fractal20220817_data",
             "droid",
-            "robocoin_cobot_magic"
+            "robocoin_cobot_magic",
+            "mcap_example"
         ]
     );
     // p_i = w_i n_i / sum (alpha 1); sample.toml weighs droid 2.
     assert_eq!(datasets[3]["group"], "RoboCOIN");
     assert_eq!(datasets[2]["group"], "DROID");
+    assert_eq!(datasets[4]["group"], "MCAP");
     let wn: Vec<f64> = datasets
         .iter()
         .map(|d| d["weight"].as_f64().unwrap() * d["frames"].as_f64().unwrap())
@@ -401,7 +403,7 @@ fn a_build_killed_at_any_point_and_resumed_equals_an_uninterrupted_one() {
     // A resume of a finished build has nothing to do and says so.
     let again: Value = serde_json::from_str(&build(&reference, &["--resume"])).unwrap();
     assert_eq!(again["prepared_now"], 0);
-    assert_eq!(again["episodes"], 17);
+    assert_eq!(again["episodes"], 20);
 }
 
 /// A mixture of one bridge-shaped dataset whose data lies at `data`.

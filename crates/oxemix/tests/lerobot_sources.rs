@@ -293,7 +293,11 @@ fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
     let fixtures = repo().join("tests/fixtures/mcap");
     std::fs::copy(fixtures.join("robot_zstd.mcap"), data.join("a.mcap")).unwrap();
     std::fs::copy(fixtures.join("robot_lz4.mcap"), data.join("b.mcap")).unwrap();
-    std::fs::copy(fixtures.join("out_of_order.mcap"), data.join("c.mcap")).unwrap();
+    std::fs::copy(
+        fixtures.join("../mcap_faults/out_of_order.mcap"),
+        data.join("c.mcap"),
+    )
+    .unwrap();
     let mixture = one_dataset_mixture(dir.path(), "mcap_example.toml", &data);
     let out = dir.path().join("corpus");
     let summary = build(&mixture, None, &out, false);

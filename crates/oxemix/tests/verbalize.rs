@@ -51,14 +51,14 @@ fn strings(root: &Path, episode: usize, key: &str) -> Vec<String> {
 /// computed by an independent numpy implementation of SPEC section 6 from the parquet values and
 /// oxemix.json's q01/q99 (the fixture's random actions reach past them, so clipping shows).
 const BRIDGE_EPISODE_0: [&str; 10] = [
-    "move back 141 cm, move up 13 cm, move right 15 cm, tilt right 230 degrees, tilt back 90 degrees, rotate counterclockwise 200 degrees, open gripper.",
-    "move back 168 cm, move up 198 cm, move right 13 cm, tilt right 200 degrees, tilt back 100 degrees, rotate counterclockwise 110 degrees, open gripper.",
-    "move back 135 cm, move up 163 cm, move left 17 cm, tilt right 30 degrees, tilt back 115 degrees, rotate counterclockwise 60 degrees, open gripper.",
-    "move back 120 cm, move up 26 cm, move left 153 cm, tilt left 135 degrees, tilt back 115 degrees, rotate counterclockwise 210 degrees, open gripper.",
-    "move back 98 cm, move down 51 cm, move left 117 cm, tilt left 175 degrees, tilt back 95 degrees, rotate counterclockwise 330 degrees, open gripper.",
-    "move back 142 cm, move up 35 cm, move right 41 cm, tilt left 85 degrees, tilt back 100 degrees, rotate counterclockwise 175 degrees, open gripper.",
-    "move back 159 cm, move up 236 cm, move left 138 cm, tilt left 55 degrees, tilt back 20 degrees, rotate counterclockwise 75 degrees, open gripper.",
-    "move back 111 cm, move up 53 cm, move left 205 cm, tilt left 135 degrees, rotate counterclockwise 5 degrees, open gripper.",
+    "move back 132 cm, move up 15 cm, move right 16 cm, tilt right 230 degrees, tilt back 90 degrees, rotate counterclockwise 200 degrees, open gripper.",
+    "move back 160 cm, move up 201 cm, move right 14 cm, tilt right 195 degrees, tilt back 100 degrees, rotate counterclockwise 110 degrees, open gripper.",
+    "move back 126 cm, move up 166 cm, move left 16 cm, tilt right 30 degrees, tilt back 115 degrees, rotate counterclockwise 60 degrees, open gripper.",
+    "move back 112 cm, move up 29 cm, move left 151 cm, tilt left 130 degrees, tilt back 115 degrees, rotate counterclockwise 210 degrees, open gripper.",
+    "move back 89 cm, move down 48 cm, move left 116 cm, tilt left 175 degrees, tilt back 95 degrees, rotate counterclockwise 330 degrees, open gripper.",
+    "move back 134 cm, move up 38 cm, move right 42 cm, tilt left 85 degrees, tilt back 100 degrees, rotate counterclockwise 175 degrees, open gripper.",
+    "move back 150 cm, move up 232 cm, move left 137 cm, tilt left 55 degrees, tilt back 20 degrees, rotate counterclockwise 75 degrees, open gripper.",
+    "move back 103 cm, move up 53 cm, move left 204 cm, tilt left 130 degrees, rotate counterclockwise 5 degrees, open gripper.",
     "move forward 58 cm, move up 108 cm, move left 46 cm, tilt left 135 degrees, tilt back 55 degrees, rotate clockwise 10 degrees, open gripper.",
     // The last frame: its translation and rotation are masked (no next state), the gripper is not.
     "open gripper.",
@@ -75,12 +75,13 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         "--json",
     ]))
     .unwrap();
-    assert_eq!(summary["frames"], 144);
+    assert_eq!(summary["frames"], 174);
     for d in [
         "bridge_orig",
         "fractal20220817_data",
         "droid",
         "robocoin_cobot_magic",
+        "mcap_example",
     ] {
         let report = oxemix::validate::validate(&corpus.join(d));
         assert!(report.problems.is_empty(), "{d}: {:?}", report.problems);
@@ -170,8 +171,8 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
     let text = strings(&bridge, 0, "annotation.action_text");
     assert_eq!(
         text[7],
-        // roll 135.4 -> 140 (135 at the 5-degree step), pitch 1.0 -> 0, yaw 7.4 -> 10 (5 before)
-        "move back 111 cm, move up 53 cm, move left 205 cm, tilt left 140 degrees, rotate counterclockwise 10 degrees, open gripper."
+        // roll 132.1 -> 130, pitch 1.0 -> 0, yaw 7.4 -> 10 (5 at the 5-degree step)
+        "move back 103 cm, move up 53 cm, move left 204 cm, tilt left 130 degrees, rotate counterclockwise 10 degrees, open gripper."
     );
     assert_eq!(strings(&bridge, 0, "annotation.action_int")[9], "1000");
     let report = oxemix::validate::validate(&bridge);
