@@ -379,3 +379,61 @@ fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
         assert_eq!((cam.height, cam.width, cam.frames()), (48, 64, 10));
     }
 }
+
+/// Copies an MCAP recording, leaving out the messages `drop` picks.
+fn copy_mcap_without(from: &Path, to: &Path, drop: impl Fn(&str, u64) -> bool) {
+    let bytes = std::fs::read(from).unwrap();
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(to).unwrap())).unwrap();
+    let mut channels = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if drop(&m.channel.topic, m.log_time) {
+            continue;
+        }
+        let id = *channels.entry(m.channel.topic.clone()).or_insert_with(|| {
+            let s = m.channel.schema.as_ref().unwrap();
+            let schema = w.add_schema(&s.name, &s.encoding, &s.data).unwrap();
+            w.add_channel(
+                schema,
+                &m.channel.topic,
+                &m.channel.message_encoding,
+                &Default::default(),
+            )
+            .unwrap()
+        });
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: m.sequence,
+            log_time: m.log_time,
+            publish_time: m.publish_time,
+        };
+        w.write_to_known_channel(&header, &m.data).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn a_topic_that_falls_silent_refuses_its_recording_rather_than_holding_a_stale_value() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("recordings");
+    std::fs::create_dir_all(&data).unwrap();
+    let fixtures = repo().join("tests/fixtures/mcap");
+    std::fs::copy(fixtures.join("robot_zstd.mcap"), data.join("a.mcap")).unwrap();
+    // No /gripper message for a second in the middle: more than 3 frames at 5 fps.
+    let t0: u64 = 1_700_000_000_000_000_000;
+    copy_mcap_without(
+        &fixtures.join("robot_zstd.mcap"),
+        &data.join("b.mcap"),
+        |topic, t| topic == "/gripper" && t > t0 + 500_000_000 && t < t0 + 1_500_000_000,
+    );
+    let mixture = one_dataset_mixture(dir.path(), "mcap_example.toml", &data);
+    let out = dir.path().join("corpus");
+    let summary = build(&mixture, None, &out, false);
+    assert_eq!((summary.episodes, summary.quarantined), (1, 1));
+    let q = std::fs::read_to_string(out.join("mcap_example/meta/oxemix_quarantine.jsonl")).unwrap();
+    assert!(
+        q.contains("b.mcap") && q.contains("/gripper has no message in the 0.600 s before frame"),
+        "{q}"
+    );
+}
