@@ -198,6 +198,29 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         strings(&bridge, 0, "annotation.action_text")[9],
         "open gripper."
     );
+    // Each dataset's own statistics instead of the corpus's: recorded, and they are the
+    // dataset's valid-action quantiles.
+    oxemix(&[
+        "verbalize",
+        "--corpus",
+        corpus.to_str().unwrap(),
+        "--stats",
+        "dataset",
+    ]);
+    let prov: Value =
+        serde_json::from_str(&std::fs::read_to_string(bridge.join("meta/oxemix.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["verbalize"]["options"]["stats"], "dataset");
+    let acc = oxemix::stats::DatasetAccumulators::load(&bridge).unwrap();
+    let valid = &acc.numeric["action@valid"];
+    let (mm, h) = (&valid.moments[7], &valid.histograms[7]);
+    assert_eq!(
+        prov["verbalize"]["q01"][7].as_f64().unwrap(),
+        h.quantile(0.01, mm.min, mm.max)
+    );
+    assert_ne!(prov["verbalize"]["q01"][7], m["stats"]["action"]["q01"][7]);
+    let report = oxemix::validate::validate(&bridge);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
     // The videos were linked, never rewritten.
     for (k, v) in tree(&corpus) {
         if k.ends_with(".mp4") {
