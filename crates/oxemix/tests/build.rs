@@ -8,38 +8,16 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::Duration;
 
-use common::{copy_dir, files, tree};
+use common::{copy_dir, files, ok, repo, run_oxemix as oxemix, tree};
 use ingest::lerobot::LeRobotDataset;
 use oxemix::stats::exact_quantile;
 use serde_json::Value;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 fn sample() -> PathBuf {
     repo().join("manifests/sample.toml")
-}
-
-fn oxemix(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_oxemix"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-/// The standard output of a command that must succeed.
-fn ok(out: Output) -> String {
-    assert!(
-        out.status.success(),
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 fn build(out: &Path, extra: &[&str]) -> String {

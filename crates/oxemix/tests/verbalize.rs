@@ -8,24 +8,13 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-use common::{copy_dir, tree};
+use common::{copy_dir, ok, run_oxemix, tree};
 use ingest::lerobot::LeRobotDataset;
 use serde_json::Value;
 
 fn oxemix(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_oxemix"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    ok(run_oxemix(args))
 }
 
 fn built_sample(dir: &Path) -> PathBuf {
@@ -306,10 +295,7 @@ fn parse_turns_either_form_back_into_numbers() {
             && (n(1) - 0.999).abs() < 1e-12
             && (n(2) - 0.001).abs() < 1e-12
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_oxemix"))
-        .args(["verbalize", "--parse", "move sideways 3 cm."])
-        .output()
-        .unwrap();
+    let out = run_oxemix(&["verbalize", "--parse", "move sideways 3 cm."]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("move sideways 3 cm"));
 }

@@ -1,6 +1,6 @@
-//! ROS 2 recordings in MCAP (chunked or not; zstd, lz4 or uncompressed chunks, every chunk's CRC
-//! checked): a file's topics and rates, and its messages of the types oxemix
-//! maps decoded from CDR: `sensor_msgs/msg/JointState`, `geometry_msgs/msg/PoseStamped`,
+//! ROS 2 recordings in MCAP (chunked or not; zstd, lz4 or uncompressed chunks; an uncompressed
+//! chunk's CRC is checked, a corrupted compressed one fails in its decompressor): a file's
+//! topics and rates, and its messages of the types oxemix maps decoded from CDR: `sensor_msgs/msg/JointState`, `geometry_msgs/msg/PoseStamped`,
 //! `sensor_msgs/msg/CompressedImage`, `std_msgs/msg/Float32`. Messages of other types are
 //! counted and left alone.
 //!
@@ -145,14 +145,24 @@ pub fn decode(schema: &str, data: &[u8]) -> Option<Result<Stamped, String>> {
     })
 }
 
-/// Checks the CRC of every uncompressed chunk (compressed ones are checked by their
-/// decompressor, which fails on corrupted input, and by the CRC when `mcap` validates it).
-fn check_chunk_crcs(path: &Path, buf: &[u8]) -> Result<(), McapError> {
-    let fail = |place: String, reason: String| McapError {
+/// An error at `place` in the file at `path`.
+fn err_at(path: &Path) -> impl Fn(String, String) -> McapError + '_ {
+    move |place, reason| McapError {
         path: path.to_path_buf(),
         place,
         reason,
-    };
+    }
+}
+
+/// The message records of a file's bytes, in file order.
+fn messages<'a>(path: &Path, buf: &'a [u8]) -> Result<mcap::MessageStream<'a>, McapError> {
+    mcap::MessageStream::new(buf).map_err(|e| err_at(path)("header".into(), e.to_string()))
+}
+
+/// Checks the CRC of every uncompressed chunk (corruption in a compressed one makes its
+/// decompressor fail; the `mcap` crate's own CRC option did not catch a flipped byte).
+fn check_chunk_crcs(path: &Path, buf: &[u8]) -> Result<(), McapError> {
+    let fail = err_at(path);
     let reader =
         mcap::read::LinearReader::new(buf).map_err(|e| fail("header".into(), e.to_string()))?;
     for (i, rec) in reader.enumerate() {
@@ -195,13 +205,8 @@ fn read_file(path: &Path) -> Result<Vec<u8>, McapError> {
 pub fn read_messages(path: &Path) -> Result<Vec<Message>, McapError> {
     let buf = read_file(path)?;
     check_chunk_crcs(path, &buf)?;
-    let fail = |place: String, reason: String| McapError {
-        path: path.to_path_buf(),
-        place,
-        reason,
-    };
-    let stream =
-        mcap::MessageStream::new(&buf).map_err(|e| fail("header".into(), e.to_string()))?;
+    let fail = err_at(path);
+    let stream = messages(path, &buf)?;
     let mut out = Vec::new();
     let mut last_stamp: BTreeMap<String, u64> = BTreeMap::new();
     for (i, m) in stream.enumerate() {
@@ -239,13 +244,8 @@ pub fn read_messages(path: &Path) -> Result<Vec<Message>, McapError> {
 /// A file's topics with their schemas, counts and rates (from reading every message record).
 pub fn summarize(path: &Path) -> Result<Vec<TopicSummary>, McapError> {
     let buf = read_file(path)?;
-    let fail = |place: String, reason: String| McapError {
-        path: path.to_path_buf(),
-        place,
-        reason,
-    };
-    let stream =
-        mcap::MessageStream::new(&buf).map_err(|e| fail("header".into(), e.to_string()))?;
+    let fail = err_at(path);
+    let stream = messages(path, &buf)?;
     let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
     for (i, m) in stream.enumerate() {
         let m = m.map_err(|e| fail(format!("record after message {i}"), e.to_string()))?;
