@@ -14,6 +14,7 @@
 //! ```
 
 pub mod episode;
+pub mod files;
 pub mod lerobot;
 pub mod mcap;
 pub mod rlds;

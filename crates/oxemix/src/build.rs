@@ -35,6 +35,8 @@ use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use video::FrameRate;
 
+use ingest::files::{WriterLock, LOCK_FILE};
+
 use crate::lerobot_writer::{
     encode_cameras, write_atomic, CameraStats, DatasetSpec, EncodedCamera, LeRobotWriter,
     WriteError, WriterOptions,
@@ -51,6 +53,8 @@ pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
 /// The corpus manifest at the root of a corpus.
 pub const CORPUS_MANIFEST: &str = "oxemix.json";
 const WORK_DIR: &str = ".oxemix";
+/// The smallest TFRecord record: 8 bytes of length, 4 of its CRC, no data, 4 of the data's CRC.
+const MIN_TFRECORD_BYTES: u64 = 16;
 /// Gripper slots (left, right): binary, left out of normalisation.
 pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
 
@@ -71,6 +75,49 @@ pub enum BuildError {
     Strict { origin: String, reason: String },
     #[error("{0}")]
     Plan(String),
+    #[error(transparent)]
+    Files(#[from] ingest::files::FilesError),
+    /// The machine failed, not the data: nothing was quarantined for it.
+    #[error("{context}{error}\n  the machine failed, not the data (a full disk, no memory or a failing device): nothing was quarantined; free space or memory, then run the same command with --resume")]
+    Resource {
+        context: String,
+        error: Box<BuildError>,
+    },
+}
+
+impl BuildError {
+    /// Whether the machine failed (a full disk, no memory, a failing device) rather than the data;
+    /// see [`ingest::files::is_resource_errno`].
+    pub fn is_resource(&self) -> bool {
+        match self {
+            BuildError::Write(w) => w.is_resource(),
+            BuildError::Files(ingest::files::FilesError::Io { source, .. }) => {
+                ingest::files::is_resource_error(source)
+            }
+            BuildError::Resource { .. } => true,
+            _ => false,
+        }
+    }
+
+    /// The error, said to be the machine's when it is, so the user frees space and resumes
+    /// instead of looking for bad data.
+    pub(crate) fn blame_resources(self) -> BuildError {
+        match self {
+            e @ BuildError::Resource { .. } => e,
+            e if e.is_resource() => BuildError::Resource {
+                context: String::new(),
+                error: Box::new(e),
+            },
+            e => e,
+        }
+    }
+}
+
+fn files_io(path: &Path, source: std::io::Error) -> BuildError {
+    BuildError::Files(ingest::files::FilesError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 pub(crate) fn io_err(path: &Path, e: impl ToString) -> BuildError {
@@ -226,9 +273,12 @@ enum Work {
         index_in_file: usize,
         bytes: Vec<u8>,
     },
+    /// Episode `episode` (with `through`, episodes `episode..through`: the rest of a file that
+    /// cannot be read, one quarantine entry for them all) cannot be read.
     Unreadable {
         source: usize,
         episode: u64,
+        through: Option<u64>,
         origin: String,
         reason: String,
     },
@@ -255,6 +305,32 @@ impl Work {
 
 fn part_dir(parts: &Path, dataset: &str, episode: u64) -> PathBuf {
     parts.join(dataset).join(format!("{episode:010}"))
+}
+
+/// The part of a run of unreadable episodes `from..through` (one quarantine entry).
+fn range_dir(parts: &Path, dataset: &str, from: u64, through: u64) -> PathBuf {
+    parts
+        .join(dataset)
+        .join(format!("{from:010}-{through:010}"))
+}
+
+/// The finished runs of unreadable episodes of a dataset's parts, as `(from, through)`.
+fn finished_ranges(parts: &Path, dataset: &str) -> Vec<(u64, u64)> {
+    let dir = parts.join(dataset);
+    let Ok(rd) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    let mut out: Vec<(u64, u64)> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let (a, b) = name.split_once('-')?;
+            let range = (a.parse().ok()?, b.parse().ok()?);
+            e.path().join("part.json").is_file().then_some(range)
+        })
+        .collect();
+    out.sort_unstable();
+    out
 }
 
 /// The records of one shard file that fall in `range` and are not prepared yet, in order; after
@@ -307,20 +383,28 @@ impl<'a> FileWork<'a> {
         w
     }
 
+    /// Everything from `from` on cannot be read: one work item per run of episodes not yet done
+    /// (one quarantine entry each, however many episodes the metadata declared).
     fn give_up(&mut self, from: u64, reason: String) {
-        let rest: Vec<Work> = (from.max(self.lo)..self.hi)
-            .filter(|&e| !(self.done)(e))
-            .map(|e| Work::Unreadable {
+        let mut rest: Vec<Work> = Vec::new();
+        let mut e = from.max(self.lo);
+        while e < self.hi {
+            if (self.done)(e) {
+                e += 1;
+                continue;
+            }
+            let start = e;
+            while e < self.hi && !(self.done)(e) {
+                e += 1;
+            }
+            rest.push(Work::Unreadable {
                 source: self.source,
-                episode: e,
-                origin: format!(
-                    "{} (episode {} of the file)",
-                    self.file.display(),
-                    e - self.first
-                ),
+                episode: start,
+                through: Some(e),
+                origin: self.file.display().to_string(),
                 reason: reason.clone(),
-            })
-            .collect();
+            });
+        }
         self.rest = Some(rest.into_iter());
     }
 }
@@ -338,7 +422,9 @@ impl Iterator for FileWork<'_> {
             }
             let Some((i, rec)) = self.reader.as_mut().and_then(|r| r.next()) else {
                 let reason = format!(
-                    "the file ends after {} records; dataset_info.json lists {}",
+                    "declared {}, found {}: the file ends after {} records; dataset_info.json lists {}",
+                    self.count,
+                    self.next - self.first,
                     self.next - self.first,
                     self.count
                 );
@@ -362,6 +448,7 @@ impl Iterator for FileWork<'_> {
                 Err(err) if err.recoverable() => Work::Unreadable {
                     source: self.source,
                     episode: e,
+                    through: None,
                     origin: format!("{} (episode {i} of the file)", self.file.display()),
                     reason: err.to_string(),
                 },
@@ -410,7 +497,7 @@ fn write_part(
     let data = dir.join("data.bin");
     File::create(&data)
         .and_then(|mut f| f.write_all(&bin).and_then(|_| f.sync_all()))
-        .map_err(|e| io_err(&data, e))?;
+        .map_err(|e| files_io(&data, e))?;
     let cams: Vec<Value> = cameras
         .iter()
         .map(|c| {
@@ -432,16 +519,18 @@ fn write_part(
 }
 
 fn write_quarantined(
+    out: &Path,
     dir: &Path,
-    episode: u64,
+    (episode, through): (u64, Option<u64>),
     origin: &str,
     reason: &str,
 ) -> Result<(), BuildError> {
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    }
-    let part =
+    ingest::files::remove_dir_within(out, dir)?;
+    let mut part =
         json!({"episode": episode, "status": "quarantined", "origin": origin, "reason": reason});
+    if let Some(t) = through {
+        part["through"] = json!(t);
+    }
     write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
     Ok(())
 }
@@ -646,7 +735,7 @@ pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
     let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
     let qpath = root.join(QUARANTINE_PATH);
     let quarantined = match std::fs::read_to_string(&qpath) {
-        Ok(t) => t.lines().filter(|l| !l.trim().is_empty()).count() as u64,
+        Ok(t) => quarantined_episodes(&t),
         Err(_) => 0,
     };
     Ok(Assembled {
@@ -657,12 +746,50 @@ pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
     })
 }
 
+/// How many episodes a quarantine list covers: one per line, or `through - episode` for a line
+/// that stands for a run of unreadable episodes.
+pub(crate) fn quarantined_episodes(text: &str) -> u64 {
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
+            match (v["episode"].as_u64(), v["through"].as_u64()) {
+                (Some(a), Some(b)) if b > a => b - a,
+                _ => 1,
+            }
+        })
+        .sum()
+}
+
+/// Joins two adjacent lines that stand for one run of unreadable episodes of one file (a run a
+/// shard boundary cut in two), so merged shards list what one build lists.
+pub(crate) fn coalesce_runs(lines: Vec<Value>) -> Vec<Value> {
+    let mut out: Vec<Value> = Vec::with_capacity(lines.len());
+    let end = |v: &Value| {
+        v["through"]
+            .as_u64()
+            .or(v["episode"].as_u64().map(|e| e + 1))
+    };
+    for l in lines {
+        if let Some(prev) = out.last_mut() {
+            let run = |v: &Value| v.get("through").is_some();
+            let same = prev["origin"] == l["origin"] && run(prev) && run(&l);
+            if same && prev["reason"] == l["reason"] && end(prev) == l["episode"].as_u64() {
+                prev["through"] = l["through"].clone();
+                continue;
+            }
+        }
+        out.push(l);
+    }
+    out
+}
+
 pub(crate) fn write_quarantine_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
     if lines.is_empty() {
         return Ok(());
     }
     let mut text = String::new();
-    for l in lines {
+    for l in &coalesce_runs(lines.to_vec()) {
         text.push_str(&l.to_string());
         text.push('\n');
     }
@@ -681,18 +808,37 @@ fn assemble(
     if root.join("meta/info.json").is_file() {
         return read_assembled(&root);
     }
-    if root.exists() {
-        std::fs::remove_dir_all(&root).map_err(|e| io_err(&root, e))?;
-    }
+    ingest::files::remove_dir_within(out, &root)?;
     let m = &entry.manifest;
     let mut writer: Option<LeRobotWriter> = None;
     let mut quarantine = Vec::new();
+    let mut quarantined = 0u64;
     let mut valid = NumericAccumulator::default();
-    for e in source.range.0..source.range.1 {
-        let dir = part_dir(parts, &entry.name, e);
+    let ranges = finished_ranges(parts, &entry.name);
+    let mut e = source.range.0;
+    while e < source.range.1 {
+        let (dir, next) = match ranges.iter().find(|&&(a, _)| a == e) {
+            Some(&(a, b)) => (range_dir(parts, &entry.name, a, b), b),
+            None => (part_dir(parts, &entry.name, e), e + 1),
+        };
+        let this = e;
+        e = next;
         match read_part(&dir)? {
-            Part::Quarantined(q) => quarantine.push(q),
+            Part::Quarantined(q) => {
+                quarantined += next - this;
+                quarantine.push(q);
+            }
             Part::Ok { episode, cameras } => {
+                // An episode that does not fit the features its dataset's first episode set is
+                // skipped, not fatal (its shapes differ from every other episode's).
+                if let Some(w) = &writer {
+                    if let Err(err) = w.conform(&episode, &cameras) {
+                        quarantined += 1;
+                        quarantine.push(json!({"episode": this, "status": "quarantined",
+                            "origin": episode.origin, "reason": format!("{err} (the dataset's features are those of its first episode)")}));
+                        continue;
+                    }
+                }
                 if writer.is_none() {
                     let spec = spec_for(
                         &episode,
@@ -711,7 +857,6 @@ fn assemble(
             }
         }
     }
-    let quarantined = quarantine.len() as u64;
     let Some(mut writer) = writer else {
         return Ok(Assembled {
             episodes: 0,
@@ -724,10 +869,7 @@ fn assemble(
     writer.set_provenance(provenance(entry, &source.kind));
     writer.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = writer.finish()?;
-    let dir = parts.join(&entry.name);
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
-    }
+    ingest::files::remove_dir_within(out, &parts.join(&entry.name))?;
     Ok(Assembled {
         episodes: info.total_episodes,
         frames: info.total_frames,
@@ -899,6 +1041,60 @@ pub(crate) fn corpus_manifest(
     v
 }
 
+/// One dataset listed in a corpus manifest, its name and directory validated: `oxemix.json` is
+/// read back from disk, so a name in it is never trusted to be a plain directory entry.
+pub(crate) struct ListedDataset {
+    pub name: String,
+    /// `CORPUS/<path>`; `None` for a dataset with no episodes (the manifest's `path: null`).
+    pub root: Option<PathBuf>,
+    pub entry: Value,
+}
+
+/// The datasets of the corpus manifest `manifest` of `corpus`, in order. A name or path that is
+/// not a plain directory entry ([`ingest::files::EntryName`]) is an error naming the entry.
+pub(crate) fn listed_datasets(
+    corpus: &Path,
+    manifest: &Value,
+) -> Result<Vec<ListedDataset>, BuildError> {
+    let path = corpus.join(CORPUS_MANIFEST);
+    let list = manifest["datasets"]
+        .as_array()
+        .ok_or_else(|| io_err(&path, "no 'datasets' list"))?;
+    list.iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let bad = |reason: String| io_err(&path, format!("datasets[{i}]: {reason}"));
+            let name = d["name"].as_str().ok_or_else(|| bad("no 'name'".into()))?;
+            ingest::files::EntryName::new(name).map_err(|e| bad(format!("'name': {e}")))?;
+            let root = match &d["path"] {
+                Value::Null => None,
+                Value::String(p) => {
+                    let p = ingest::files::EntryName::new(p)
+                        .map_err(|e| bad(format!("'path': {e}")))?;
+                    Some(corpus.join(p.as_str()))
+                }
+                other => return Err(bad(format!("'path' is {other}, not a string"))),
+            };
+            Ok(ListedDataset {
+                name: name.to_string(),
+                root,
+                entry: d.clone(),
+            })
+        })
+        .collect()
+}
+
+/// One writer at a time on a corpus: `verbalize`, `latents` and `merge` hold the lock file that
+/// `build` holds in its work directory (`CORPUS/.oxemix/.oxemix.lock`) while they write, and
+/// refuse to start while another process holds it. Releasing it leaves the corpus's files as
+/// they were.
+pub(crate) fn lock_corpus(corpus: &Path, what: &str) -> Result<WriterLock, BuildError> {
+    Ok(WriterLock::acquire(
+        &corpus.join(WORK_DIR).join(LOCK_FILE),
+        what,
+    )?)
+}
+
 /// What a work directory was started for; a resume must match it.
 fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
     let enc = &opts.writer.encoder;
@@ -1004,11 +1200,32 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
         ));
     }
     let paths = rlds.shards(&entry.split)?;
+    let info_path = entry.data.join("dataset_info.json");
     let mut files = Vec::new();
-    let mut first = 0;
+    let mut first: u64 = 0;
     for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
+        // A declared count is believed only as far as the file could hold it.
+        if let Ok(meta) = std::fs::metadata(&p) {
+            let most = meta.len() / MIN_TFRECORD_BYTES;
+            if n > most {
+                return Err(io_err(
+                    &info_path,
+                    format!(
+                        "split '{}': shardLengths declares {n} records for {}, whose {} bytes hold at most {most}",
+                        entry.split,
+                        p.display(),
+                        meta.len()
+                    ),
+                ));
+            }
+        }
         files.push((p, first, n));
-        first += n;
+        first = first.checked_add(n).ok_or_else(|| {
+            io_err(
+                &info_path,
+                format!("split '{}': shardLengths overflow", entry.split),
+            )
+        })?;
     }
     Ok((SourceData::Rlds { rlds, files }, first))
 }
@@ -1052,6 +1269,15 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let key = plan_key(&mixture, opts);
     let plan_path = work.join("build.json");
     if out.join(CORPUS_MANIFEST).is_file() {
+        if opts.resume {
+            return finished_summary(out, opts.shard, start);
+        }
+        return Err(io_err(out, "already holds a finished corpus (oxemix.json)"));
+    }
+    let lock = lock_corpus(out, "this corpus (a build)")?;
+    if out.join(CORPUS_MANIFEST).is_file() {
+        // Another build finished while this one waited to start.
+        lock.release()?;
         if opts.resume {
             return finished_summary(out, opts.shard, start);
         }
@@ -1109,7 +1335,21 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     overall.set_prefix("all (prepare)");
 
     // Stage 1: prepare every episode not yet prepared, in parallel.
-    let done = |name: &str, e: u64| part_dir(&parts, name, e).join("part.json").is_file();
+    let ranges: BTreeMap<&str, Vec<(u64, u64)>> = sources
+        .iter()
+        .map(|s| {
+            (
+                s.entry.name.as_str(),
+                finished_ranges(&parts, &s.entry.name),
+            )
+        })
+        .collect();
+    let done = |name: &str, e: u64| {
+        part_dir(&parts, name, e).join("part.json").is_file()
+            || ranges
+                .get(name)
+                .is_some_and(|r| r.iter().any(|&(a, b)| a <= e && e < b))
+    };
     for (s, src) in sources.iter().enumerate() {
         let already = (src.range.0..src.range.1)
             .filter(|&e| done(&src.entry.name, e))
@@ -1151,26 +1391,40 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let prepare = |item: Work| -> Result<(), BuildError> {
         let (s, e) = item.place();
         let src = &sources[s];
-        let dir = part_dir(&parts, &src.entry.name, e);
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
-        }
-        std::fs::create_dir_all(&dir).map_err(|err| io_err(&dir, err))?;
+        let through = match &item {
+            Work::Unreadable { through, .. } => *through,
+            _ => None,
+        };
+        let dir = match through {
+            Some(t) if t > e + 1 => range_dir(&parts, &src.entry.name, e, t),
+            _ => part_dir(&parts, &src.entry.name, e),
+        };
+        ingest::files::remove_dir_within(out, &dir)?;
+        ingest::files::create_dir_durably(&dir)?;
         type Outcome = Result<u64, (String, String)>;
         let finish =
             |mapped: Result<Episode, String>, origin: String| -> Result<Outcome, BuildError> {
-                match mapped {
-                    Err(reason) => Ok(Err((origin, reason))),
-                    Ok(ep) => match ep.check().map_err(|err| err.reason).and_then(|_| {
-                        encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder)
-                            .map_err(|err| err.to_string())
-                    }) {
-                        Err(reason) => Ok(Err((origin, reason))),
-                        Ok(cameras) => {
-                            write_part(&dir, e, &ep, &cameras)?;
-                            Ok(Ok(ep.length as u64))
-                        }
-                    },
+                let ep = match mapped {
+                    Err(reason) => return Ok(Err((origin, reason))),
+                    Ok(ep) => ep,
+                };
+                if let Err(err) = ep.check() {
+                    return Ok(Err((origin, err.reason)));
+                }
+                match encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder) {
+                    // A full disk or no memory is not the episode's fault: stop, keep nothing.
+                    Err(error) if error.is_resource() => {
+                        let _ = ingest::files::remove_dir_within(out, &dir);
+                        Err(BuildError::Resource {
+                            context: format!("{origin}: "),
+                            error: Box::new(BuildError::Write(error)),
+                        })
+                    }
+                    Err(err) => Ok(Err((origin, err.to_string()))),
+                    Ok(cameras) => {
+                        write_part(&dir, e, &ep, &cameras)?;
+                        Ok(Ok(ep.length as u64))
+                    }
                 }
             };
         let outcome: Outcome = match item {
@@ -1230,11 +1484,11 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
             }
             Err((origin, reason)) => {
                 if opts.strict {
-                    let _ = std::fs::remove_dir_all(&dir);
+                    let _ = ingest::files::remove_dir_within(out, &dir);
                     return Err(BuildError::Strict { origin, reason });
                 }
                 multi.suspend(|| eprintln!("quarantined {origin}: {reason}"));
-                write_quarantined(&dir, e, &origin, &reason)?;
+                write_quarantined(out, &dir, (e, through), &origin, &reason)?;
             }
         }
         prepared_now.fetch_add(1, Ordering::Relaxed);
@@ -1242,7 +1496,10 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         overall.inc(1);
         Ok(())
     };
-    work_items.par_bridge().try_for_each(prepare)?;
+    work_items
+        .par_bridge()
+        .try_for_each(prepare)
+        .map_err(BuildError::blame_resources)?;
 
     // Stage 2: assemble each dataset from its parts, in episode order.
     overall.set_prefix("all (assemble)");
@@ -1255,7 +1512,8 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
             bars[s].finish_with_message("done");
             a
         })
-        .collect::<Result<_, _>>()?;
+        .collect::<Result<_, _>>()
+        .map_err(BuildError::blame_resources)?;
     overall.finish_and_clear();
     for b in &bars {
         b.finish_and_clear();
@@ -1272,8 +1530,11 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let shard = (opts.shard.count > 1).then_some(opts.shard);
     let manifest = corpus_manifest(&head, &rows, &assembled, shard);
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
-    write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;
-    std::fs::remove_dir_all(&work).map_err(|e| io_err(&work, e))?;
+    write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())
+        .map_err(|e| BuildError::from(e).blame_resources())?;
+    ingest::files::remove_dir_within(out, &work)?;
+    ingest::files::sync_dir(out)?;
+    lock.release()?;
 
     let seconds = start.elapsed().as_secs_f64();
     let datasets = dataset_summaries(&rows, &assembled);

@@ -224,6 +224,7 @@ struct Listed {
 }
 
 fn dataset_latents(
+    corpus: &Path,
     name: &str,
     root: &Path,
     enc: &Encoder,
@@ -254,10 +255,8 @@ fn dataset_latents(
         ));
     }
     let partial = root.join("latents.partial");
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(|e| io_err(&partial, e))?;
-    }
-    std::fs::create_dir_all(&partial).map_err(|e| io_err(&partial, e))?;
+    ingest::files::remove_dir_within(corpus, &partial)?;
+    ingest::files::create_dir_durably(&partial)?;
     let mut w = Writer {
         enc,
         o,
@@ -393,10 +392,9 @@ fn dataset_latents(
             .map_err(|e| io_err(&partial, e))?
             .as_bytes(),
     )?;
-    if done.exists() {
-        std::fs::remove_dir_all(&done).map_err(|e| io_err(&done, e))?;
-    }
-    std::fs::rename(&partial, &done).map_err(|e| io_err(&done, e))?;
+    ingest::files::sync_tree(&partial)?;
+    ingest::files::remove_dir_within(corpus, &done)?;
+    ingest::files::rename_durably(&partial, &done)?;
     Ok(DatasetLatents {
         name: name.into(),
         frames,
@@ -430,18 +428,11 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
     let text = std::fs::read_to_string(&mpath)
         .map_err(|e| io_err(&mpath, format!("not a finished corpus: {e}")))?;
     let manifest: Value = serde_json::from_str(&text).map_err(|e| io_err(&mpath, e))?;
-    let datasets: Vec<(String, PathBuf, u64)> = manifest["datasets"]
-        .as_array()
-        .ok_or_else(|| io_err(&mpath, "no 'datasets' list"))?
-        .iter()
-        .filter_map(|d| {
-            Some((
-                d["name"].as_str()?.to_string(),
-                o.corpus.join(d["path"].as_str()?),
-                d["episodes"].as_u64()?,
-            ))
-        })
-        .collect();
+    let datasets: Vec<(String, PathBuf, u64)> =
+        crate::build::listed_datasets(&o.corpus, &manifest)?
+            .into_iter()
+            .filter_map(|d| Some((d.name, d.root?, d.entry["episodes"].as_u64()?)))
+            .collect();
     let bar = ProgressBar::with_draw_target(
         Some(datasets.iter().map(|d| d.2).sum()),
         if o.progress {
@@ -455,10 +446,20 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
             .expect("static template")
             .progress_chars("=> "),
     );
+    let lock = crate::build::lock_corpus(&o.corpus, "this corpus (latents)")?;
     let mut out = Vec::new();
     for (name, root, _) in &datasets {
-        out.push(dataset_latents(name, root, &enc, o, &weights_hash, &bar)?);
+        out.push(dataset_latents(
+            &o.corpus,
+            name,
+            root,
+            &enc,
+            o,
+            &weights_hash,
+            &bar,
+        )?);
     }
+    lock.release()?;
     bar.finish_and_clear();
     let encoded: u64 = out.iter().map(|d| d.encoded).sum();
     let seconds = start.elapsed().as_secs_f64();

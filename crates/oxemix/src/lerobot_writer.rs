@@ -12,7 +12,7 @@
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -45,6 +45,42 @@ pub enum WriteError {
     Episode { origin: String, reason: String },
     #[error(transparent)]
     Video(#[from] video::VideoError),
+    #[error(transparent)]
+    Files(#[from] ingest::files::FilesError),
+}
+
+impl WriteError {
+    /// Whether the machine, not the data, failed: a full disk, no memory, a failing device (see
+    /// [`ingest::files::is_resource_errno`]). Such an error stops a build; it never quarantines.
+    pub fn is_resource(&self) -> bool {
+        match self {
+            WriteError::Files(ingest::files::FilesError::Io { source, .. }) => {
+                ingest::files::is_resource_error(source)
+            }
+            WriteError::Video(v) => v.errno().is_some_and(ingest::files::is_resource_errno),
+            _ => false,
+        }
+    }
+}
+
+/// A failed write of `path`: an error whose cause is an I/O error of the machine's (a full disk,
+/// no memory) keeps it, so [`WriteError::is_resource`] can tell; any other says its reason.
+fn write_err(path: &Path, e: impl std::error::Error + 'static) -> WriteError {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+    while let Some(c) = cause {
+        if let Some(errno) = c
+            .downcast_ref::<std::io::Error>()
+            .and_then(std::io::Error::raw_os_error)
+            .filter(|&n| ingest::files::is_resource_errno(n))
+        {
+            return WriteError::Files(ingest::files::FilesError::Io {
+                path: path.to_path_buf(),
+                source: std::io::Error::from_raw_os_error(errno),
+            });
+        }
+        cause = c.source();
+    }
+    file_err(path, e)
 }
 
 fn file_err(path: &Path, reason: impl ToString) -> WriteError {
@@ -158,8 +194,8 @@ impl OpenParquet {
     fn write_row_group(&mut self, batch: &RecordBatch) -> Result<(), WriteError> {
         self.writer
             .write(batch)
-            .map_err(|e| file_err(&self.partial, e))?;
-        self.writer.flush().map_err(|e| file_err(&self.partial, e))
+            .map_err(|e| write_err(&self.partial, e))?;
+        self.writer.flush().map_err(|e| write_err(&self.partial, e))
     }
 }
 
@@ -201,7 +237,7 @@ pub fn encode_cameras(
     fps: FrameRate,
     encoder: &EncoderConfig,
 ) -> Result<Vec<EncodedCamera>, WriteError> {
-    std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    ingest::files::create_dir_durably(dir)?;
     let mut out = Vec::new();
     for (key, cam) in &ep.images {
         if cam.frames() != ep.length {
@@ -304,28 +340,17 @@ fn next_file(chunk: u64, file: u64, chunks_size: u64) -> (u64, u64) {
     }
 }
 
-fn partial_of(target: &Path) -> PathBuf {
-    let mut s = target.as_os_str().to_owned();
-    s.push(".partial");
-    PathBuf::from(s)
-}
+use ingest::files::partial_of;
 
+/// Fsyncs `partial`, renames it to `target` and fsyncs the directory.
 fn commit(partial: &Path, target: &Path) -> Result<(), WriteError> {
-    std::fs::rename(partial, target)
-        .map_err(|e| file_err(target, format!("rename from .partial: {e}")))
+    Ok(ingest::files::commit(partial, target)?)
 }
 
-/// Writes `bytes` to `target` atomically (temporary file, then rename).
+/// Writes `bytes` to `target` atomically and durably (temporary file, fsync, rename, fsync of the
+/// directory).
 pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<(), WriteError> {
-    if let Some(dir) = target.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
-    }
-    let partial = partial_of(target);
-    let mut f = File::create(&partial).map_err(|e| file_err(&partial, e))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| file_err(&partial, e))?;
-    commit(&partial, target)
+    Ok(ingest::files::write_atomic(target, bytes)?)
 }
 
 fn arrow_type(dtype: Dtype) -> DataType {
@@ -434,7 +459,7 @@ impl LeRobotWriter {
             stats_keys.push(key.to_string());
             accumulators.push(Accumulator::Numeric(NumericAccumulator::default()));
         }
-        std::fs::create_dir_all(root.join("meta")).map_err(|e| file_err(root, e))?;
+        ingest::files::create_dir_durably(&root.join("meta"))?;
         let n_video = video_keys.len();
         Ok(LeRobotWriter {
             root: root.to_path_buf(),
@@ -510,7 +535,7 @@ impl LeRobotWriter {
         .map_err(|e| file_err(&self.root, e))?;
         let target = self.root.join(rel);
         let dir = target.parent().expect("templates have directories");
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        ingest::files::create_dir_durably(dir)?;
         let partial = partial_of(&target);
         Ok((target, partial))
     }
@@ -523,9 +548,9 @@ impl LeRobotWriter {
         schema: SchemaRef,
     ) -> Result<OpenParquet, WriteError> {
         let (target, partial) = self.staged_path(template, "", chunk, file)?;
-        let f = File::create(&partial).map_err(|e| file_err(&partial, e))?;
+        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
         let writer = ArrowWriter::try_new(f, schema, Some(Self::parquet_props()))
-            .map_err(|e| file_err(&partial, e))?;
+            .map_err(|e| write_err(&partial, e))?;
         Ok(OpenParquet {
             chunk,
             file,
@@ -539,14 +564,15 @@ impl LeRobotWriter {
         let file = open
             .writer
             .into_inner()
-            .map_err(|e| file_err(&open.partial, e))?;
-        file.sync_all().map_err(|e| file_err(&open.partial, e))?;
+            .map_err(|e| write_err(&open.partial, e))?;
+        file.sync_all().map_err(|e| write_err(&open.partial, e))?;
         commit(&open.partial, &open.target)
     }
 
     /// Checks an episode against the spec: every declared feature present with its shape, nothing
-    /// undeclared (LeRobot refuses undeclared columns).
-    fn conform(&self, ep: &Episode, cameras: &[EncodedCamera]) -> Result<(), WriteError> {
+    /// undeclared (LeRobot refuses undeclared columns). [`LeRobotWriter::append_episode`] checks
+    /// it too; a caller that would rather skip an episode than stop asks first.
+    pub fn conform(&self, ep: &Episode, cameras: &[EncodedCamera]) -> Result<(), WriteError> {
         let fail = |reason: String| WriteError::Episode {
             origin: ep.origin.clone(),
             reason,
@@ -1130,7 +1156,7 @@ impl LeRobotWriter {
         .map_err(|e| file_err(&self.root, e))?;
         let target = self.root.join("meta/tasks.parquet");
         let partial = partial_of(&target);
-        let f = File::create(&partial).map_err(|e| file_err(&partial, e))?;
+        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
         // pyarrow keeps the pandas metadata both inside ARROW:schema and as its own key; so do we,
         // for readers that look at only one of them.
         let props = WriterProperties::builder()
@@ -1141,9 +1167,9 @@ impl LeRobotWriter {
             )]))
             .build();
         let mut w = ArrowWriter::try_new(BufWriter::new(f), schema, Some(props))
-            .map_err(|e| file_err(&partial, e))?;
-        w.write(&batch).map_err(|e| file_err(&partial, e))?;
-        w.close().map_err(|e| file_err(&partial, e))?;
+            .map_err(|e| write_err(&partial, e))?;
+        w.write(&batch).map_err(|e| write_err(&partial, e))?;
+        w.close().map_err(|e| write_err(&partial, e))?;
         commit(&partial, &target)
     }
 

@@ -373,6 +373,8 @@ fn print_datasets(datasets: &[oxemix::build::DatasetSummary]) {
 }
 
 fn main() -> ExitCode {
+    // Before any thread: the codecs' environment is set once, here, and never again.
+    video::init_process();
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {

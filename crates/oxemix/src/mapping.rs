@@ -340,10 +340,21 @@ pub fn map_episode(
                 .get(&k.key)
                 .ok_or_else(|| fail(format!("no feature '{}'", k.key)))?;
             let strings: Vec<String> = match (&t.data, codepoints) {
+                // Parquet strings are UTF-8: an instruction that is not is refused, never mended.
                 (TfData::Bytes(b), false) => b
                     .iter()
-                    .map(|s| String::from_utf8_lossy(s).into_owned())
-                    .collect(),
+                    .enumerate()
+                    .map(|(i, s)| {
+                        String::from_utf8(s.clone()).map_err(|e| {
+                            let at = e.utf8_error().valid_up_to();
+                            let bad = &s[at..s.len().min(at + 4)];
+                            fail(format!(
+                                "'{}' step {i}: the instruction is not UTF-8 (bytes {bad:02x?} at byte {at})",
+                                k.key
+                            ))
+                        })
+                    })
+                    .collect::<Result<_, _>>()?,
                 (TfData::I64(cp), true) => {
                     let per: usize = t
                         .shape

@@ -46,6 +46,9 @@ fn read_corpus(root: &Path) -> Result<Input, BuildError> {
     let text = std::fs::read_to_string(&path)
         .map_err(|e| io_err(&path, format!("not a finished corpus: {e}")))?;
     let manifest: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    // Every name is joined onto the output and the inputs below: refuse any that is not a plain
+    // directory entry before anything is written.
+    crate::build::listed_datasets(root, &manifest)?;
     let shard = match manifest.get("shard") {
         Some(s) => serde_json::from_value(s.clone())
             .map_err(|e| io_err(&path, format!("'shard' is malformed: {e}")))?,
@@ -260,6 +263,20 @@ fn merge_dataset(
                     .ok_or_else(|| {
                         io_err(&src, format!("'{}' declares no known video.codec", f.key))
                     })?;
+                let dim = |d: usize| -> Result<u32, BuildError> {
+                    f.shape
+                        .get(d)
+                        .and_then(|&v| u32::try_from(v).ok())
+                        .ok_or_else(|| {
+                            io_err(
+                                &src.join("meta/info.json"),
+                                format!(
+                                    "'{}' has shape {:?}, not [height, width, 3]",
+                                    f.key, f.shape
+                                ),
+                            )
+                        })
+                };
                 encoded.push(EncodedCamera {
                     key: f.key.clone(),
                     piece: video::Piece {
@@ -268,8 +285,8 @@ fn merge_dataset(
                         frames: rec.length,
                     },
                     codec,
-                    height: f.shape[0] as u32,
-                    width: f.shape[1] as u32,
+                    height: dim(0)?,
+                    width: dim(1)?,
                     stats: CameraStats::Episode(cam_stats[c][i].clone()),
                 });
             }
@@ -362,12 +379,12 @@ pub fn merge(
             corpora.len()
         )));
     }
-    if out.exists()
-        && std::fs::read_dir(out)
-            .map_err(|e| io_err(out, e))?
-            .next()
-            .is_some()
-    {
+    let lock = crate::build::lock_corpus(out, "this corpus (a merge)")?;
+    let busy = std::fs::read_dir(out)
+        .map_err(|e| io_err(out, e))?
+        .filter_map(|e| e.ok())
+        .any(|e| e.file_name() != ".oxemix");
+    if busy {
         return Err(io_err(out, "is not empty"));
     }
     let head_json = &corpora[0].manifest;
@@ -401,6 +418,7 @@ pub fn merge(
     let manifest = corpus_manifest(&head, &rows, &assembled, None);
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
     crate::lerobot_writer::write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;
+    lock.release()?;
     let datasets = dataset_summaries(&rows, &assembled);
     Ok(MergeSummary {
         output: out.display().to_string(),

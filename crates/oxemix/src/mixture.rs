@@ -208,15 +208,11 @@ impl Mixture {
                 Some(n) => n.get_ref().clone(),
                 None => manifest.name.clone(),
             };
-            if name.is_empty()
-                || name.contains(['/', '\\'])
-                || name.starts_with('.')
-                || name == "oxemix.json"
-            {
+            if let Err(why) = ingest::files::EntryName::new(&name) {
                 let at = entry.name.as_ref().map(|n| n.span().start);
                 return Err(fail(
                     at.unwrap_or(entry.manifest.span().start),
-                    format!("'{name}' cannot name a dataset directory"),
+                    format!("'{name}' cannot name a dataset directory: {why}"),
                 ));
             }
             if datasets.iter().any(|d: &MixtureDataset| d.name == name) {

@@ -42,8 +42,9 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
     let mut datasets = Vec::new();
     let mut groups: Vec<(String, u64, f64)> = Vec::new();
     let mut quarantine = BTreeMap::new();
-    for d in v["datasets"].as_array().ok_or_else(|| bad("datasets"))? {
-        let name = d["name"].as_str().ok_or_else(|| bad("name"))?.to_string();
+    for listed in crate::build::listed_datasets(corpus, &v)? {
+        let d = &listed.entry;
+        let name = listed.name.clone();
         let group = match d["group"].as_str() {
             Some(g) if !g.is_empty() => g.to_string(),
             _ => "other".to_string(),
@@ -64,8 +65,8 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
             }
             None => groups.push((group, row.episodes, row.hours)),
         }
-        if let Some(dir) = d["path"].as_str() {
-            let q = corpus.join(dir).join(QUARANTINE_PATH);
+        if let Some(dir) = &listed.root {
+            let q = dir.join(QUARANTINE_PATH);
             if let Ok(text) = std::fs::read_to_string(&q) {
                 let examples: Vec<Value> = text
                     .lines()

@@ -28,7 +28,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use crate::build::{io_err, BuildError, CORPUS_MANIFEST, VALID_ACTION};
+use crate::build::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST, VALID_ACTION};
 use crate::lerobot_writer::{huggingface_features, write_atomic, LeRobotWriter};
 use crate::stats::DatasetAccumulators;
 use crate::verbalize::{
@@ -217,7 +217,7 @@ fn rewrite_data_file(
     }
     let f = writer.into_inner().map_err(|e| io_err(&partial, e))?;
     f.sync_all().map_err(|e| io_err(&partial, e))?;
-    std::fs::rename(&partial, dst).map_err(|e| io_err(dst, e))?;
+    ingest::files::rename_durably(&partial, dst)?;
     Ok(frames)
 }
 
@@ -231,32 +231,37 @@ fn link_tree(from: &Path, to: &Path, skip: &dyn Fn(&Path) -> bool) -> Result<(),
             link_tree(&src, &dst, skip)?;
         } else if !skip(&src) && std::fs::hard_link(&src, &dst).is_err() {
             std::fs::copy(&src, &dst).map_err(|e| io_err(&dst, e))?;
+            File::open(&dst)
+                .and_then(|f| f.sync_all())
+                .map_err(|e| io_err(&dst, e))?;
         }
     }
     Ok(())
 }
 
 /// Finishes a swap a killed run left half done, and clears the work directory.
-fn finish_swap(root: &Path, work: &Path) -> Result<(), BuildError> {
+fn finish_swap(corpus: &Path, root: &Path, work: &Path) -> Result<(), BuildError> {
+    use ingest::files::{check_within, remove_dir_within, rename_durably};
+    check_within(corpus, root)?;
     let (new, old) = (work.join("new"), work.join("old"));
     if work.join("staged").is_file() {
         if new.exists() {
             if root.exists() {
-                std::fs::rename(root, &old).map_err(|e| io_err(root, e))?;
+                ingest::files::sync_dir(root)?;
+                rename_durably(root, &old)?;
             }
-            std::fs::rename(&new, root).map_err(|e| io_err(&new, e))?;
+            rename_durably(&new, root)?;
         }
     } else if !root.exists() && old.exists() {
         // Not reachable through this module's own order of steps, but never lose a dataset.
-        std::fs::rename(&old, root).map_err(|e| io_err(&old, e))?;
+        rename_durably(&old, root)?;
     }
-    if work.exists() {
-        std::fs::remove_dir_all(work).map_err(|e| io_err(work, e))?;
-    }
+    remove_dir_within(corpus, work)?;
     Ok(())
 }
 
 fn verbalize_dataset(
+    corpus: &Path,
     name: &str,
     root: &Path,
     work: &Path,
@@ -264,7 +269,7 @@ fn verbalize_dataset(
     opts: &Options,
     bar: &ProgressBar,
 ) -> Result<DatasetVerbalized, BuildError> {
-    finish_swap(root, work)?;
+    finish_swap(corpus, root, work)?;
     let prov_path = root.join("meta/oxemix.json");
     let mut prov = read_json(&prov_path)?;
     let text = prov["physical_units"].as_bool().unwrap_or(false);
@@ -306,8 +311,10 @@ fn verbalize_dataset(
             .map_err(|e| io_err(&info_path, e))?
             .as_bytes(),
     )?;
+    // The new tree's links and directories must survive a power loss before the marker says so.
+    ingest::files::sync_tree(&new)?;
     write_atomic(&work.join("staged"), b"complete\n")?;
-    finish_swap(root, work)?;
+    finish_swap(corpus, root, work)?;
     Ok(DatasetVerbalized {
         name: name.to_string(),
         frames,
@@ -338,16 +345,9 @@ pub fn verbalize_corpus(
     let manifest_path = corpus.join(CORPUS_MANIFEST);
     let manifest = read_json(&manifest_path)?;
     let stats = &manifest["stats"]["action"];
-    let datasets: Vec<(String, PathBuf)> = manifest["datasets"]
-        .as_array()
-        .ok_or_else(|| io_err(&manifest_path, "no 'datasets' list"))?
-        .iter()
-        .filter_map(|d| {
-            Some((
-                d["name"].as_str()?.to_string(),
-                corpus.join(d["path"].as_str()?),
-            ))
-        })
+    let datasets: Vec<(String, PathBuf)> = listed_datasets(corpus, &manifest)?
+        .into_iter()
+        .filter_map(|d| Some((d.name, d.root?)))
         .collect();
     let total_files: usize = datasets
         .iter()
@@ -373,17 +373,16 @@ pub fn verbalize_corpus(
         .progress_chars("=> "),
     );
     let work = corpus.join(WORK_DIR);
+    let lock = crate::build::lock_corpus(corpus, "this corpus (verbalize)")?;
     let results: Vec<DatasetVerbalized> = datasets
         .par_iter()
         .map(|(name, root)| {
             let norm = norm_for(stats, root, opts.stats)?;
-            verbalize_dataset(name, root, &work.join(name), &norm, opts, &bar)
+            verbalize_dataset(corpus, name, root, &work.join(name), &norm, opts, &bar)
         })
         .collect::<Result<_, _>>()?;
     bar.finish_and_clear();
-    if work.exists() {
-        std::fs::remove_dir_all(&work).map_err(|e| io_err(&work, e))?;
-    }
+    ingest::files::remove_dir_within(corpus, &work)?;
     let mut m = manifest.clone();
     m["verbalize"] =
         json!({"options": opts, "chunk": CHUNK, "features": {"text": TEXT_KEY, "int": INT_KEY}});
@@ -395,6 +394,7 @@ pub fn verbalize_corpus(
                 .as_bytes(),
         )?;
     }
+    lock.release()?;
     let frames: u64 = results
         .iter()
         .filter(|d| !d.unchanged)

@@ -320,9 +320,19 @@ impl Corpus {
         let mut datasets = Vec::new();
         let mut shape: Option<(usize, usize, PathBuf)> = None;
         let mut missing = Vec::new();
-        for entry in listed {
-            let name = entry["name"].as_str().unwrap_or_default().to_string();
-            let root = options.corpus.join(entry["path"].as_str().unwrap_or(&name));
+        for (i, entry) in listed.iter().enumerate() {
+            // oxemix.json is read back from disk: its names must be plain directory entries.
+            let plain = |key: &str| -> Result<String, String> {
+                let v = entry[key].as_str().unwrap_or_default();
+                ingest::files::EntryName::new(v)
+                    .map(|n| n.as_str().to_string())
+                    .map_err(|e| err(&manifest_path, format!("datasets[{i}].{key}: {e}")))
+            };
+            let name = plain("name")?;
+            if entry["path"].is_null() {
+                continue;
+            }
+            let root = options.corpus.join(plain("path")?);
             let lat = root.join("latents");
             if !lat.join("meta.json").is_file() {
                 missing.push(name);

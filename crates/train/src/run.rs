@@ -158,9 +158,11 @@ fn checkpoint_name(step: u64) -> String {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+    ingest::files::write_atomic(path, bytes).map_err(|e| TrainError(e.to_string()))
+}
+
+fn files_err(e: ingest::files::FilesError) -> TrainError {
+    TrainError(e.to_string())
 }
 
 fn save_tensors(
@@ -180,7 +182,10 @@ pub fn latest_checkpoint(run: &Path) -> Result<(PathBuf, u64), TrainError> {
     let latest = run.join("latest");
     let name = std::fs::read_to_string(&latest)
         .map_err(|e| io(&latest, format!("{e} (no checkpoint yet?)")))?;
-    let dir = run.join("checkpoints").join(name.trim());
+    // `latest` is read back from disk: it must name a checkpoint, not a path.
+    let name = ingest::files::EntryName::new(name.trim())
+        .map_err(|e| io(&latest, format!("does not name a checkpoint: {e}")))?;
+    let dir = run.join("checkpoints").join(name.as_str());
     let state = dir.join("state.json");
     let text = std::fs::read_to_string(&state).map_err(|e| io(&state, e))?;
     let v: Value = serde_json::from_str(&text).map_err(|e| io(&state, format!("not JSON: {e}")))?;
@@ -198,18 +203,25 @@ fn save_checkpoint(
     let name = checkpoint_name(opt.step);
     let dir = base.join(&name);
     let tmp = base.join(format!("{name}.partial"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
-    save_tensors(model.params.tensors(), &tmp.join("model.safetensors"))?;
-    save_tensors(opt.state(), &tmp.join("optimizer.safetensors"))?;
+    ingest::files::remove_dir_within(run, &tmp).map_err(files_err)?;
+    ingest::files::create_dir_durably(&tmp).map_err(files_err)?;
+    for (tensors, file) in [
+        (model.params.tensors(), "model.safetensors"),
+        (opt.state(), "optimizer.safetensors"),
+    ] {
+        let path = tmp.join(file);
+        save_tensors(tensors, &path)?;
+        std::fs::File::open(&path)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| io(&path, e))?;
+    }
     let state = json!({"format": "oxemix-train-checkpoint/1", "step": opt.step, "paradigm": cfg.model.paradigm});
-    std::fs::write(
-        tmp.join("state.json"),
-        serde_json::to_vec_pretty(&state).map_err(|e| TrainError(e.to_string()))?,
-    )
-    .map_err(|e| io(&tmp, e))?;
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::rename(&tmp, &dir).map_err(|e| io(&dir, e))?;
+    write_atomic(
+        &tmp.join("state.json"),
+        &serde_json::to_vec_pretty(&state).map_err(|e| TrainError(e.to_string()))?,
+    )?;
+    ingest::files::remove_dir_within(run, &dir).map_err(files_err)?;
+    ingest::files::rename_durably(&tmp, &dir).map_err(files_err)?;
     write_atomic(&run.join("latest"), name.as_bytes())?;
     // Keep the newest `keep` checkpoints.
     let mut all: Vec<PathBuf> = std::fs::read_dir(&base)
@@ -224,7 +236,7 @@ fn save_checkpoint(
     all.sort();
     let drop = all.len().saturating_sub(cfg.keep.max(1));
     for p in &all[..drop] {
-        let _ = std::fs::remove_dir_all(p);
+        ingest::files::remove_dir_within(run, p).map_err(files_err)?;
     }
     Ok(dir)
 }
@@ -293,8 +305,25 @@ pub fn open_run(
         if config_path.exists() {
             return Err(io(run, "already holds a run (config.json): pass --resume to continue it, or choose another --out"));
         }
-        std::fs::create_dir_all(run.join("checkpoints")).map_err(|e| io(run, e))?;
-        let _ = std::fs::remove_file(run.join("metrics.jsonl"));
+        // A new run starts in a new or empty directory: nothing of someone else's is replaced.
+        let foreign: Vec<String> = match std::fs::read_dir(run) {
+            Ok(rd) => rd
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n != ingest::files::LOCK_FILE)
+                .collect(),
+            Err(_) => Vec::new(),
+        };
+        if !foreign.is_empty() {
+            return Err(io(
+                run,
+                format!(
+                    "is not empty ({}): a new run needs a new or empty --out",
+                    foreign.join(", ")
+                ),
+            ));
+        }
+        ingest::files::create_dir_durably(&run.join("checkpoints")).map_err(files_err)?;
         write_atomic(
             &config_path,
             &serde_json::to_vec_pretty(&config_json(cfg)?)
@@ -412,6 +441,8 @@ pub fn train(
             "batch, replicas and Euler steps must be at least 1".into(),
         ));
     }
+    let lock = ingest::files::WriterLock::acquire(&run.join(ingest::files::LOCK_FILE), "this run")
+        .map_err(files_err)?;
     let (model, mut opt) = open_run(run, cfg, resume, device)?;
     let first = opt.step;
     let eval_set = source.eval_samples()?;
@@ -481,6 +512,7 @@ pub fn train(
     }
     drop(rx);
     let _ = loader.join();
+    lock.release().map_err(files_err)?;
     let checkpoint = match checkpoint {
         Some(c) => c,
         None => latest_checkpoint(run)?.0,

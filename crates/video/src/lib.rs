@@ -43,6 +43,17 @@ pub enum VideoError {
 }
 
 impl VideoError {
+    /// The OS error number behind an FFmpeg failure (`AVERROR(ENOSPC)` gives `ENOSPC`), so a
+    /// caller can tell a full disk or no memory from a stream the codec refuses.
+    pub fn errno(&self) -> Option<i32> {
+        match self {
+            VideoError::Ffmpeg {
+                source: ffmpeg::Error::Other { errno },
+                ..
+            } => Some(*errno),
+            _ => None,
+        }
+    }
     fn ff<'a>(path: &'a Path, what: &'static str) -> impl FnOnce(ffmpeg::Error) -> VideoError + 'a {
         move |source| VideoError::Ffmpeg {
             path: path.to_path_buf(),
@@ -139,13 +150,22 @@ impl EncoderConfig {
     }
 }
 
+/// The process-wide settings the codecs read from the environment, set once at start-up: call it
+/// from `main` before any thread starts (the environment is not safe to change while another
+/// thread may read it, and FFmpeg and SVT-AV1 read it from the encoding threads). Today it
+/// quietens SVT-AV1, which otherwise prints its configuration at every encoder start
+/// (`SVT_LOG=1`, errors only, unless the user set it).
+pub fn init_process() {
+    if std::env::var_os("SVT_LOG").is_none() {
+        // SAFETY (and why it is safe only here): called before the process starts any thread.
+        std::env::set_var("SVT_LOG", "1");
+    }
+    init();
+}
+
 fn init() {
     static INIT: Once = Once::new();
     INIT.call_once(|| {
-        // SVT-AV1 logs its configuration to stderr at every encoder start unless told otherwise.
-        if std::env::var_os("SVT_LOG").is_none() {
-            std::env::set_var("SVT_LOG", "1");
-        }
         // Registration cannot fail in FFmpeg >= 4; quieten its logging, errors reach us as values.
         let _ = ffmpeg::init();
         ffmpeg::util::log::set_level(ffmpeg::util::log::Level::Fatal);
@@ -184,19 +204,29 @@ pub struct Mp4Writer {
     encoded_bytes: u64,
 }
 
+/// Ends an encoder whose output is abandoned: one (blank) frame if it has had none, end of
+/// stream, and its packets drained, so closing it cannot block (see [`Mp4Writer`]'s `Drop`).
+fn discard_encoder(
+    encoder: &mut ffmpeg::encoder::Video,
+    blank: &mut ffmpeg::frame::Video,
+    empty: bool,
+) {
+    if empty {
+        blank.set_pts(Some(0));
+        let _ = encoder.send_frame(blank);
+    }
+    let _ = encoder.send_eof();
+    let mut packet = ffmpeg::Packet::empty();
+    while encoder.receive_packet(&mut packet).is_ok() {}
+}
+
 impl Drop for Mp4Writer {
     /// SVT-AV1 blocks forever when an encoder is torn down without end-of-stream, or flushed
     /// before its first frame, so a writer dropped on an error path feeds one frame if it has none
     /// and flushes (discarding the packets; the file is abandoned).
     fn drop(&mut self) {
         if !self.flushed {
-            if self.frames == 0 {
-                self.yuv.set_pts(Some(0));
-                let _ = self.encoder.send_frame(&self.yuv);
-            }
-            let _ = self.encoder.send_eof();
-            let mut packet = ffmpeg::Packet::empty();
-            while self.encoder.receive_packet(&mut packet).is_ok() {}
+            discard_encoder(&mut self.encoder, &mut self.yuv, self.frames == 0);
         }
         let _lock = lifecycle_lock();
         // SAFETY: dropped exactly once, here, and never used again.
@@ -288,25 +318,39 @@ impl Mp4Writer {
                 );
             }
         }
-        let encoder = {
+        let mut encoder = {
             let _lock = lifecycle_lock();
             enc.open_as_with(codec, opts)
                 .map_err(VideoError::ff(path, "open encoder"))?
         };
-        {
+        // From here on a failure (a full disk at the header, say) must tear the open encoder down
+        // the way `Drop` does, or SVT-AV1 blocks forever in its close.
+        let header = (|| {
             let mut ost = octx
                 .add_stream(codec)
                 .map_err(VideoError::ff(path, "add stream"))?;
             ost.set_parameters(&encoder);
             ost.set_time_base(enc_time_base);
             ost.set_avg_frame_rate(frame_rate);
-        }
-        octx.write_header()
-            .map_err(VideoError::ff(path, "write header"))?;
-        let stream_time_base = octx
-            .stream(0)
-            .map(|s| s.time_base())
-            .ok_or_else(|| VideoError::invalid(path, "muxer dropped the video stream"))?;
+            octx.write_header()
+                .map_err(VideoError::ff(path, "write header"))?;
+            octx.stream(0)
+                .map(|s| s.time_base())
+                .ok_or_else(|| VideoError::invalid(path, "muxer dropped the video stream"))
+        })();
+        let stream_time_base = match header {
+            Ok(tb) => tb,
+            Err(e) => {
+                let mut yuv = ffmpeg::frame::Video::new(Pixel::YUV420P, width, height);
+                for plane in 0..yuv.planes() {
+                    yuv.data_mut(plane).fill(0);
+                }
+                discard_encoder(&mut encoder, &mut yuv, true);
+                let _lock = lifecycle_lock();
+                drop(encoder);
+                return Err(e);
+            }
+        };
         let scaler = scaling::Context::get(
             Pixel::RGB24,
             width,
@@ -537,7 +581,24 @@ impl Mp4Reader {
         from_s: f64,
         to_s: f64,
     ) -> Result<Vec<DecodedFrame>, VideoError> {
+        self.decode_range_at_most(from_s, to_s, usize::MAX)
+    }
+
+    /// [`Mp4Reader::decode_range`], refusing (before decoding further) a range that holds more
+    /// than `max_frames` frames: a span read from metadata cannot make it decode a whole file.
+    pub fn decode_range_at_most(
+        &mut self,
+        from_s: f64,
+        to_s: f64,
+        max_frames: usize,
+    ) -> Result<Vec<DecodedFrame>, VideoError> {
         const EPS: f64 = 1e-4;
+        if !(from_s.is_finite() && to_s.is_finite()) {
+            return Err(VideoError::invalid(
+                &self.path,
+                format!("the time range {from_s} s to {to_s} s is not finite"),
+            ));
+        }
         // Seek to the keyframe at or before the start, then decode forward.
         let target = ((from_s - EPS).max(0.0) * 1_000_000.0) as i64;
         if self.ictx.seek(target, ..target + 1).is_err() {
@@ -574,6 +635,14 @@ impl Mp4Reader {
                 }
                 if t < from_s - EPS {
                     continue;
+                }
+                if out.len() >= max_frames {
+                    return Err(VideoError::invalid(
+                        &self.path,
+                        format!(
+                            "more than {max_frames} frames between {from_s:.4} s and {to_s:.4} s"
+                        ),
+                    ));
                 }
                 out.push(DecodedFrame {
                     time_s: t,

@@ -170,16 +170,26 @@ pub fn fill_template(
                 let width: usize = spec
                     .strip_prefix('0')
                     .and_then(|s| s.strip_suffix('d'))
-                    .map(|w| w.parse().unwrap_or(0))
+                    .map(|w| w.parse().unwrap_or(usize::MAX))
                     .unwrap_or(0);
+                if width > MAX_TEMPLATE_WIDTH {
+                    return Err(format!(
+                        "path template '{template}': the width of '{{{field}}}' is over {MAX_TEMPLATE_WIDTH} digits"
+                    ));
+                }
                 out.push_str(&format!("{i:0width$}"));
             }
         }
         rest = &rest[close + 1..];
     }
     out.push_str(rest);
+    crate::files::relative_within(&out)
+        .map_err(|e| format!("path template '{template}' gives {e}, which leaves the dataset"))?;
     Ok(out)
 }
+
+/// The widest zero-padded number a path template may ask for (a u64 has 20 digits).
+pub const MAX_TEMPLATE_WIDTH: usize = 20;
 
 /// A value for [`fill_template`].
 #[derive(Debug, Clone, Copy)]
@@ -206,5 +216,24 @@ mod tests {
         assert_eq!(p, "videos/observation.images.wrist/chunk-001/file-023.mp4");
         let e = fill_template("data/{nope}.parquet", &[]).unwrap_err();
         assert!(e.contains("unknown field 'nope'"), "{e}");
+    }
+
+    #[test]
+    fn templates_that_leave_the_dataset_or_pad_absurdly_are_refused() {
+        let idx = [("episode_chunk", TemplateValue::Int(0))];
+        for t in [
+            "/etc/passwd",
+            "../other/data/chunk-{episode_chunk:03d}.parquet",
+            "data/../../{episode_chunk:03d}.parquet",
+            "data/{episode_chunk:070000d}.parquet",
+        ] {
+            assert!(fill_template(t, &idx).is_err(), "{t} was accepted");
+        }
+        let key = [("video_key", TemplateValue::Str("../../x"))];
+        assert!(fill_template("videos/{video_key}/a.mp4", &key).is_err());
+        assert_eq!(
+            fill_template("d/{episode_chunk:020d}", &idx).unwrap(),
+            format!("d/{}", "0".repeat(20))
+        );
     }
 }

@@ -551,9 +551,27 @@ impl LeRobotDataset {
             cache.insert(key.to_string(), (span.path.clone(), reader));
         }
         let (_, reader) = cache.get_mut(key).expect("inserted above");
+        // The stream must be the size info.json declares, before a frame is decoded (a header
+        // claiming 16384 x 16384 would otherwise allocate gigabytes for a few frames).
+        let info = reader.info();
+        if let Some(f) = self.features.iter().find(|f| f.key == key) {
+            let declared: Option<usize> = f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+            let actual = (info.height as usize)
+                .checked_mul(info.width as usize)
+                .and_then(|p| p.checked_mul(3));
+            if declared != actual {
+                return Err(err(
+                    &span.path,
+                    format!(
+                        "the video is {}x{}, but info.json declares '{key}' with shape {:?}",
+                        info.width, info.height, f.shape
+                    ),
+                ));
+            }
+        }
         let frames = reader
-            .decode_range(span.from_timestamp, span.to_timestamp)
-            .map_err(|e| err(&span.path, e.to_string()))?;
+            .decode_range_at_most(span.from_timestamp, span.to_timestamp, length)
+            .map_err(|e| err(&span.path, format!("{e} (the episode has {length} frames)")))?;
         if frames.len() != length {
             return Err(err(
                 &span.path,
