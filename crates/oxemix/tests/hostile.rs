@@ -1,0 +1,546 @@
+//! Hostile and broken inputs through the real binary: names and paths read back from a corpus or a
+//! source's metadata never reach outside the directories the user named, a full disk stops a build
+//! instead of quarantining good episodes, and a second writer is refused. Every command runs with
+//! a time limit and an address-space limit (the safety net), and its peak resident memory, read by
+//! `wait4`, must stay under a stated bound.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// What any one hostile case may take.
+const CASE_SECONDS: u64 = 120;
+/// The address-space limit each command runs under (a safety net: an unbounded allocation fails
+/// there instead of taking the machine).
+const ADDRESS_SPACE: &str = "6000000000";
+/// The peak resident memory a command may reach on these small inputs.
+const PEAK_RSS_MB: i64 = 1500;
+
+struct Run {
+    code: i32,
+    stderr: String,
+    peak_rss_mb: i64,
+}
+
+/// Runs the binary under `prlimit --as`, with a time limit, and reads its peak resident memory.
+// The child is reaped by wait4 below, which is how its rusage is read.
+#[allow(clippy::zombie_processes)]
+fn oxemix(args: &[&str]) -> Run {
+    let mut child = Command::new("prlimit")
+        .arg(format!("--as={ADDRESS_SPACE}"))
+        .arg(env!("CARGO_BIN_EXE_oxemix"))
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("prlimit (util-linux) runs the binary");
+    let pid = child.id() as libc::pid_t;
+    let stderr = child.stderr.take().expect("piped");
+    let reader = std::thread::spawn(move || std::io::read_to_string(stderr).unwrap_or_default());
+    let start = Instant::now();
+    let (status, rusage) = loop {
+        let mut status = 0;
+        // SAFETY: a zeroed rusage is a valid out-parameter; `pid` is our own child.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        let r = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut usage) };
+        if r == pid {
+            break (status, usage);
+        }
+        assert!(r == 0, "wait4 failed");
+        if start.elapsed() > Duration::from_secs(CASE_SECONDS) {
+            let _ = child.kill();
+            panic!("oxemix {args:?} ran past {CASE_SECONDS} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stderr = reader.join().unwrap();
+    assert!(
+        libc::WIFEXITED(status),
+        "oxemix {args:?} died of signal {} (a panic or an abort): {stderr}",
+        libc::WTERMSIG(status)
+    );
+    let code = libc::WEXITSTATUS(status);
+    assert!(
+        [0, 1, 2].contains(&code),
+        "oxemix {args:?} exited {code}: {stderr}"
+    );
+    let run = Run {
+        code,
+        stderr,
+        peak_rss_mb: rusage.ru_maxrss / 1024,
+    };
+    assert!(
+        run.peak_rss_mb < PEAK_RSS_MB,
+        "oxemix {args:?} reached {} MB resident",
+        run.peak_rss_mb
+    );
+    run
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A tree of files outside everything a command was given, to check nothing in it changes.
+fn sentinel(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::create_dir_all(dir.join("deeper")).unwrap();
+    std::fs::write(dir.join("keep.txt"), b"not yours").unwrap();
+    std::fs::write(dir.join("deeper/metrics.jsonl"), b"{\"mine\": 1}\n").unwrap();
+    common::tree(dir)
+}
+
+/// The bundled sample's Bridge and RT-1 datasets, built once per test binary.
+fn small_corpus() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap().keep();
+            let out = dir.join("corpus");
+            common::build(
+                &common::repo().join("manifests/sample.toml"),
+                Some("bridge_rt_1"),
+                &out,
+                true,
+            );
+            out
+        })
+        .clone()
+}
+
+fn edit_manifest(corpus: &Path, edit: impl FnOnce(&mut Value)) {
+    let path = corpus.join("oxemix.json");
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn a_corpus_naming_datasets_outside_itself_changes_nothing_outside_it() {
+    let t = tempfile::tempdir().unwrap();
+    let victim = t.path().join("victim");
+    let before = sentinel(&victim);
+    let hostile = [
+        "../victim".to_string(),
+        victim.display().to_string(),
+        "../../victim".to_string(),
+        ".oxemix".to_string(),
+        "oxemix.json".to_string(),
+        "meta".to_string(),
+    ];
+    for (i, name) in hostile.iter().enumerate() {
+        let corpus = t.path().join(format!("corpus{i}"));
+        common::copy_dir(&small_corpus(), &corpus);
+        let untouched = common::tree(&corpus);
+        edit_manifest(&corpus, |v| {
+            v["datasets"][0]["name"] = Value::String(name.clone());
+            v["datasets"][0]["path"] = Value::String(name.clone());
+        });
+        let merged = t.path().join(format!("merged{i}"));
+        let run_dir = t.path().join(format!("run{i}"));
+        for args in [
+            vec!["verbalize", "--corpus", s(&corpus)],
+            vec!["report", s(&corpus)],
+            vec!["merge", s(&corpus), "--out", s(&merged)],
+            vec![
+                "latents",
+                "--corpus",
+                s(&corpus),
+                "--weights",
+                &format!(
+                    "{}/tests/fixtures/latents/two_tubelets/model.safetensors",
+                    common::repo().display()
+                ),
+                "--dtype",
+                "f32",
+            ],
+            vec![
+                "train",
+                "--corpus",
+                s(&corpus),
+                "--out",
+                s(&run_dir),
+                "--steps",
+                "1",
+                "--paradigm",
+                "wpi",
+            ],
+        ] {
+            let r = oxemix(&args);
+            assert_eq!(
+                r.code, 2,
+                "{args:?} with dataset name {name:?}: {}",
+                r.stderr
+            );
+            assert!(
+                r.stderr.contains("datasets[0]"),
+                "{args:?}: the error names the entry: {}",
+                r.stderr
+            );
+            assert_eq!(sentinel_now(&victim), before, "{args:?} changed {name:?}");
+        }
+        // The corpus itself is as it was, but for the edited manifest.
+        let mut now = common::tree(&corpus);
+        let mut was = untouched.clone();
+        now.remove("oxemix.json");
+        was.remove("oxemix.json");
+        assert_eq!(now, was, "a refused command changed the corpus ({name:?})");
+        assert!(!t.path().join("created").exists());
+    }
+}
+
+fn sentinel_now(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    common::tree(dir)
+}
+
+#[test]
+fn a_new_training_run_never_replaces_a_file_it_did_not_write() {
+    let t = tempfile::tempdir().unwrap();
+    let corpus = t.path().join("corpus");
+    common::copy_dir(&small_corpus(), &corpus);
+    let fixture = common::repo().join("tests/fixtures/latents/two_tubelets");
+    oxemix::latents_corpus::latents_corpus(&oxemix::latents_corpus::LatentsOptions {
+        corpus: corpus.clone(),
+        weights: fixture.join("model.safetensors"),
+        config: serde_json::from_str(
+            &std::fs::read_to_string(fixture.join("config.json")).unwrap(),
+        )
+        .unwrap(),
+        offset: 2,
+        view: "primary".into(),
+        stride: 1,
+        pool: oxemix::latents_corpus::Pool::None,
+        dtype: candle_core::DType::F32,
+        batch: 8,
+        device: candle_core::Device::Cpu,
+        pipeline: latents::preprocess::Pipeline::Robot,
+        shard_rows: 4096,
+        progress: false,
+    })
+    .unwrap();
+    let run = t.path().join("someone-elses-dir");
+    let before = sentinel(&run);
+    let args = |out: &Path| {
+        let mut a: Vec<String> = [
+            "train",
+            "--corpus",
+            s(&corpus),
+            "--out",
+            s(out),
+            "--steps",
+            "1",
+            "--paradigm",
+            "wpi",
+            "--dim",
+            "32",
+            "--heads",
+            "2",
+            "--depth",
+            "1",
+            "--context-depth",
+            "1",
+            "--batch",
+            "2",
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+        a.push("--json".into());
+        a
+    };
+    let r = oxemix(&args(&run).iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("is not empty"), "{}", r.stderr);
+    assert_eq!(common::tree(&run), before);
+    // The same command in a new directory trains, and leaves no lock behind.
+    let fresh = t.path().join("fresh");
+    let r = oxemix(&args(&fresh).iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(!fresh.join(ingest::files::LOCK_FILE).exists());
+}
+
+/// A copy of the lerobot-written v3.0 fixture whose info.json has `edit` applied.
+fn lerobot_with(dir: &Path, edit: impl FnOnce(&mut Value)) -> PathBuf {
+    let src = dir.join("src");
+    common::copy_dir(&common::repo().join("tests/fixtures/lerobot_v30"), &src);
+    let info = src.join("meta/info.json");
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&info, serde_json::to_string(&v).unwrap()).unwrap();
+    src
+}
+
+#[test]
+fn lerobot_path_templates_that_leave_the_dataset_are_refused() {
+    let t = tempfile::tempdir().unwrap();
+    // Another dataset beside it, which a climbing template would read.
+    let other = t.path().join("other");
+    common::copy_dir(&common::repo().join("tests/fixtures/lerobot_v30"), &other);
+    type Edit = Box<dyn Fn(&mut Value)>;
+    let cases: Vec<(&str, Edit)> = vec![
+        (
+            "../other/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            Box::new(|v: &mut Value| {
+                v["data_path"] = Value::String(
+                    "../other/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet".into(),
+                )
+            }),
+        ),
+        (
+            "absolute data_path",
+            Box::new(|v: &mut Value| {
+                let abs = format!(
+                    "{}/other/data/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.parquet",
+                    v["__dir"].as_str().unwrap_or("/tmp")
+                );
+                v["data_path"] = Value::String(abs)
+            }),
+        ),
+        (
+            "../ in video_path",
+            Box::new(|v: &mut Value| {
+                v["video_path"] = Value::String(
+                    "../other/videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+                        .into(),
+                )
+            }),
+        ),
+        (
+            "a 70000-digit width",
+            Box::new(|v: &mut Value| {
+                v["data_path"] = Value::String(
+                    "data/chunk-{chunk_index:070000d}/file-{file_index:03d}.parquet".into(),
+                )
+            }),
+        ),
+    ];
+    for (i, (what, edit)) in cases.into_iter().enumerate() {
+        let case = t.path().join(format!("case{i}"));
+        let dir = t.path().display().to_string();
+        let src = lerobot_with(&case, |v| {
+            v["__dir"] = Value::String(dir);
+            edit(v);
+            v.as_object_mut().unwrap().remove("__dir");
+        });
+        let out = case.join("out");
+        let r = oxemix(&["convert", s(&src), "--out", s(&out)]);
+        assert_eq!(r.code, 2, "{what}: {}", r.stderr);
+        assert!(r.stderr.contains("info.json"), "{what}: {}", r.stderr);
+        assert!(!out.join("meta/info.json").exists(), "{what}: converted");
+        let v = oxemix(&["validate", s(&src)]);
+        assert_ne!(v.code, 0, "{what}: validate passed");
+    }
+}
+
+#[test]
+fn a_second_writer_is_refused_while_the_first_holds_the_corpus() {
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("corpus");
+    let lock = ingest::files::WriterLock::acquire(
+        &out.join(".oxemix").join(ingest::files::LOCK_FILE),
+        "a test",
+    )
+    .unwrap();
+    let mixture = common::repo().join("manifests/sample.toml");
+    let r = oxemix(&[
+        "build",
+        "--manifest",
+        s(&mixture),
+        "--mixture",
+        "bridge_rt_1",
+        "--out",
+        s(&out),
+        "--resume",
+    ]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("another oxemix process"), "{}", r.stderr);
+    lock.release().unwrap();
+
+    // A finished corpus: verbalize is refused while someone holds it, and leaves no trace after.
+    let corpus = t.path().join("finished");
+    common::copy_dir(&small_corpus(), &corpus);
+    let before = common::tree(&corpus);
+    let lock = ingest::files::WriterLock::acquire(
+        &corpus.join(".oxemix").join(ingest::files::LOCK_FILE),
+        "a test",
+    )
+    .unwrap();
+    let r = oxemix(&["verbalize", "--corpus", s(&corpus)]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("another oxemix process"), "{}", r.stderr);
+    lock.release().unwrap();
+    assert!(
+        !corpus.join(".oxemix").exists(),
+        "the lock's directory stayed"
+    );
+    assert_eq!(common::tree(&corpus), before);
+    let r = oxemix(&["verbalize", "--corpus", s(&corpus)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(!corpus.join(".oxemix").exists(), "verbalize left its lock");
+}
+
+#[test]
+fn two_builds_started_together_on_one_output_never_mix() {
+    let t = tempfile::tempdir().unwrap();
+    let mixture = common::repo().join("manifests/sample.toml");
+    let reference = small_corpus();
+    for trial in 0..2 {
+        let out = t.path().join(format!("corpus{trial}"));
+        let args = |resume: bool| {
+            let mut a = vec![
+                "build".to_string(),
+                "--manifest".into(),
+                s(&mixture).into(),
+                "--mixture".into(),
+                "bridge_rt_1".into(),
+                "--out".into(),
+                s(&out).into(),
+                "--strict".into(),
+            ];
+            if resume {
+                a.push("--resume".into());
+            }
+            a
+        };
+        let first = Command::new(env!("CARGO_BIN_EXE_oxemix"))
+            .args(args(false))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+        let second = Command::new(env!("CARGO_BIN_EXE_oxemix"))
+            .args(args(true))
+            .output()
+            .unwrap();
+        let first = first.wait_with_output().unwrap();
+        let e2 = String::from_utf8_lossy(&second.stderr);
+        assert!(first.status.success(), "the first build failed");
+        assert!(
+            second.status.success() || e2.contains("another oxemix process"),
+            "the second build failed otherwise: {e2}"
+        );
+        // Whatever the interleaving, the corpus is the one a single build makes.
+        let mut got = common::tree(&out);
+        let mut want = common::tree(&reference);
+        got.remove("oxemix.json");
+        want.remove("oxemix.json");
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        assert_eq!(
+            got, want,
+            "trial {trial}: the corpus differs from one build's"
+        );
+    }
+}
+
+/// Runs `script` as root in a private mount namespace (so a tmpfs it mounts vanishes with it,
+/// even if the test dies). Returns its standard output.
+fn in_mount_namespace(script: &str) -> String {
+    let out = Command::new("unshare")
+        .args(["--mount", "--propagation", "private", "sh", "-ec", script])
+        .output()
+        .expect("unshare (util-linux)");
+    assert!(
+        out.status.success(),
+        "the namespace script failed (full-disk tests need root and unshare -m): {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn tree_size(root: &Path) -> u64 {
+    common::tree(root).values().map(|v| v.len() as u64).sum()
+}
+
+#[test]
+fn a_full_disk_stops_the_build_and_resume_finishes_every_episode() {
+    let reference = small_corpus();
+    let full = tree_size(&reference);
+    let t = tempfile::tempdir().unwrap();
+    let bin = env!("CARGO_BIN_EXE_oxemix");
+    let mixture = common::repo().join("manifests/sample.toml");
+    // Space for a tenth, half and nine tenths of the finished corpus: the disk fills in prepare
+    // (the parts) and, with more room, in assemble (parts and datasets side by side).
+    for (i, fraction) in [0.1f64, 0.5, 0.9].into_iter().enumerate() {
+        let mnt = t.path().join(format!("disk{i}"));
+        let keep = t.path().join(format!("kept{i}"));
+        std::fs::create_dir_all(&mnt).unwrap();
+        let small = ((full as f64 * fraction) as u64 / 4096 + 1) * 4096;
+        let script = format!(
+            r#"
+mount -t tmpfs -o size={small} tmpfs {mnt}
+set +e
+{bin} build --manifest {mixture} --mixture bridge_rt_1 --out {mnt}/c 2>{mnt}/../err{i}.txt
+echo "first=$?"
+mount -o remount,size={big} {mnt}
+{bin} build --manifest {mixture} --mixture bridge_rt_1 --out {mnt}/c --resume 2>&1 >/dev/null
+echo "resume=$?"
+set -e
+cp -a {mnt}/c {keep}
+"#,
+            mnt = mnt.display(),
+            keep = keep.display(),
+            mixture = mixture.display(),
+            big = full * 8 + (64 << 20),
+        );
+        let said = in_mount_namespace(&script);
+        let err = std::fs::read_to_string(t.path().join(format!("err{i}.txt"))).unwrap();
+        assert!(said.contains("first=2"), "{fraction}: {said} {err}");
+        assert!(
+            err.contains("No space left on device") && err.contains("--resume"),
+            "{fraction}: the error says why and what to do: {err}"
+        );
+        // A tenth and half fill it while parts are written, nine tenths while datasets are.
+        let in_prepare = err.contains(".oxemix/parts/");
+        assert_eq!(in_prepare, fraction < 0.8, "{fraction}: {err}");
+        assert!(
+            !err.lines().any(|l| l.starts_with("quarantined ")),
+            "{fraction}: a good episode was quarantined: {err}"
+        );
+        assert!(said.contains("resume=0"), "{fraction}: {said}");
+        let mut got = common::tree(&keep);
+        let mut want = common::tree(&reference);
+        got.remove("oxemix.json");
+        want.remove("oxemix.json");
+        assert_eq!(
+            got, want,
+            "{fraction}: the resumed corpus differs from an uninterrupted build"
+        );
+    }
+}
+
+#[test]
+fn the_environment_is_set_only_at_start_up() {
+    // std::env::set_var races with getenv in FFmpeg's threads: one call, in video::init_process,
+    // which main calls first.
+    let mut found = Vec::new();
+    for f in common::files(&common::repo().join("crates")) {
+        if f.extension().is_some_and(|e| e == "rs")
+            && !f.components().any(|c| c.as_os_str() == "tests")
+        {
+            let text = std::fs::read_to_string(&f).unwrap();
+            for (n, line) in text.lines().enumerate() {
+                if line.contains("set_var(") && !line.trim_start().starts_with("//") {
+                    found.push(format!("{}:{}", f.display(), n + 1));
+                }
+            }
+        }
+    }
+    assert_eq!(found.len(), 1, "{found:?}");
+    assert!(found[0].contains("crates/video/src/lib.rs"), "{found:?}");
+    let main = std::fs::read_to_string(common::repo().join("crates/oxemix/src/main.rs")).unwrap();
+    let body = &main[main.find("fn main()").unwrap()..];
+    let first_call = body.lines().nth(1).unwrap_or_default().to_string()
+        + body.lines().nth(2).unwrap_or_default();
+    assert!(first_call.contains("video::init_process()"), "{first_call}");
+}
