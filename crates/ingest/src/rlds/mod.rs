@@ -139,12 +139,18 @@ impl RldsDataset {
             .iter()
             .find(|s| s.name == split)
             .ok_or_else(|| meta_err(&ipath, format!("no split '{split}'")))?;
-        let files: Vec<PathBuf> = self
-            .info
-            .shard_files(s)
-            .into_iter()
-            .map(|f| self.dir.join(f))
-            .collect();
+        let names = self.info.shard_files(s);
+        // A template is metadata, not a path to trust: `/etc/passwd` or `../x` must not be opened.
+        if let Some(outside) = names.iter().find(|f| !tfds::stays_inside(f)) {
+            return Err(meta_err(
+                &ipath,
+                format!(
+                    "split '{split}': filepathTemplate {:?} gives the shard path {outside:?}, which leaves the dataset directory",
+                    s.filepath_template
+                ),
+            ));
+        }
+        let files: Vec<PathBuf> = names.into_iter().map(|f| self.dir.join(f)).collect();
         if let Some(missing) = files.iter().find(|f| !f.is_file()) {
             return Err(meta_err(
                 missing,
@@ -152,6 +158,25 @@ impl RldsDataset {
             ));
         }
         Ok(files)
+    }
+
+    /// Refuses a shard `declared` episodes long (its `shardLengths` entry) that its size cannot
+    /// hold: every record takes at least [`tfrecord::RECORD_FRAMING_BYTES`]. Returns the file's
+    /// size in bytes.
+    pub fn check_shard_length(&self, shard: &Path, declared: u64) -> Result<u64, RldsError> {
+        let bytes = std::fs::metadata(shard)
+            .map_err(|e| meta_err(shard, e.to_string()))?
+            .len();
+        let most = tfrecord::max_records_in(bytes);
+        if declared > most {
+            return Err(meta_err(
+                shard,
+                format!(
+                    "dataset_info.json declares {declared} episodes in this shard, but its {bytes} bytes hold at most {most} records"
+                ),
+            ));
+        }
+        Ok(bytes)
     }
 
     /// Streams the episodes of one shard. After a record whose data fails its CRC (or does not

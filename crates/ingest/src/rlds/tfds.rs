@@ -317,6 +317,25 @@ pub struct SplitInfo {
     pub filepath_template: String,
 }
 
+impl SplitInfo {
+    /// The episodes of the split, the sum of its shard lengths (checked when parsed).
+    pub fn episodes(&self) -> u64 {
+        self.shard_lengths
+            .iter()
+            .fold(0u64, |sum, &n| sum.saturating_add(n))
+    }
+}
+
+/// Whether a shard path filled in from `dataset_info.json` stays inside the dataset directory:
+/// relative, with only plain components (no root, drive prefix or `..`). Lexical, so a dataset
+/// tree reached through symlinks keeps working.
+pub fn stays_inside(relative: &str) -> bool {
+    use std::path::Component;
+    let mut components = std::path::Path::new(relative).components().peekable();
+    components.peek().is_some()
+        && components.all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+}
+
 /// What oxemix needs of `dataset_info.json`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DatasetInfo {
@@ -359,6 +378,17 @@ impl DatasetInfo {
                 .map(|a| a.iter().map(as_u64).collect::<Option<Vec<_>>>())
                 .unwrap_or(Some(Vec::new()))
                 .ok_or_else(|| format!("split {split}: shardLengths are not integers"))?;
+            // Summed for episode ranges, so a sum past u64 is refused here, not wrapped later.
+            if shard_lengths
+                .iter()
+                .try_fold(0u64, |sum, &n| sum.checked_add(n))
+                .is_none()
+            {
+                return Err(format!(
+                    "split {split}: shardLengths sum past {} episodes",
+                    u64::MAX
+                ));
+            }
             splits.push(SplitInfo {
                 name: split.to_string(),
                 shard_lengths,
@@ -450,6 +480,31 @@ mod tests {
             "weird": {"pythonClassName": "x.Audio", "audio": {}}}}}}}}}});
         let e = TfdsFeature::parse(&v, "").unwrap_err();
         assert_eq!(e, "steps/weird: unsupported feature type x.Audio");
+    }
+
+    #[test]
+    fn shard_lengths_whose_sum_overflows_are_refused() {
+        let e = DatasetInfo::parse(&json!({"name": "x", "splits": [{"name": "train",
+            "shardLengths": ["18446744073709551615", "1"]}]}))
+        .unwrap_err();
+        assert_eq!(
+            e,
+            "split train: shardLengths sum past 18446744073709551615 episodes"
+        );
+        let info = DatasetInfo::parse(&json!({"name": "x", "splits": [{"name": "train",
+            "shardLengths": ["18446744073709551614", "1"]}]}))
+        .unwrap();
+        assert_eq!(info.splits[0].episodes(), u64::MAX);
+    }
+
+    #[test]
+    fn only_plain_relative_shard_paths_stay_inside() {
+        for ok in ["a-train.tfrecord-00000-of-00001", "sub/a", "./a", "a..b"] {
+            assert!(stays_inside(ok), "{ok}");
+        }
+        for bad in ["", "/etc/passwd", "../a", "sub/../../a", "a/..", "//x"] {
+            assert!(!stays_inside(bad), "{bad}");
+        }
     }
 
     #[test]

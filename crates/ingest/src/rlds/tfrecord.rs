@@ -12,6 +12,15 @@ pub fn masked_crc32c(bytes: &[u8]) -> u32 {
 /// Records longer than this are treated as a corrupt length field.
 pub const MAX_RECORD_BYTES: u64 = 4 << 30;
 
+/// The framing bytes every record carries: 8 of length, 4 of length CRC and 4 of data CRC.
+pub const RECORD_FRAMING_BYTES: u64 = 16;
+
+/// The most records a TFRecord file of `bytes` bytes can hold (an empty record is all framing),
+/// so a count declared for a shard above this is a lie about the file.
+pub fn max_records_in(bytes: u64) -> u64 {
+    bytes / RECORD_FRAMING_BYTES
+}
+
 /// Why a record could not be read. `offset` is the byte offset of the record's header in the file.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FramingError {
@@ -229,6 +238,17 @@ mod tests {
         let got: Vec<_> = TfRecordReader::new(&bytes[..]).collect();
         assert_eq!(got.len(), 2);
         assert_eq!(got[1], Err(FramingError::LengthCrc { offset: 20 }));
+    }
+
+    #[test]
+    fn a_file_holds_at_most_one_record_per_16_bytes_of_framing() {
+        let bytes = file(&[b"", b"", b""]);
+        assert_eq!(bytes.len(), 48);
+        assert_eq!(TfRecordReader::new(&bytes[..]).count(), 3);
+        assert_eq!(max_records_in(48), 3);
+        assert_eq!(max_records_in(47), 2);
+        assert_eq!(max_records_in(0), 0);
+        assert_eq!(max_records_in(u64::MAX), u64::MAX / 16);
     }
 
     #[test]
