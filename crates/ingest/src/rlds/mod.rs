@@ -17,6 +17,15 @@ use example::Kind;
 use tfds::{DatasetInfo, Leaf, TensorEncoding, TfDtype, TfdsFeature};
 use tfrecord::TfRecordReader;
 
+/// The most bytes one bytes/zlib tensor feature of a record may inflate to when `features.json`
+/// leaves a dimension unknown (a declared shape bounds it exactly).
+pub const MAX_UNDECLARED_TENSOR_BYTES: usize = 256 << 20;
+
+/// The product of dimensions, `None` where it overflows.
+fn checked_product(dims: impl IntoIterator<Item = usize>) -> Option<usize> {
+    dims.into_iter().try_fold(1usize, |p, d| p.checked_mul(d))
+}
+
 /// A failure naming the file, the record's byte offset and episode where known, and the reason.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub struct RldsError {
@@ -239,6 +248,19 @@ impl RldsDataset {
         index: usize,
         bytes: &[u8],
     ) -> Result<RldsEpisode, RldsError> {
+        self.decode_record_only(path, offset, index, bytes, &|_| true)
+    }
+
+    /// [`Self::decode_record`] for the features whose key `keep` accepts (a manifest's keys):
+    /// the others are neither required, inflated nor checked, and are absent from the episode.
+    pub fn decode_record_only(
+        &self,
+        path: &Path,
+        offset: u64,
+        index: usize,
+        bytes: &[u8],
+        keep: &dyn Fn(&str) -> bool,
+    ) -> Result<RldsEpisode, RldsError> {
         let fail = |reason: String| RldsError {
             path: path.to_path_buf(),
             offset: Some(offset),
@@ -249,7 +271,7 @@ impl RldsDataset {
         let mut map = example::decode(bytes).map_err(fail)?;
         let steps = self.step_count(&map).map_err(fail)?;
         let mut values = BTreeMap::new();
-        for leaf in &self.leaves {
+        for leaf in self.leaves.iter().filter(|l| keep(&l.key)) {
             let feature = map.remove(&leaf.key).and_then(|f| f.kind).ok_or_else(|| {
                 fail(format!("feature '{}' is missing from the record", leaf.key))
             })?;
@@ -293,7 +315,13 @@ impl RldsDataset {
                 encoding: TensorEncoding::None,
                 shape,
                 ..
-            } => shape.iter().map(|d| d.unwrap_or(1)).product(),
+            } => checked_product(shape.iter().map(|d| d.unwrap_or(1))).ok_or_else(|| {
+                format!(
+                    "feature '{}': the dimensions {:?} overflow",
+                    leaf.key,
+                    shape_str(shape)
+                )
+            })?,
             _ => 1,
         };
         if per == 0 || !n.is_multiple_of(per) {
@@ -314,7 +342,8 @@ fn full_shape(leaf: &Leaf, steps: usize, count: usize) -> Result<Vec<usize>, Str
         shape.push(Some(steps));
     }
     shape.extend_from_slice(leaf.shape());
-    let known: usize = shape.iter().flatten().product();
+    let known = checked_product(shape.iter().flatten().copied())
+        .ok_or_else(|| format!("the dimensions {:?} overflow", shape_str(&shape)))?;
     let unknown = shape.iter().filter(|d| d.is_none()).count();
     match unknown {
         0 if known == count => Ok(shape.into_iter().flatten().collect()),
@@ -365,12 +394,57 @@ fn decode_leaf(leaf: &Leaf, kind: Kind, steps: usize) -> Result<TfTensor, String
             }
         );
         let width = dtype.width().ok_or("no element width")?;
+        // One bytes value per step (or one in all): more would multiply the bound below.
+        let expected = if leaf.per_step { steps } else { 1 };
+        if list.value.len() != expected {
+            return Err(format!(
+                "holds {} values, expected {expected}",
+                list.value.len()
+            ));
+        }
+        // What one value may hold: its declared shape exactly, else what is left of a cap.
+        let declared = if leaf.shape().iter().all(Option::is_some) {
+            Some(
+                checked_product(leaf.shape().iter().flatten().copied())
+                    .and_then(|n| n.checked_mul(width))
+                    .ok_or_else(|| {
+                        format!(
+                            "the declared shape {:?} of {} overflows",
+                            shape_str(leaf.shape()),
+                            dtype.name()
+                        )
+                    })?,
+            )
+        } else {
+            None
+        };
         let mut raw = Vec::new();
         for (i, b) in list.value.iter().enumerate() {
+            let (limit, holds) = match declared {
+                Some(n) => (n, "its declared shape holds"),
+                None => (
+                    MAX_UNDECLARED_TENSOR_BYTES - raw.len(),
+                    "oxemix accepts for a tensor of undeclared shape",
+                ),
+            };
             if zlib {
-                let mut d = flate2::read::ZlibDecoder::new(&b[..]);
-                d.read_to_end(&mut raw)
+                let before = raw.len();
+                // Read one byte past the limit to tell "exactly full" from "more to come".
+                let take = u64::try_from(limit).map_or(u64::MAX, |l| l.saturating_add(1));
+                flate2::read::ZlibDecoder::new(&b[..])
+                    .take(take)
+                    .read_to_end(&mut raw)
                     .map_err(|e| format!("value {i}: zlib: {e}"))?;
+                if raw.len() - before > limit {
+                    return Err(format!(
+                        "value {i}: zlib: inflates past the {limit} bytes {holds}"
+                    ));
+                }
+            } else if b.len() > limit {
+                return Err(format!(
+                    "value {i}: {} bytes, past the {limit} bytes {holds}",
+                    b.len()
+                ));
             } else {
                 raw.extend_from_slice(b);
             }
