@@ -17,6 +17,10 @@ use example::Kind;
 use tfds::{DatasetInfo, Leaf, TensorEncoding, TfDtype, TfdsFeature};
 use tfrecord::TfRecordReader;
 
+/// The widest and tallest image oxemix decodes (192 MiB of RGB), whatever a header claims: an
+/// image feature whose shape `features.json` declares must match it too.
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
 /// The most bytes one bytes/zlib tensor feature of a record may inflate to when `features.json`
 /// leaves a dimension unknown (a declared shape bounds it exactly).
 pub const MAX_UNDECLARED_TENSOR_BYTES: usize = 256 << 20;
@@ -460,6 +464,9 @@ fn decode_leaf(leaf: &Leaf, kind: Kind, steps: usize) -> Result<TfTensor, String
         let shape = full_shape(leaf, steps, data.len())?;
         return Ok(TfTensor { dtype, shape, data });
     }
+    if let (TfdsFeature::Image { shape, .. }, Kind::BytesList(l)) = (&leaf.feature, &kind) {
+        check_image_headers(shape, &l.value)?;
+    }
     let data = match (kind, dtype) {
         (Kind::FloatList(l), d) if d.is_float() => TfData::F32(l.value),
         (Kind::Int64List(l), d) if !d.is_float() && d != TfDtype::String => TfData::I64(l.value),
@@ -494,6 +501,30 @@ fn decode_leaf(leaf: &Leaf, kind: Kind, steps: usize) -> Result<TfTensor, String
         full_shape(leaf, steps, data.len())?
     };
     Ok(TfTensor { dtype, shape, data })
+}
+
+/// Refuses an image whose header gives other dimensions than the feature's declared height and
+/// width, before anything is decoded (a lying header sizes the decoder's allocation). A header
+/// that does not parse is left to [`decode_image`], where the image is used.
+fn check_image_headers(shape: &[Option<usize>], images: &[Vec<u8>]) -> Result<(), String> {
+    let declared = |i: usize| shape.get(i).copied().flatten();
+    let (height, width) = (declared(0), declared(1));
+    if height.is_none() && width.is_none() {
+        return Ok(());
+    }
+    for (i, bytes) in images.iter().enumerate() {
+        let Ok((h, w)) = image_dimensions(bytes) else {
+            continue;
+        };
+        let differs = |d: Option<usize>, got: u32| d.is_some_and(|d| d as u64 != u64::from(got));
+        if differs(height, h) || differs(width, w) {
+            return Err(format!(
+                "value {i}: the image header says {h}x{w} (height x width), features.json declares {:?}",
+                shape_str(shape)
+            ));
+        }
+    }
+    Ok(())
 }
 
 impl Leaf {
@@ -550,47 +581,103 @@ fn f16_to_f32(h: u16) -> f32 {
     f32::from_bits(bits)
 }
 
+fn jpeg_options(max_side: usize) -> zune_core::options::DecoderOptions {
+    zune_core::options::DecoderOptions::default()
+        .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB)
+        .set_max_width(max_side)
+        .set_max_height(max_side)
+}
+
+fn is_jpeg(bytes: &[u8]) -> bool {
+    bytes.starts_with(&[0xff, 0xd8, 0xff])
+}
+
+fn is_png(bytes: &[u8]) -> bool {
+    bytes.starts_with(&[0x89, b'P', b'N', b'G'])
+}
+
+/// An image's height and width from its header alone (JPEG or PNG, sniffed), without decoding
+/// or allocating its pixels.
+pub fn image_dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
+    if is_jpeg(bytes) {
+        // The format's own limit here (u16), so a too-large header is reported with its size.
+        let mut d = zune_jpeg::JpegDecoder::new_with_options(
+            zune_core::bytestream::ZCursor::new(bytes),
+            jpeg_options(usize::from(u16::MAX)),
+        );
+        d.decode_headers()
+            .map_err(|e| format!("undecodable image: {e:?}"))?;
+        let (w, h) = d.dimensions().ok_or("undecodable image: no header")?;
+        let side = |n: usize| u32::try_from(n).map_err(|_| "undecodable image: no header");
+        Ok((side(h)?, side(w)?))
+    } else if is_png(bytes) {
+        let (w, h) =
+            image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png)
+                .into_dimensions()
+                .map_err(|e| format!("undecodable image: {e}"))?;
+        Ok((h, w))
+    } else {
+        let head: Vec<String> = bytes.iter().take(4).map(|b| format!("{b:02x}")).collect();
+        Err(format!(
+            "image bytes are neither JPEG nor PNG (they start {})",
+            head.join(" ")
+        ))
+    }
+}
+
 /// JPEG straight through zune-jpeg (the decoder the `image` crate wraps) into RGB, without the
 /// wrapper's intermediate image and copy; grayscale and CMYK come out as RGB too.
-fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
-    let options = zune_core::options::DecoderOptions::default()
-        .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::RGB);
+fn decode_jpeg(bytes: &[u8], h: u32, w: u32) -> Result<(u32, u32, Vec<u8>), String> {
+    let max = usize::try_from(MAX_IMAGE_SIDE).unwrap_or(usize::MAX);
     let mut d = zune_jpeg::JpegDecoder::new_with_options(
         zune_core::bytestream::ZCursor::new(bytes),
-        options,
+        jpeg_options(max),
     );
     let px = d
         .decode()
         .map_err(|e| format!("undecodable image: {e:?}"))?;
-    let info = d.info().ok_or("undecodable image: no header")?;
-    if px.len() != info.width as usize * info.height as usize * 3 {
+    let expected = (h as usize)
+        .checked_mul(w as usize)
+        .and_then(|n| n.checked_mul(3));
+    if expected != Some(px.len()) {
         return Err(format!(
-            "undecodable image: {} bytes for {}x{} RGB",
-            px.len(),
-            info.height,
-            info.width
+            "undecodable image: {} bytes for {h}x{w} RGB",
+            px.len()
         ));
     }
-    Ok((info.height as u32, info.width as u32, px))
+    Ok((h, w, px))
 }
 
-/// An image's pixels, decoded by sniffing the bytes (JPEG `FF D8 FF`, PNG `89 50 4E 47`) rather
-/// than trusting the declared format.
+/// An image's pixels as RGB, decoded by sniffing the bytes (JPEG `FF D8 FF`, PNG `89 50 4E 47`)
+/// rather than trusting the declared format. The header is read first: an image over
+/// [`MAX_IMAGE_SIDE`] either way is refused before its pixels are allocated.
 pub fn decode_image(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
-    let format = if bytes.starts_with(&[0xff, 0xd8, 0xff]) {
-        return decode_jpeg(bytes);
-    } else if bytes.starts_with(&[0x89, b'P', b'N', b'G']) {
-        image::ImageFormat::Png
-    } else {
-        let head: Vec<String> = bytes.iter().take(4).map(|b| format!("{b:02x}")).collect();
+    let (h, w) = image_dimensions(bytes)?;
+    if h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE || h == 0 || w == 0 {
         return Err(format!(
-            "image bytes are neither JPEG nor PNG (they start {})",
-            head.join(" ")
+            "undecodable image: its header says {h}x{w} (height x width), outside the 1..={MAX_IMAGE_SIDE} a side oxemix decodes"
         ));
-    };
-    let img = image::load_from_memory_with_format(bytes, format)
+    }
+    if is_jpeg(bytes) {
+        return decode_jpeg(bytes, h, w);
+    }
+    let mut reader =
+        image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    reader.limits(limits);
+    let img = reader
+        .decode()
         .map_err(|e| format!("undecodable image: {e}"))?;
     let rgb = img.into_rgb8();
+    if (rgb.height(), rgb.width()) != (h, w) {
+        return Err(format!(
+            "undecodable image: {}x{} pixels for a {h}x{w} header",
+            rgb.height(),
+            rgb.width()
+        ));
+    }
     Ok((rgb.height(), rgb.width(), rgb.into_raw()))
 }
 
