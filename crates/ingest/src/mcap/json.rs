@@ -25,7 +25,10 @@ fn stamp(v: &Value) -> Result<Option<u64>, String> {
             "timestamp {ts} is not {{\"sec\": n, \"nsec\": n}} with non-negative integers"
         ));
     };
-    Ok(Some(sec * 1_000_000_000 + nsec))
+    sec.checked_mul(1_000_000_000)
+        .and_then(|ns| ns.checked_add(nsec))
+        .map(Some)
+        .ok_or_else(|| format!("timestamp {ts} is past what u64 nanoseconds hold"))
 }
 
 /// Every numeric field of an object by its path (`a/b` for nested objects): a number is one

@@ -88,10 +88,10 @@ fn header(c: &mut Cdr) -> Result<u64, String> {
     let sec = c.i32()?;
     let nanosec = c.u32()?;
     let _frame_id = c.string()?;
-    if sec < 0 {
-        return Err(format!("a negative stamp ({sec} s)"));
-    }
-    Ok(sec as u64 * 1_000_000_000 + nanosec as u64)
+    let sec = u64::try_from(sec).map_err(|_| format!("a negative stamp ({sec} s)"))?;
+    sec.checked_mul(1_000_000_000)
+        .and_then(|ns| ns.checked_add(u64::from(nanosec)))
+        .ok_or_else(|| format!("the stamp {sec} s {nanosec} ns is past what u64 nanoseconds hold"))
 }
 
 /// A decoded message and its header stamp (for types with a header).
@@ -161,13 +161,28 @@ fn err_at(path: &Path) -> impl Fn(String, String) -> McapError + '_ {
 
 /// The largest chunk oxemix decompresses. The `mcap` crate allocates a chunk's declared
 /// uncompressed size before decompressing, and panics (capacity overflow) or aborts (out of
-/// memory) on a corrupt one; writers use chunks of a few MiB.
-pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
+/// memory) on a corrupt one; writers use chunks of a few MiB (the mcap CLI's default is 4 MiB).
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// How many times its own size a file's compressed chunks may inflate to in all (beyond one
+/// chunk of [`MAX_CHUNK_BYTES`], always allowed): robot data compresses a few times, a
+/// decompression bomb thousands.
+pub const MAX_COMPRESSION_RATIO: u64 = 100;
+
+/// The most bytes a file of `file_bytes` bytes may inflate its compressed chunks to, in all:
+/// what bounds the messages a read keeps.
+pub fn max_inflated_bytes(file_bytes: u64) -> u64 {
+    MAX_CHUNK_BYTES.max(file_bytes.saturating_mul(MAX_COMPRESSION_RATIO))
+}
 
 /// Walks the top-level records and refuses a chunk whose declared uncompressed size is corrupt
-/// (over [`MAX_CHUNK_BYTES`], or, uncompressed, different from its data), before the `mcap`
-/// crate sees it. Framing problems are left to the reader, which reports them with their place.
+/// (over [`MAX_CHUNK_BYTES`], or, uncompressed, different from its data), or that takes the
+/// file's compressed chunks past [`max_inflated_bytes`], before the `mcap` crate sees it.
+/// Framing problems are left to the reader, which reports them with their place.
 fn check_chunk_sizes(path: &Path, buf: &[u8]) -> Result<(), McapError> {
+    let file_bytes = u64::try_from(buf.len()).unwrap_or(u64::MAX);
+    let inflate_limit = max_inflated_bytes(file_bytes);
+    let mut inflated: u64 = 0;
     const MAGIC: usize = 8;
     let u64_at = |at: usize| -> Option<u64> {
         Some(u64::from_le_bytes(buf.get(at..at + 8)?.try_into().ok()?))
@@ -186,8 +201,13 @@ fn check_chunk_sizes(path: &Path, buf: &[u8]) -> Result<(), McapError> {
             };
             let records_len = u64_at(body + 32 + name_len as usize);
             let compressed = name_len != 0;
+            if compressed {
+                inflated = inflated.saturating_add(size);
+            }
             let bad = if size > MAX_CHUNK_BYTES {
                 Some(format!("declares {size} uncompressed bytes, over the {MAX_CHUNK_BYTES} oxemix accepts: the chunk header is corrupt"))
+            } else if inflated > inflate_limit {
+                Some(format!("takes the file's compressed chunks to {inflated} uncompressed bytes, over the {inflate_limit} oxemix inflates from a file of {file_bytes} bytes ({MAX_COMPRESSION_RATIO} times its size, or {MAX_CHUNK_BYTES}): a decompression bomb or corrupt chunk headers"))
             } else if !compressed && records_len.is_some_and(|r| r != size) {
                 Some(format!("is uncompressed with {} bytes of records but declares {size}: the chunk header is corrupt", records_len.unwrap_or(0)))
             } else {
@@ -329,17 +349,32 @@ fn read_file(path: &Path) -> Result<Vec<u8>, McapError> {
 }
 
 /// Every message of a supported type, in file order; header stamps must not go backwards on a
-/// topic. Other types are skipped.
+/// topic. Other types are skipped. What it keeps is bounded by [`max_inflated_bytes`] of the
+/// file's size.
 pub fn read_messages(path: &Path) -> Result<Vec<Message>, McapError> {
     read_messages_from(path, &read_file(path)?)
 }
 
-/// [`read_messages`] on a file's bytes already in memory (`path` names it in errors).
-pub fn read_messages_from(path: &Path, buf: &[u8]) -> Result<Vec<Message>, McapError> {
-    guarded(path, || read_messages_unguarded(path, buf))
+/// [`read_messages`] of the topics `keep` accepts: the others' messages are skipped before they
+/// are decoded, and neither kept nor checked.
+pub fn read_messages_of(
+    path: &Path,
+    keep: &dyn Fn(&str) -> bool,
+) -> Result<Vec<Message>, McapError> {
+    let buf = read_file(path)?;
+    guarded(path, || read_messages_unguarded(path, &buf, keep))
 }
 
-fn read_messages_unguarded(path: &Path, buf: &[u8]) -> Result<Vec<Message>, McapError> {
+/// [`read_messages`] on a file's bytes already in memory (`path` names it in errors).
+pub fn read_messages_from(path: &Path, buf: &[u8]) -> Result<Vec<Message>, McapError> {
+    guarded(path, || read_messages_unguarded(path, buf, &|_| true))
+}
+
+fn read_messages_unguarded(
+    path: &Path,
+    buf: &[u8],
+    keep: &dyn Fn(&str) -> bool,
+) -> Result<Vec<Message>, McapError> {
     let stream = messages(path, buf)?; // checks the chunk sizes; reads nothing yet
     check_chunk_crcs(path, buf)?;
     let fail = err_at(path);
@@ -347,6 +382,9 @@ fn read_messages_unguarded(path: &Path, buf: &[u8]) -> Result<Vec<Message>, Mcap
     let mut last_stamp: BTreeMap<String, u64> = BTreeMap::new();
     for (i, m) in stream.enumerate() {
         let m = m.map_err(|e| fail(format!("record after message {i}"), e.to_string()))?;
+        if !keep(&m.channel.topic) {
+            continue;
+        }
         let topic = m.channel.topic.clone();
         let place = || format!("message {i} on {topic} (log time {} ns)", m.log_time);
         let Some(schema) = m.channel.schema.as_ref() else {
