@@ -1,5 +1,6 @@
 //! TFRecord framing (lengths, both masked CRC32Cs) and tf.train.Example decoding of whatever
-//! the records hold. Seeds: the records of the TFDS-written fixtures (fuzz/seed.sh).
+//! the records hold, and the same bytes as a JPEG or PNG (headers first, then pixels).
+//! Seeds: the records of the TFDS-written fixtures (fuzz/seed.sh).
 #![no_main]
 
 use ingest::rlds::tfrecord::{encode_record, TfRecordReader};
@@ -21,5 +22,11 @@ fuzz_target!(|data: &[u8]| {
         let r = record.expect("a record framed by encode_record reads back");
         assert_eq!(r.data, data);
         let _ = ingest::rlds::example::decode(&r.data);
+    }
+    // ... and as image bytes: a header is read before any pixel is allocated.
+    if let Ok((h, w)) = ingest::rlds::image_dimensions(data) {
+        if let Ok((dh, dw, px)) = ingest::rlds::decode_image(data) {
+            assert_eq!((dh, dw, px.len()), (h, w, h as usize * w as usize * 3));
+        }
     }
 });
