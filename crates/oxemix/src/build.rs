@@ -53,8 +53,6 @@ pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
 /// The corpus manifest at the root of a corpus.
 pub const CORPUS_MANIFEST: &str = "oxemix.json";
 const WORK_DIR: &str = ".oxemix";
-/// The smallest TFRecord record: 8 bytes of length, 4 of its CRC, no data, 4 of the data's CRC.
-const MIN_TFRECORD_BYTES: u64 = 16;
 /// Gripper slots (left, right): binary, left out of normalisation.
 pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
 
@@ -236,6 +234,8 @@ enum SourceData {
         rlds: RldsDataset,
         /// (file, first episode index, episodes) per shard file.
         files: Vec<(PathBuf, u64, u64)>,
+        /// The features the manifest reads: the only ones decoded.
+        keys: std::collections::BTreeSet<String>,
     },
     LeRobot {
         /// Which build opened it: the key of the workers' own handles (see [`read_lerobot`]).
@@ -1120,12 +1120,11 @@ fn open_sources<'a>(mixture: &'a Mixture, shard: Shard) -> Result<Vec<Source<'a>
             SourceKind::Mcap => {
                 let recordings =
                     crate::mcap_source::episode_files(&entry.data).map_err(BuildError::Plan)?;
-                let leaves =
-                    crate::mcap_source::leaves(&recordings[0]).map_err(BuildError::Plan)?;
+                let leaves = crate::mcap_source::leaves_for(&recordings[0], &entry.manifest)
+                    .map_err(BuildError::Plan)?;
                 entry.manifest.check_against(&leaves)?;
-                let files =
-                    crate::mcap_source::episodes(recordings, entry.manifest.marker.as_deref())
-                        .map_err(BuildError::Plan)?;
+                let files = crate::mcap_source::episodes_for(recordings, &entry.manifest)
+                    .map_err(BuildError::Plan)?;
                 let total = files.len() as u64;
                 (SourceData::Mcap { files }, total)
             }
@@ -1206,7 +1205,7 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
     for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
         // A declared count is believed only as far as the file could hold it.
         if let Ok(meta) = std::fs::metadata(&p) {
-            let most = meta.len() / MIN_TFRECORD_BYTES;
+            let most = ingest::rlds::tfrecord::max_records_in(meta.len());
             if n > most {
                 return Err(io_err(
                     &info_path,
@@ -1227,7 +1226,13 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
             )
         })?;
     }
-    Ok((SourceData::Rlds { rlds, files }, first))
+    let keys = entry
+        .manifest
+        .key_refs()
+        .into_iter()
+        .map(|k| k.key.clone())
+        .collect();
+    Ok((SourceData::Rlds { rlds, files, keys }, first))
 }
 
 /// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
@@ -1463,11 +1468,11 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
                     "{}: byte {offset} (episode {index_in_file} of the file)",
                     file.display()
                 );
-                let SourceData::Rlds { rlds, .. } = &src.kind else {
+                let SourceData::Rlds { rlds, keys, .. } = &src.kind else {
                     unreachable!("records come from RLDS sources")
                 };
                 let mapped = rlds
-                    .decode_record(&file, offset, index_in_file, &bytes)
+                    .decode_record_only(&file, offset, index_in_file, &bytes, &|k| keys.contains(k))
                     .map_err(|err| err.to_string())
                     .and_then(|rec| {
                         map_rlds_episode(&src.entry.manifest, &rec).map_err(|err| err.to_string())

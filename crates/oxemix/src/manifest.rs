@@ -223,6 +223,23 @@ pub(crate) fn line_of(text: &str, offset: usize) -> usize {
 }
 
 impl SourceManifest {
+    /// Every key the manifest reads: cameras, language, state and the arms' slots. A source
+    /// reader decodes these and nothing else.
+    pub fn key_refs(&self) -> Vec<&KeyRef> {
+        let mut out: Vec<&KeyRef> = self.cameras.iter().map(|(_, k)| k).collect();
+        out.extend(self.language.iter().map(|(k, _)| k));
+        out.extend(&self.state);
+        for arm in self.arms.iter().flatten() {
+            for s in [&arm.translation, &arm.rotation, &arm.gripper]
+                .into_iter()
+                .flatten()
+            {
+                out.push(s.key());
+            }
+        }
+        out
+    }
+
     pub fn load(path: &Path) -> Result<SourceManifest, ManifestError> {
         let text = std::fs::read_to_string(path).map_err(|e| ManifestError {
             path: path.to_path_buf(),

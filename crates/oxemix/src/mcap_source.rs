@@ -33,7 +33,7 @@ use ingest::rlds::tfds::{Leaf, TensorEncoding, TfDtype, TfdsFeature};
 use ingest::rlds::{decode_image, image_dimensions, RldsEpisode, TfData, TfTensor};
 use ingest::ImageStream;
 
-use crate::manifest::{KeyRef, SourceManifest};
+use crate::manifest::SourceManifest;
 
 /// Frames a topic may fall behind before the episode is refused.
 pub const GAP_FRAMES: f64 = 3.0;
@@ -124,39 +124,22 @@ pub fn episodes_for(
     manifest: &SourceManifest,
 ) -> Result<Vec<McapEpisode>, String> {
     let first = files.first().ok_or("no recordings")?.clone();
-    let all = widths_of(&leaves_of(&recording(&first, None)?.messages));
-    // The whole first recording was decoded for the widths; its episodes read only their topics.
-    forget(&first, None);
-    let refs = manifest_refs(manifest);
-    let widths = refs
+    let keys = read_keys(manifest);
+    // Decoded for what the manifest reads only (a cache hit after `leaves_for`); the first
+    // episode reads it from the cache again.
+    let all = widths_of(&leaves_of(&recording(&first, Some(&keys))?.messages));
+    let widths = manifest
+        .key_refs()
         .iter()
         .filter(|k| k.end.is_none())
         .filter_map(|k| all.get(&k.key).map(|&w| (k.key.clone(), w)))
         .collect();
-    let mut keys: BTreeSet<String> = refs.iter().map(|k| k.key.clone()).collect();
-    keys.extend(manifest.clock.clone());
     let plan = SourcePlan {
         first,
         widths,
         keys: Some(keys),
     };
     episodes_with(files, manifest.marker.as_deref(), plan)
-}
-
-/// Every key a manifest reads: cameras, language, state and the arms' slots.
-fn manifest_refs(m: &SourceManifest) -> Vec<&KeyRef> {
-    let mut out: Vec<&KeyRef> = m.cameras.iter().map(|(_, k)| k).collect();
-    out.extend(m.language.iter().map(|(k, _)| k));
-    out.extend(&m.state);
-    for arm in m.arms.iter().flatten() {
-        for s in [&arm.translation, &arm.rotation, &arm.gripper]
-            .into_iter()
-            .flatten()
-        {
-            out.push(s.key());
-        }
-    }
-    out
 }
 
 fn episodes_with(
@@ -363,6 +346,21 @@ fn fields(topic: &str, v: &Decoded) -> Vec<(String, Vec<f64>)> {
 /// The manifest-checkable leaves of a recording (its first file's topics and widths).
 pub fn leaves(first: &Path) -> Result<Vec<Leaf>, String> {
     Ok(leaves_of(&recording(first, None)?.messages))
+}
+
+/// The topics `manifest` reads: its keys and its clock.
+pub fn read_keys(manifest: &SourceManifest) -> BTreeSet<String> {
+    let mut keys: BTreeSet<String> = manifest.key_refs().iter().map(|k| k.key.clone()).collect();
+    keys.extend(manifest.clock.clone());
+    keys
+}
+
+/// [`leaves`] of the topics `manifest` reads, so a broken message on a topic it never reads
+/// cannot stop the build (what the manifest is checked against).
+pub fn leaves_for(first: &Path, manifest: &SourceManifest) -> Result<Vec<Leaf>, String> {
+    Ok(leaves_of(
+        &recording(first, Some(&read_keys(manifest)))?.messages,
+    ))
 }
 
 fn leaves_of(msgs: &[Message]) -> Vec<Leaf> {

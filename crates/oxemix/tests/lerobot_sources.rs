@@ -575,25 +575,37 @@ fn droid_mcap_trajectories_map_one_frame_per_timestep() {
     );
 }
 
-/// A DROID trajectory with one /action message that is not JSON is quarantined naming the file,
-/// the topic and the reason; the other trajectory comes through.
+/// A DROID trajectory with one /robot_state message that is not JSON is quarantined naming the
+/// file, the topic and the reason; the other trajectory comes through, though one of its /action
+/// messages is broken too (the manifest never reads /action, so it is never decoded).
 #[test]
 fn a_json_message_that_does_not_parse_costs_only_its_trajectory() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("recordings");
     std::fs::create_dir_all(&data).unwrap();
     let fixtures = repo().join("tests/fixtures/mcap_droid");
-    std::fs::copy(fixtures.join("traj_a.mcap"), data.join("traj_a.mcap")).unwrap();
     let expected: Value = serde_json::from_str(
         &std::fs::read_to_string(fixtures.join("droid.expected.json")).unwrap(),
     )
     .unwrap();
+    let unread_time = expected["traj_a.mcap"][3]["log_time"].as_u64().unwrap();
+    copy_mcap_edited(
+        &fixtures.join("traj_a.mcap"),
+        &data.join("traj_a.mcap"),
+        |topic, t, d| {
+            Some(if topic == "/action" && t == unread_time {
+                b"{\"data\": [1, 2".to_vec()
+            } else {
+                d.to_vec()
+            })
+        },
+    );
     let bad_time = expected["traj_b.mcap"][7]["log_time"].as_u64().unwrap();
     copy_mcap_edited(
         &fixtures.join("traj_b.mcap"),
         &data.join("traj_b.mcap"),
         |topic, t, d| {
-            Some(if topic == "/action" && t == bad_time {
+            Some(if topic == "/robot_state" && t == bad_time {
                 b"{\"data\": [1, 2".to_vec()
             } else {
                 d.to_vec()
@@ -607,7 +619,7 @@ fn a_json_message_that_does_not_parse_costs_only_its_trajectory() {
     let q = std::fs::read_to_string(out.join("droid_mcap/meta/oxemix_quarantine.jsonl")).unwrap();
     assert!(
         q.contains("traj_b.mcap")
-            && q.contains("/action")
+            && q.contains("/robot_state")
             && q.contains(&bad_time.to_string())
             && q.contains("not JSON"),
         "{q}"
