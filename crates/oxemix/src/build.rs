@@ -550,9 +550,11 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
     let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&pj, e))?;
     let bad = |what: &str| io_err(&pj, format!("{what} is malformed"));
     if v["status"] == "quarantined" {
-        return Ok(Part::Quarantined(json!({
-            "episode": v["episode"], "origin": v["origin"], "reason": v["reason"]
-        })));
+        let mut q = json!({"episode": v["episode"], "origin": v["origin"], "reason": v["reason"]});
+        if let Some(t) = v.get("through") {
+            q["through"] = t.clone();
+        }
+        return Ok(Part::Quarantined(q));
     }
     let data = dir.join("data.bin");
     let bin = std::fs::read(&data).map_err(|e| io_err(&data, e))?;

@@ -544,3 +544,250 @@ fn the_environment_is_set_only_at_start_up() {
         + body.lines().nth(2).unwrap_or_default();
     assert!(first_call.contains("video::init_process()"), "{first_call}");
 }
+
+/// The bundled Bridge-shaped RLDS fixture (written by TFDS) copied to `dir`, with episode 1 of
+/// its first shard rewritten by `edit` (a tf.train.Example, re-framed with valid CRCs, so only
+/// what `edit` did is wrong with it).
+fn bridge_with(dir: &Path, edit: impl FnOnce(&mut ingest::rlds::example::Example)) -> PathBuf {
+    use ingest::rlds::tfrecord::{encode_record, TfRecordReader};
+    use prost::Message;
+    let src = dir.join("bridge_like");
+    common::copy_dir(
+        &common::repo().join("tests/fixtures/rlds/bridge_like"),
+        &src,
+    );
+    let shard = src.join("bridge_like-train.tfrecord-00000-of-00003");
+    let bytes = std::fs::read(&shard).unwrap();
+    let mut out = Vec::new();
+    let mut edit = Some(edit);
+    for (i, rec) in TfRecordReader::new(&bytes[..]).enumerate() {
+        let rec = rec.unwrap();
+        let mut data = rec.data;
+        if i == 1 {
+            let mut ex = ingest::rlds::example::Example::decode(&data[..]).unwrap();
+            (edit.take().unwrap())(&mut ex);
+            data = ex.encode_to_vec();
+        }
+        out.extend(encode_record(&data));
+    }
+    std::fs::write(&shard, out).unwrap();
+    src
+}
+
+/// The bytes list of `key` in an Example.
+fn bytes_of<'a>(ex: &'a mut ingest::rlds::example::Example, key: &str) -> &'a mut Vec<Vec<u8>> {
+    use ingest::rlds::example::Kind;
+    let f = ex
+        .features
+        .as_mut()
+        .unwrap()
+        .feature
+        .get_mut(key)
+        .unwrap_or_else(|| panic!("no feature {key}"));
+    match f.kind.as_mut() {
+        Some(Kind::BytesList(b)) => &mut b.value,
+        _ => panic!("{key} is not a bytes list"),
+    }
+}
+
+/// Sets the frame size a baseline JPEG's SOF0 header claims (the pixels stay as they are).
+fn claim_jpeg_size(jpeg: &mut [u8], height: u16, width: u16) {
+    let sof = jpeg
+        .windows(2)
+        .position(|w| w == [0xFF, 0xC0])
+        .expect("a baseline JPEG");
+    jpeg[sof + 5..sof + 7].copy_from_slice(&height.to_be_bytes());
+    jpeg[sof + 7..sof + 9].copy_from_slice(&width.to_be_bytes());
+}
+
+fn mixture_for(dir: &Path, manifest: &str, data: &Path) -> PathBuf {
+    common::one_dataset_mixture(dir, manifest, data)
+}
+
+#[test]
+fn one_hostile_rlds_episode_among_good_ones_is_the_only_one_quarantined() {
+    type Edit = Box<dyn FnOnce(&mut ingest::rlds::example::Example)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        (
+            "a JPEG whose header claims 16384 x 16384",
+            Box::new(|ex| {
+                claim_jpeg_size(
+                    &mut bytes_of(ex, "steps/observation/image_0")[0],
+                    16384,
+                    16384,
+                )
+            }),
+            "16384",
+        ),
+        (
+            "a JPEG smaller than the declared shape",
+            Box::new(|ex| {
+                claim_jpeg_size(&mut bytes_of(ex, "steps/observation/image_1")[1], 32, 32)
+            }),
+            "32",
+        ),
+        (
+            "an instruction that is not UTF-8",
+            Box::new(|ex| {
+                for t in bytes_of(ex, "steps/language_instruction").iter_mut() {
+                    *t = b"pick \xff\xfe up".to_vec();
+                }
+            }),
+            "not UTF-8",
+        ),
+        (
+            "a truncated JPEG",
+            Box::new(|ex| bytes_of(ex, "steps/observation/image_0")[2].truncate(40)),
+            "image_0",
+        ),
+    ];
+    for (i, (what, edit, reason)) in cases.into_iter().enumerate() {
+        let dir = tempfile::tempdir().unwrap();
+        let outside = dir.path().join("outside");
+        let before = sentinel(&outside);
+        let data = bridge_with(dir.path(), edit);
+        let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+        let out = dir.path().join("corpus");
+        let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
+        assert_eq!(r.code, 0, "{what}: {}", r.stderr);
+        let q = std::fs::read_to_string(out.join("bridge_orig/meta/oxemix_quarantine.jsonl"))
+            .unwrap_or_else(|_| panic!("{what}: nothing quarantined"));
+        let lines: Vec<Value> = q
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 1, "{what}: {q}");
+        assert_eq!(lines[0]["episode"], 1, "{what}: {q}");
+        assert!(
+            lines[0]["reason"].as_str().unwrap().contains(reason),
+            "case {i}, {what}: {q}"
+        );
+        let info: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("bridge_orig/meta/info.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(info["total_episodes"], 5, "{what}");
+        assert_eq!(oxemix(&["validate", s(&out.join("bridge_orig"))]).code, 0);
+        assert_eq!(common::tree(&outside), before);
+    }
+}
+
+#[test]
+fn a_shard_shorter_than_declared_is_one_quarantine_entry() {
+    for (declared, missing) in [(3u64, 1u64), (3000, 2998)] {
+        let dir = tempfile::tempdir().unwrap();
+        let data = bridge_with(dir.path(), |_| {});
+        let info = data.join("dataset_info.json");
+        let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+        v["splits"][0]["shardLengths"][1] = Value::String(declared.to_string());
+        std::fs::write(&info, v.to_string()).unwrap();
+        let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+        let out = dir.path().join("corpus");
+        let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
+        assert_eq!(r.code, 0, "{declared}: {}", r.stderr);
+        let q =
+            std::fs::read_to_string(out.join("bridge_orig/meta/oxemix_quarantine.jsonl")).unwrap();
+        let lines: Vec<Value> = q
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 1, "{declared}: {q}");
+        assert_eq!(
+            (lines[0]["episode"].as_u64(), lines[0]["through"].as_u64()),
+            (Some(4), Some(4 + missing)),
+            "{q}"
+        );
+        assert!(
+            lines[0]["reason"]
+                .as_str()
+                .unwrap()
+                .contains(&format!("declared {declared}, found 2")),
+            "{q}"
+        );
+        let corpus: Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap())
+                .unwrap();
+        assert_eq!(corpus["datasets"][0]["quarantined"], missing);
+        assert_eq!(corpus["datasets"][0]["episodes"], 6);
+        // Far fewer entries on disk than episodes declared: one part for the run.
+        let parts = out.join(".oxemix");
+        assert!(!parts.exists(), "the work directory stayed");
+    }
+    // A count the file cannot hold is refused before anything is read.
+    let dir = tempfile::tempdir().unwrap();
+    let data = bridge_with(dir.path(), |_| {});
+    let info = data.join("dataset_info.json");
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    v["splits"][0]["shardLengths"][0] = Value::String("1000000000000".into());
+    std::fs::write(&info, v.to_string()).unwrap();
+    let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+    let r = oxemix(&[
+        "build",
+        "--manifest",
+        s(&mixture),
+        "--out",
+        s(&dir.path().join("corpus")),
+    ]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("dataset_info.json"), "{}", r.stderr);
+}
+
+/// Rewrites the first row of a LeRobot v3.0 episodes parquet file with `column` set to `value`.
+fn set_episode_column(root: &Path, column: &str, value: f64) {
+    use arrow_array::{Array, ArrayRef, Float64Array, RecordBatch};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let path = root.join("meta/episodes/chunk-000/file-000.parquet");
+    let file = std::fs::File::open(&path).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    let schema = batches[0].schema();
+    let mut w = parquet::arrow::ArrowWriter::try_new(
+        std::fs::File::create(&path).unwrap(),
+        schema.clone(),
+        None,
+    )
+    .unwrap();
+    for (n, b) in batches.iter().enumerate() {
+        let i = schema.index_of(column).unwrap();
+        let old = b.column(i).as_any().downcast_ref::<Float64Array>().unwrap();
+        let new: Float64Array = (0..old.len())
+            .map(|r| {
+                Some(if n == 0 && r == 0 {
+                    value
+                } else {
+                    old.value(r)
+                })
+            })
+            .collect();
+        let mut cols: Vec<ArrayRef> = b.columns().to_vec();
+        cols[i] = std::sync::Arc::new(new);
+        w.write(&RecordBatch::try_new(schema.clone(), cols).unwrap())
+            .unwrap();
+    }
+    w.close().unwrap();
+}
+
+#[test]
+fn a_lerobot_episode_spanning_far_past_its_video_is_refused_before_decoding_it() {
+    let t = tempfile::tempdir().unwrap();
+    let src = t.path().join("src");
+    common::copy_dir(&common::repo().join("tests/fixtures/lerobot_v30"), &src);
+    let info: Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("meta/info.json")).unwrap())
+            .unwrap();
+    let video = info["features"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(_, f)| f["dtype"] == "video")
+        .map(|(k, _)| k.clone())
+        .unwrap();
+    set_episode_column(&src, &format!("videos/{video}/to_timestamp"), 1e18);
+    let out = t.path().join("out");
+    let r = oxemix(&["convert", s(&src), "--out", s(&out), "--skip-bad"]);
+    assert!(r.code == 0 || r.code == 2, "{}", r.stderr);
+    assert!(r.stderr.contains("more than"), "{}", r.stderr);
+}
