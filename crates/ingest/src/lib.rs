@@ -1,22 +1,16 @@
-//! Source readers for oxemix, and the [`Episode`] model every stage shares.
-//!
-//! A reader turns a source dataset into a stream of [`Episode`]s, one at a time, so memory stays
-//! bounded by an episode whatever the dataset's size. This crate knows nothing of how episodes
-//! are written or mapped.
+//! Source formats for oxemix, read without TensorFlow or ROS: RLDS ([`rlds`]: TFRecord framing,
+//! `tf.train.Example`, TFDS metadata, every feature by its flattened key, typed and shaped) and
+//! MCAP ([`mcap`]: ROS 2 CDR and JSON messages by topic). Each reader yields a source's raw
+//! episodes one at a time, every size bounded by what the metadata declares; mapping them into
+//! LeRobot episodes is the `oxemix` crate's job, and the LeRobot format is the `lerobot` crate's.
 //!
 //! ```no_run
-//! let ds = ingest::lerobot::LeRobotDataset::open("tests/fixtures/lerobot_v30".as_ref())?;
-//! for i in 0..ds.num_episodes() {
-//!     let ep = ds.read_episode(i)?;
-//!     println!("{}: {} frames, task {:?}", ep.origin, ep.length, ep.tasks);
+//! let ds = ingest::rlds::RldsDataset::open("tests/fixtures/rlds/bridge_like".as_ref())?;
+//! for leaf in &ds.leaves {
+//!     println!("{}: {}", leaf.key, leaf.describe());
 //! }
-//! # Ok::<(), ingest::lerobot::ReadError>(())
+//! # Ok::<(), ingest::rlds::RldsError>(())
 //! ```
 
-pub mod episode;
-pub mod files;
-pub mod lerobot;
 pub mod mcap;
 pub mod rlds;
-
-pub use episode::{Column, Dtype, Episode, EpisodeError, Frame, ImageStream, Values};

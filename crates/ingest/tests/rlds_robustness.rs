@@ -4,6 +4,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+// The seeded damage generator the LeRobot reader's damage tests use too (the lower crate keeps it).
+#[path = "../../lerobot/tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};

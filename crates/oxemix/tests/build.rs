@@ -12,8 +12,8 @@ use std::process::Command;
 use std::time::Duration;
 
 use common::{copy_dir, files, ok, repo, run_oxemix as oxemix, tree};
-use ingest::lerobot::LeRobotDataset;
-use oxemix::stats::exact_quantile;
+use lerobot::stats::exact_quantile;
+use lerobot::LeRobotDataset;
 use serde_json::Value;
 
 fn sample() -> PathBuf {
@@ -122,9 +122,9 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
         let p = d["probability"].as_f64().unwrap();
         assert!((p - wn / total).abs() < 1e-12, "{}: {p}", d["name"]);
         let root = out.join(d["path"].as_str().unwrap());
-        let report = oxemix::validate::validate(&root);
+        let report = lerobot::validate::validate(&root);
         assert!(report.problems.is_empty(), "{:?}", report.problems);
-        let info = ingest::lerobot::read_info(&root).unwrap();
+        let info = lerobot::read_info(&root).unwrap();
         assert_eq!(d["frames"].as_u64().unwrap(), info.total_frames);
         assert_eq!(d["episodes"].as_u64().unwrap(), info.total_episodes);
         let hours = info.total_frames as f64 / info.fps / 3600.0;
@@ -455,7 +455,7 @@ fn bad_episodes_are_quarantined_with_their_place_and_strict_stops_at_the_first()
         "{q}"
     );
     assert_eq!(corpus_manifest(&out)["datasets"][0]["quarantined"], 2);
-    let report = oxemix::validate::validate(&out.join("bridge_orig"));
+    let report = lerobot::validate::validate(&out.join("bridge_orig"));
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 
     // The report lists the composition and what was left out, and draws it.
@@ -546,7 +546,7 @@ fn a_fractional_frame_rate_survives_sharding_merging_and_reporting() {
         serde_json::from_str(&std::fs::read_to_string(root.join("meta/info.json")).unwrap())
             .unwrap();
     assert_eq!(info["fps"], serde_json::json!(3.75));
-    let report = oxemix::validate::validate(&root);
+    let report = lerobot::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     let ds = LeRobotDataset::open(&root).unwrap();
     assert_eq!(ds.fps(), video::FrameRate::new(15, 4).unwrap());

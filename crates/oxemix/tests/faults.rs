@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 
 /// Every file without the `.partial` suffix is whole: parquet files have their footer and read
 /// to the end, MP4 files open and report every frame.
@@ -22,7 +22,7 @@ fn assert_complete_files_are_whole(root: &Path) {
             continue;
         }
         if name.ends_with(".parquet") {
-            ingest::lerobot::read_parquet(&f).unwrap_or_else(|e| panic!("{e}"));
+            lerobot::read_parquet(&f).unwrap_or_else(|e| panic!("{e}"));
         } else if name.ends_with(".mp4") {
             let mut r = video::Mp4Reader::open(&f).unwrap_or_else(|e| panic!("{e}"));
             assert!(!r.frame_times().unwrap().is_empty(), "{name}");
@@ -129,7 +129,7 @@ fn corrupt_and_truncated_files_are_errors_never_panics() {
             std::fs::write(&path, &bytes).unwrap();
             let what = format!("{} ({damage})", name.display());
             let outcome = std::panic::catch_unwind(|| {
-                let report = oxemix::validate::validate(&root);
+                let report = lerobot::validate::validate(&root);
                 let read = LeRobotDataset::open(&root).and_then(|ds| {
                     (0..ds.num_episodes()).try_for_each(|i| ds.read_episode(i).map(drop))
                 });

@@ -205,7 +205,7 @@ fn a_new_training_run_never_replaces_a_file_it_did_not_write() {
     let corpus = t.path().join("corpus");
     common::copy_dir(&small_corpus(), &corpus);
     let fixture = common::repo().join("tests/fixtures/latents/two_tubelets");
-    oxemix::latents_corpus::latents_corpus(&oxemix::latents_corpus::LatentsOptions {
+    oxemix::annotate::latents::latents_corpus(&oxemix::annotate::latents::LatentsOptions {
         corpus: corpus.clone(),
         weights: fixture.join("model.safetensors"),
         config: serde_json::from_str(
@@ -215,7 +215,7 @@ fn a_new_training_run_never_replaces_a_file_it_did_not_write() {
         offset: 2,
         view: "primary".into(),
         stride: 1,
-        pool: oxemix::latents_corpus::Pool::None,
+        pool: oxemix::annotate::latents::Pool::None,
         dtype: candle_core::DType::F32,
         batch: 8,
         device: candle_core::Device::Cpu,
@@ -262,7 +262,7 @@ fn a_new_training_run_never_replaces_a_file_it_did_not_write() {
     let fresh = t.path().join("fresh");
     let r = oxemix(&args(&fresh).iter().map(String::as_str).collect::<Vec<_>>());
     assert_eq!(r.code, 0, "{}", r.stderr);
-    assert!(!fresh.join(ingest::files::LOCK_FILE).exists());
+    assert!(!fresh.join(lerobot::files::LOCK_FILE).exists());
 }
 
 /// A copy of the lerobot-written v3.0 fixture whose info.json has `edit` applied.
@@ -342,8 +342,8 @@ fn lerobot_path_templates_that_leave_the_dataset_are_refused() {
 fn a_second_writer_is_refused_while_the_first_holds_the_corpus() {
     let t = tempfile::tempdir().unwrap();
     let out = t.path().join("corpus");
-    let lock = ingest::files::WriterLock::acquire(
-        &out.join(".oxemix").join(ingest::files::LOCK_FILE),
+    let lock = lerobot::files::WriterLock::acquire(
+        &out.join(".oxemix").join(lerobot::files::LOCK_FILE),
         "a test",
     )
     .unwrap();
@@ -366,8 +366,8 @@ fn a_second_writer_is_refused_while_the_first_holds_the_corpus() {
     let corpus = t.path().join("finished");
     common::copy_dir(&small_corpus(), &corpus);
     let before = common::tree(&corpus);
-    let lock = ingest::files::WriterLock::acquire(
-        &corpus.join(".oxemix").join(ingest::files::LOCK_FILE),
+    let lock = lerobot::files::WriterLock::acquire(
+        &corpus.join(".oxemix").join(lerobot::files::LOCK_FILE),
         "a test",
     )
     .unwrap();

@@ -13,10 +13,10 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::Int64Type;
 use arrow_array::Array;
 use candle_core::{DType, Device, Tensor};
-use ingest::lerobot::LeRobotDataset;
 use latents::preprocess::{preprocess, Pipeline};
 use latents::{Config, Encoder};
-use oxemix::latents_corpus::{latents_corpus, LatentsOptions, Pool};
+use lerobot::LeRobotDataset;
+use oxemix::annotate::latents::{latents_corpus, LatentsOptions, Pool};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -79,7 +79,7 @@ fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
     assert_eq!(shards[0].dims(), &[16, 4, 48]);
     assert_eq!(shards[3].dims(), &[1, 4, 48]);
 
-    let batch = ingest::lerobot::read_parquet(&lat.join("index.parquet"))
+    let batch = lerobot::read_parquet(&lat.join("index.parquet"))
         .unwrap()
         .remove(0);
     let col = |n: &str| {
@@ -184,6 +184,6 @@ fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
         "4 tokens averaged into 1"
     );
     assert!(!root.join("latents.partial").exists());
-    let report = oxemix::validate::validate(&root);
+    let report = lerobot::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 }

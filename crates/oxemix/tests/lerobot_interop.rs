@@ -12,10 +12,10 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use ingest::lerobot::LeRobotDataset;
-use ingest::Episode;
-use oxemix::lerobot_writer::{write_dataset, DatasetSpec, WriterOptions};
-use oxemix::synthetic::{self, SyntheticSpec};
+use lerobot::writer::{write_dataset, DatasetSpec, WriterOptions};
+use lerobot::Episode;
+use lerobot::LeRobotDataset;
+use oxemix::bench::synthetic::{self, SyntheticSpec};
 use serde_json::json;
 use video::{EncoderConfig, FrameRate};
 
@@ -254,7 +254,7 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
     let mut roots: Vec<PathBuf> = written.iter().map(|w| w.root.clone()).collect();
     for v in ["v30", "v21"] {
         let out = dir.path().join(format!("converted_{v}"));
-        oxemix::convert::convert(
+        oxemix::corpus::convert::convert(
             &fixtures.join(format!("lerobot_{v}")),
             &out,
             WriterOptions::default(),
@@ -267,7 +267,7 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
     // RLDS datasets written by tensorflow-datasets, mapped through the shipped manifests.
     for (fixture, manifest) in [("bridge_like", "bridge_orig"), ("droid_like", "droid")] {
         let out = dir.path().join(format!("rlds_{fixture}"));
-        oxemix::convert::convert_rlds(
+        oxemix::corpus::convert::convert_rlds(
             &fixtures.join("rlds").join(fixture),
             &fixtures.join(format!("../../manifests/{manifest}.toml")),
             &out,
@@ -287,7 +287,7 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
         roots.push(corpus.join(&d.name));
     }
     for root in &roots {
-        let report = oxemix::validate::validate(root);
+        let report = lerobot::validate::validate(root);
         assert!(
             report.problems.is_empty(),
             "{}: {:?}",

@@ -11,7 +11,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{build, copy_dir, one_dataset_mixture, repo};
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 use serde_json::Value;
 
 type Quat = [f64; 4]; // w, x, y, z
@@ -65,7 +65,7 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
     let out = dir.path().join("corpus");
     build(&mixture, None, &out, true);
     let root = out.join("robocoin_cobot_magic");
-    let report = oxemix::validate::validate(&root);
+    let report = lerobot::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     let expected: Value = serde_json::from_str(
         &std::fs::read_to_string(repo().join("tests/fixtures/robocoin_like.expected.json"))
@@ -254,7 +254,7 @@ fn a_missing_video_or_a_parquet_without_a_declared_column_costs_only_its_episode
         reason.contains("episode_000002.parquet") && reason.contains("gripper_open_scale_action"),
         "{q}"
     );
-    let report = oxemix::validate::validate(&out.join("robocoin_cobot_magic"));
+    let report = lerobot::validate::validate(&out.join("robocoin_cobot_magic"));
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 }
 
@@ -319,7 +319,7 @@ fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
         q.contains("c.mcap") && q.contains("/ee_pose") && q.contains("before the previous one"),
         "{q}"
     );
-    let report = oxemix::validate::validate(&root);
+    let report = lerobot::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
 
     let msgs: Vec<Value> = serde_json::from_str(
@@ -470,7 +470,7 @@ fn droid_mcap_trajectories_map_one_frame_per_timestep() {
     let summary = build(&mixture, None, &out, true);
     assert_eq!((summary.episodes, summary.frames), (2, 45));
     let root = out.join("droid_mcap");
-    let report = oxemix::validate::validate(&root);
+    let report = lerobot::validate::validate(&root);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     let expected: Value = serde_json::from_str(
         &std::fs::read_to_string(fixtures.join("droid.expected.json")).unwrap(),
@@ -753,7 +753,7 @@ fn oxe_auge_renderings_map_from_each_robots_own_poses() {
     let mut crossed = false;
     for (robot, joints) in [("ur5e", 6usize), ("xarm7", 7)] {
         let root = out.join(format!("toto_auge_{robot}"));
-        let report = oxemix::validate::validate(&root);
+        let report = lerobot::validate::validate(&root);
         assert!(report.problems.is_empty(), "{:?}", report.problems);
         let ds = LeRobotDataset::open(&root).unwrap();
         assert_eq!(ds.fps().as_whole(), Some(15));

@@ -8,9 +8,9 @@
 
 use std::path::Path;
 
-use ingest::lerobot::format::Info;
 use ingest::rlds::tfds::parse_feature_repr;
-use oxemix::lerobot_source::{leaves_of, state_names};
+use lerobot::format::Info;
+use oxemix::manifest::lerobot_source::{leaves_of, state_names};
 use oxemix::manifest::SourceManifest;
 
 /// RLDS datasets without a recorded feature structure, and what checks them instead.
@@ -36,7 +36,7 @@ fn manifests_with_recorded_schemas_fit_them() {
         let text = std::fs::read_to_string(&p).unwrap();
         if text.lines().any(|l| l.trim() == "[mixture]") {
             // A mixture manifest: it and every source manifest it names load.
-            let mix = oxemix::mixture::Mixture::load(&p, None, Some(Path::new("/data")))
+            let mix = oxemix::manifest::mixture::Mixture::load(&p, None, Some(Path::new("/data")))
                 .unwrap_or_else(|e| panic!("{e}"));
             assert!(!mix.datasets.is_empty());
             mixtures += 1;

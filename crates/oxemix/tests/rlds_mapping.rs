@@ -7,9 +7,9 @@
 
 use std::path::{Path, PathBuf};
 
-use ingest::lerobot::LeRobotDataset;
 use ingest::rlds::tfds::TfdsFeature;
-use oxemix::lerobot_writer::WriterOptions;
+use lerobot::writer::WriterOptions;
+use lerobot::LeRobotDataset;
 use oxemix::manifest::SourceManifest;
 use serde_json::Value;
 
@@ -32,9 +32,9 @@ fn f(v: &Value) -> f64 {
 }
 
 /// Converts a fixture through a manifest and reads the result back as LeRobot episodes.
-fn convert(fixture: &str, manifest: &str, dir: &Path) -> Vec<ingest::Episode> {
+fn convert(fixture: &str, manifest: &str, dir: &Path) -> Vec<lerobot::Episode> {
     let out = dir.join(fixture);
-    oxemix::convert::convert_rlds(
+    oxemix::corpus::convert::convert_rlds(
         &root().join("tests/fixtures/rlds").join(fixture),
         &root().join("manifests").join(manifest),
         &out,
@@ -44,14 +44,14 @@ fn convert(fixture: &str, manifest: &str, dir: &Path) -> Vec<ingest::Episode> {
         |_, _| {},
     )
     .unwrap();
-    assert!(oxemix::validate::validate(&out).ok());
+    assert!(lerobot::validate::validate(&out).ok());
     let ds = LeRobotDataset::open(&out).unwrap();
     (0..ds.num_episodes())
         .map(|i| ds.read_episode(i).unwrap())
         .collect()
 }
 
-fn row(ep: &ingest::Episode, key: &str, t: usize) -> Vec<f32> {
+fn row(ep: &lerobot::Episode, key: &str, t: usize) -> Vec<f32> {
     ep.frame(t).f32s(key).unwrap().to_vec()
 }
 

@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use candle_core::DType;
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 use serde_json::Value;
 use train::data::{Corpus, CorpusOptions, Language};
 
@@ -22,14 +22,14 @@ fn corpus(dir: &Path) -> PathBuf {
     let config =
         serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json")).unwrap())
             .unwrap();
-    oxemix::latents_corpus::latents_corpus(&oxemix::latents_corpus::LatentsOptions {
+    oxemix::annotate::latents::latents_corpus(&oxemix::annotate::latents::LatentsOptions {
         corpus: corpus.clone(),
         weights: fixture.join("model.safetensors"),
         config,
         offset: 2,
         view: "primary".into(),
         stride: 1,
-        pool: oxemix::latents_corpus::Pool::None,
+        pool: oxemix::annotate::latents::Pool::None,
         dtype: DType::F32,
         batch: 8,
         device: candle_core::Device::Cpu,

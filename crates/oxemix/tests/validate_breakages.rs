@@ -15,9 +15,9 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int64Type};
 use arrow_array::{ArrayRef, Float32Array, Float64Array, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
-use oxemix::lerobot_writer::{write_dataset, DatasetSpec, WriterOptions};
-use oxemix::synthetic::{self, SyntheticSpec};
-use oxemix::validate::validate;
+use lerobot::validate::validate;
+use lerobot::writer::{write_dataset, DatasetSpec, WriterOptions};
+use oxemix::bench::synthetic::{self, SyntheticSpec};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 

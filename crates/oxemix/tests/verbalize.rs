@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{copy_dir, ok, run_oxemix, tree};
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 use serde_json::Value;
 
 fn oxemix(args: &[&str]) -> String {
@@ -72,7 +72,7 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         "robocoin_cobot_magic",
         "mcap_example",
     ] {
-        let report = oxemix::validate::validate(&corpus.join(d));
+        let report = lerobot::validate::validate(&corpus.join(d));
         assert!(report.problems.is_empty(), "{d}: {:?}", report.problems);
     }
     let bridge = corpus.join("bridge_orig");
@@ -112,7 +112,7 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
     }
     assert_eq!(ints[8], want.join(" "));
     for s in &ints {
-        let back = oxemix::verbalize::parse_int(s, 1000).unwrap();
+        let back = oxemix::annotate::verbalize::parse_int(s, 1000).unwrap();
         assert!(back.iter().all(|v| (-1.0..=1.0).contains(v)));
     }
 
@@ -164,7 +164,7 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         "move back 103 cm, move up 53 cm, move left 204 cm, tilt left 130 degrees, rotate counterclockwise 10 degrees, open gripper."
     );
     assert_eq!(strings(&bridge, 0, "annotation.action_int")[9], "1000");
-    let report = oxemix::validate::validate(&bridge);
+    let report = lerobot::validate::validate(&bridge);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     // Both arms of the bimanual dataset with --bimanual; single-arm data stays right-arm only.
     oxemix(&[
@@ -200,7 +200,7 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         serde_json::from_str(&std::fs::read_to_string(bridge.join("meta/oxemix.json")).unwrap())
             .unwrap();
     assert_eq!(prov["verbalize"]["options"]["stats"], "dataset");
-    let acc = oxemix::stats::DatasetAccumulators::load(&bridge).unwrap();
+    let acc = lerobot::stats::DatasetAccumulators::load(&bridge).unwrap();
     let valid = &acc.numeric["action@valid"];
     let (mm, h) = (&valid.moments[7], &valid.histograms[7]);
     assert_eq!(
@@ -208,7 +208,7 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         h.quantile(0.01, mm.min, mm.max)
     );
     assert_ne!(prov["verbalize"]["q01"][7], m["stats"]["action"]["q01"][7]);
-    let report = oxemix::validate::validate(&bridge);
+    let report = lerobot::validate::validate(&bridge);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     // The videos were linked, never rewritten.
     for (k, v) in tree(&corpus) {
@@ -265,7 +265,7 @@ fn a_run_killed_at_any_stage_is_finished_by_the_next() {
             // Until the next run the dataset is as it was: no descriptions declared, valid.
             let info = std::fs::read_to_string(corpus.join("bridge_orig/meta/info.json")).unwrap();
             assert!(!info.contains("annotation.action_text"));
-            assert!(oxemix::validate::validate(&corpus.join("bridge_orig"))
+            assert!(lerobot::validate::validate(&corpus.join("bridge_orig"))
                 .problems
                 .is_empty());
         }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use arrow_array::cast::AsArray;
 use arrow_array::types::Int64Type;
 use arrow_array::Array;
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 use memmap2::Mmap;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
@@ -324,7 +324,7 @@ impl Corpus {
             // oxemix.json is read back from disk: its names must be plain directory entries.
             let plain = |key: &str| -> Result<String, String> {
                 let v = entry[key].as_str().unwrap_or_default();
-                ingest::files::EntryName::new(v)
+                lerobot::files::EntryName::new(v)
                     .map(|n| n.as_str().to_string())
                     .map_err(|e| err(&manifest_path, format!("datasets[{i}].{key}: {e}")))
             };

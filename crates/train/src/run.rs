@@ -158,10 +158,10 @@ fn checkpoint_name(step: u64) -> String {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    ingest::files::write_atomic(path, bytes).map_err(|e| TrainError(e.to_string()))
+    lerobot::files::write_atomic(path, bytes).map_err(|e| TrainError(e.to_string()))
 }
 
-fn files_err(e: ingest::files::FilesError) -> TrainError {
+fn files_err(e: lerobot::files::FilesError) -> TrainError {
     TrainError(e.to_string())
 }
 
@@ -183,7 +183,7 @@ pub fn latest_checkpoint(run: &Path) -> Result<(PathBuf, u64), TrainError> {
     let name = std::fs::read_to_string(&latest)
         .map_err(|e| io(&latest, format!("{e} (no checkpoint yet?)")))?;
     // `latest` is read back from disk: it must name a checkpoint, not a path.
-    let name = ingest::files::EntryName::new(name.trim())
+    let name = lerobot::files::EntryName::new(name.trim())
         .map_err(|e| io(&latest, format!("does not name a checkpoint: {e}")))?;
     let dir = run.join("checkpoints").join(name.as_str());
     let state = dir.join("state.json");
@@ -203,8 +203,8 @@ fn save_checkpoint(
     let name = checkpoint_name(opt.step);
     let dir = base.join(&name);
     let tmp = base.join(format!("{name}.partial"));
-    ingest::files::remove_dir_within(run, &tmp).map_err(files_err)?;
-    ingest::files::create_dir_durably(&tmp).map_err(files_err)?;
+    lerobot::files::remove_dir_within(run, &tmp).map_err(files_err)?;
+    lerobot::files::create_dir_durably(&tmp).map_err(files_err)?;
     for (tensors, file) in [
         (model.params.tensors(), "model.safetensors"),
         (opt.state(), "optimizer.safetensors"),
@@ -220,8 +220,8 @@ fn save_checkpoint(
         &tmp.join("state.json"),
         &serde_json::to_vec_pretty(&state).map_err(|e| TrainError(e.to_string()))?,
     )?;
-    ingest::files::remove_dir_within(run, &dir).map_err(files_err)?;
-    ingest::files::rename_durably(&tmp, &dir).map_err(files_err)?;
+    lerobot::files::remove_dir_within(run, &dir).map_err(files_err)?;
+    lerobot::files::rename_durably(&tmp, &dir).map_err(files_err)?;
     write_atomic(&run.join("latest"), name.as_bytes())?;
     // Keep the newest `keep` checkpoints.
     let mut all: Vec<PathBuf> = std::fs::read_dir(&base)
@@ -236,7 +236,7 @@ fn save_checkpoint(
     all.sort();
     let drop = all.len().saturating_sub(cfg.keep.max(1));
     for p in &all[..drop] {
-        ingest::files::remove_dir_within(run, p).map_err(files_err)?;
+        lerobot::files::remove_dir_within(run, p).map_err(files_err)?;
     }
     Ok(dir)
 }
@@ -310,7 +310,7 @@ pub fn open_run(
             Ok(rd) => rd
                 .filter_map(|e| e.ok())
                 .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n != ingest::files::LOCK_FILE)
+                .filter(|n| n != lerobot::files::LOCK_FILE)
                 .collect(),
             Err(_) => Vec::new(),
         };
@@ -323,7 +323,7 @@ pub fn open_run(
                 ),
             ));
         }
-        ingest::files::create_dir_durably(&run.join("checkpoints")).map_err(files_err)?;
+        lerobot::files::create_dir_durably(&run.join("checkpoints")).map_err(files_err)?;
         write_atomic(
             &config_path,
             &serde_json::to_vec_pretty(&config_json(cfg)?)
@@ -441,8 +441,9 @@ pub fn train(
             "batch, replicas and Euler steps must be at least 1".into(),
         ));
     }
-    let lock = ingest::files::WriterLock::acquire(&run.join(ingest::files::LOCK_FILE), "this run")
-        .map_err(files_err)?;
+    let lock =
+        lerobot::files::WriterLock::acquire(&run.join(lerobot::files::LOCK_FILE), "this run")
+            .map_err(files_err)?;
     let (model, mut opt) = open_run(run, cfg, resume, device)?;
     let first = opt.step;
     let eval_set = source.eval_samples()?;

@@ -73,18 +73,18 @@ pub fn build(
     select: Option<&str>,
     out: &Path,
     strict: bool,
-) -> oxemix::build::BuildSummary {
-    oxemix::build::build(&oxemix::build::BuildOptions {
+) -> oxemix::corpus::build::BuildSummary {
+    oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
         mixture: mixture.to_path_buf(),
         select: select.map(String::from),
         data_root: None,
         out: out.to_path_buf(),
-        shard: oxemix::build::Shard::WHOLE,
+        shard: oxemix::corpus::Shard::WHOLE,
         resume: false,
         strict,
-        writer: oxemix::lerobot_writer::WriterOptions::default(),
+        writer: lerobot::writer::WriterOptions::default(),
         alpha: None,
-        global_quantiles: oxemix::build::GlobalQuantiles::Merged,
+        global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
         progress: false,
     })
     .unwrap()
@@ -92,10 +92,14 @@ pub fn build(
 
 /// The bundled sample corpus (manifests/sample.toml) built into `out` and verbalized, as
 /// `scripts/sample` then `oxemix verbalize` make it.
-pub fn verbalized_sample(out: &Path) -> oxemix::build::BuildSummary {
+pub fn verbalized_sample(out: &Path) -> oxemix::corpus::build::BuildSummary {
     let summary = build(&repo().join("manifests/sample.toml"), None, out, true);
-    oxemix::verbalize_corpus::verbalize_corpus(out, &oxemix::verbalize::Options::default(), false)
-        .unwrap();
+    oxemix::annotate::verbalize_corpus::verbalize_corpus(
+        out,
+        &oxemix::annotate::verbalize::Options::default(),
+        false,
+    )
+    .unwrap();
     summary
 }
 

@@ -1,0 +1,16 @@
+#![doc = include_str!("../README.md")]
+
+pub mod arrow_values;
+pub mod episode;
+pub mod files;
+pub mod format;
+mod reader;
+pub mod stats;
+pub mod validate;
+pub mod writer;
+
+pub use episode::{Column, Dtype, Episode, EpisodeError, Frame, ImageStream, Values};
+pub use reader::{
+    nested_parquet_files, read_info, read_parquet, EpisodeRecord, LeRobotDataset, ReadError,
+    Version, VideoSpan,
+};

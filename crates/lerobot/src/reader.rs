@@ -1,0 +1,659 @@
+//! LeRobot datasets (v2.1 and v3.0) as a source: metadata, parquet frames and MP4 cameras,
+//! read episode by episode into [`Episode`]s.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float64Type, Int64Type};
+use arrow_array::RecordBatch;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::file::statistics::Statistics;
+
+use crate::episode::{Column, Dtype, Episode, ImageStream, Values};
+use crate::format::{fill_template, Feature, Info, TemplateValue};
+
+/// A read failure, naming the file and what was wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {reason}", .path.display())]
+pub struct ReadError {
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+fn err(path: &Path, reason: impl Into<String>) -> ReadError {
+    ReadError {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// The dataset layouts this reader understands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Version {
+    V21,
+    V30,
+}
+
+/// Where one camera's frames of one episode live.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoSpan {
+    pub path: PathBuf,
+    pub from_timestamp: f64,
+    pub to_timestamp: f64,
+}
+
+/// One row of the episodes metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    pub episode_index: u64,
+    pub length: u64,
+    pub tasks: Vec<String>,
+    pub data_path: PathBuf,
+    pub videos: BTreeMap<String, VideoSpan>,
+}
+
+/// An open LeRobot dataset.
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: Info,
+    pub version: Version,
+    pub features: Vec<Feature>,
+    /// Task strings by task index.
+    pub tasks: Vec<String>,
+    pub episodes: Vec<EpisodeRecord>,
+    /// Where `info.json` disagrees with the data and the data was believed (a declared vector
+    /// width that the stored fixed-size lists do not have), one sentence each.
+    pub shape_notes: Vec<String>,
+    fps: video::FrameRate,
+    video_cache: std::cell::RefCell<BTreeMap<String, (PathBuf, video::Mp4Reader)>>,
+}
+
+/// Reads `meta/info.json` of a dataset.
+pub fn read_info(root: &Path) -> Result<Info, ReadError> {
+    let path = root.join("meta/info.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| err(&path, e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| err(&path, format!("not a LeRobot info.json: {e}")))
+}
+
+/// All parquet files under `dir/*/`, sorted, as LeRobot's `load_nested_dataset` finds them.
+pub fn nested_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, ReadError> {
+    let mut files = Vec::new();
+    let entries = std::fs::read_dir(dir).map_err(|e| err(dir, e.to_string()))?;
+    for chunk in entries {
+        let chunk = chunk.map_err(|e| err(dir, e.to_string()))?.path();
+        if !chunk.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&chunk).map_err(|e| err(&chunk, e.to_string()))? {
+            let f = f.map_err(|e| err(&chunk, e.to_string()))?.path();
+            if f.extension().is_some_and(|e| e == "parquet") {
+                files.push(f);
+            }
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+/// Reads every record batch of a parquet file.
+pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, ReadError> {
+    let file = File::open(path).map_err(|e| err(path, e.to_string()))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.with_batch_size(64 * 1024).build())
+        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+    reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| err(path, format!("corrupt parquet data: {e}")))
+}
+
+impl LeRobotDataset {
+    /// Opens a v2.1 or v3.0 dataset and reads its metadata (not its frames).
+    pub fn open(root: &Path) -> Result<LeRobotDataset, ReadError> {
+        let info = read_info(root)?;
+        let info_path = root.join("meta/info.json");
+        let version = match info.codebase_version.as_str() {
+            v if v.starts_with("v3.") => Version::V30,
+            "v2.1" | "v2.0" => Version::V21,
+            v => {
+                return Err(err(
+                    &info_path,
+                    format!("unsupported codebase_version '{v}'"),
+                ))
+            }
+        };
+        let Some(fps) = info.frame_rate() else {
+            return Err(err(
+                &info_path,
+                format!("fps {} is not {}", info.fps, video::NOT_A_RATE),
+            ));
+        };
+        let features = info.feature_list().map_err(|e| err(&info_path, e))?;
+        let mut ds = LeRobotDataset {
+            root: root.to_path_buf(),
+            info,
+            version,
+            features,
+            tasks: Vec::new(),
+            episodes: Vec::new(),
+            shape_notes: Vec::new(),
+            fps,
+            video_cache: Default::default(),
+        };
+        match version {
+            Version::V30 => {
+                ds.tasks = ds.read_tasks_v30()?;
+                ds.episodes = ds.read_episodes_v30()?;
+            }
+            Version::V21 => {
+                ds.tasks = ds.read_tasks_v21()?;
+                ds.episodes = ds.read_episodes_v21()?;
+            }
+        }
+        ds.believe_the_data()?;
+        Ok(ds)
+    }
+
+    /// Some published cards declare a vector feature wider or narrower than what their parquet
+    /// files hold (RoboCOIN's R1_Lite declares an 18-wide action and names 16). The stored
+    /// fixed-size list width is the truth: the feature's shape becomes it, and a note says so.
+    fn believe_the_data(&mut self) -> Result<(), ReadError> {
+        let Some(first) = self.episodes.first() else {
+            return Ok(());
+        };
+        let path = first.data_path.clone();
+        let file = File::open(&path).map_err(|e| err(&path, e.to_string()))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| err(&path, format!("not a readable parquet file: {e}")))?;
+        let schema = builder.schema().clone();
+        for f in self.features.iter_mut() {
+            if f.is_visual() || f.is_string() {
+                continue;
+            }
+            let Some(field) = schema.fields().iter().find(|x| x.name() == &f.key) else {
+                continue;
+            };
+            if let arrow_schema::DataType::FixedSizeList(_, n) = field.data_type() {
+                let declared: usize = f.shape.iter().product::<usize>().max(1);
+                if *n as usize != declared {
+                    self.shape_notes.push(format!(
+                        "feature '{}': info.json declares shape {:?}, {} holds {n} values per frame; using {n}",
+                        f.key,
+                        f.shape,
+                        path.display()
+                    ));
+                    f.shape = vec![*n as usize];
+                    f.names = serde_json::Value::Null;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// The dataset's frame rate.
+    pub fn fps(&self) -> video::FrameRate {
+        self.fps
+    }
+
+    fn read_tasks_v30(&self) -> Result<Vec<String>, ReadError> {
+        let path = self.root.join("meta/tasks.parquet");
+        let mut by_index: BTreeMap<i64, String> = BTreeMap::new();
+        for batch in read_parquet(&path)? {
+            let idx = column(&batch, "task_index", &path)?;
+            let task = batch
+                .column_by_name("task")
+                .or_else(|| batch.column_by_name("__index_level_0__"))
+                .ok_or_else(|| err(&path, "no 'task' column"))?;
+            let idx = idx
+                .as_primitive_opt::<Int64Type>()
+                .ok_or_else(|| err(&path, "task_index is not int64"))?;
+            let task = crate::arrow_values::strings(task.as_ref())
+                .map_err(|e| err(&path, format!("task: {e}")))?;
+            for (i, t) in idx.values().iter().zip(task) {
+                by_index.insert(*i, t);
+            }
+        }
+        dense_tasks(by_index, &path)
+    }
+
+    fn read_tasks_v21(&self) -> Result<Vec<String>, ReadError> {
+        let path = self.root.join("meta/tasks.jsonl");
+        let mut by_index = BTreeMap::new();
+        for (n, v) in read_jsonl(&path)?.into_iter().enumerate() {
+            let i = v.get("task_index").and_then(|v| v.as_i64());
+            let t = v.get("task").and_then(|v| v.as_str());
+            match (i, t) {
+                (Some(i), Some(t)) => {
+                    by_index.insert(i, t.to_string());
+                }
+                _ => {
+                    return Err(err(
+                        &path,
+                        format!("line {}: needs task_index and task", n + 1),
+                    ))
+                }
+            }
+        }
+        dense_tasks(by_index, &path)
+    }
+
+    fn video_keys(&self) -> Vec<&str> {
+        self.features
+            .iter()
+            .filter(|f| f.is_video())
+            .map(|f| f.key.as_str())
+            .collect()
+    }
+
+    fn read_episodes_v30(&self) -> Result<Vec<EpisodeRecord>, ReadError> {
+        let dir = self.root.join("meta/episodes");
+        let mut records = Vec::new();
+        let video_path = self.info.video_path.clone().unwrap_or_default();
+        for path in nested_parquet_files(&dir)? {
+            for batch in read_parquet(&path)? {
+                let int = |name: &str| -> Result<Vec<i64>, ReadError> {
+                    Ok(column(&batch, name, &path)?
+                        .as_primitive_opt::<Int64Type>()
+                        .ok_or_else(|| err(&path, format!("'{name}' is not int64")))?
+                        .values()
+                        .to_vec())
+                };
+                let float = |name: &str| -> Result<Vec<f64>, ReadError> {
+                    Ok(column(&batch, name, &path)?
+                        .as_primitive_opt::<Float64Type>()
+                        .ok_or_else(|| err(&path, format!("'{name}' is not float64")))?
+                        .values()
+                        .to_vec())
+                };
+                let ep = int("episode_index")?;
+                let len = int("length")?;
+                let chunk = int("data/chunk_index")?;
+                let file = int("data/file_index")?;
+                let tasks_col = column(&batch, "tasks", &path)?;
+                let mut videos = Vec::new();
+                for key in self.video_keys() {
+                    videos.push((
+                        key,
+                        int(&format!("videos/{key}/chunk_index"))?,
+                        int(&format!("videos/{key}/file_index"))?,
+                        float(&format!("videos/{key}/from_timestamp"))?,
+                        float(&format!("videos/{key}/to_timestamp"))?,
+                    ));
+                }
+                for r in 0..batch.num_rows() {
+                    let tasks = crate::arrow_values::string_list(tasks_col.as_ref(), r)
+                        .map_err(|e| err(&path, format!("tasks of row {r}: {e}")))?;
+                    let data_path = fill_template(
+                        &self.info.data_path,
+                        &[
+                            ("chunk_index", TemplateValue::Int(chunk[r] as u64)),
+                            ("file_index", TemplateValue::Int(file[r] as u64)),
+                        ],
+                    )
+                    .map_err(|e| err(&self.root.join("meta/info.json"), e))?;
+                    let mut spans = BTreeMap::new();
+                    for (key, vc, vf, from, to) in &videos {
+                        let p = fill_template(
+                            &video_path,
+                            &[
+                                ("video_key", TemplateValue::Str(key)),
+                                ("chunk_index", TemplateValue::Int(vc[r] as u64)),
+                                ("file_index", TemplateValue::Int(vf[r] as u64)),
+                            ],
+                        )
+                        .map_err(|e| err(&self.root.join("meta/info.json"), e))?;
+                        spans.insert(
+                            key.to_string(),
+                            VideoSpan {
+                                path: self.root.join(p),
+                                from_timestamp: from[r],
+                                to_timestamp: to[r],
+                            },
+                        );
+                    }
+                    records.push(EpisodeRecord {
+                        episode_index: ep[r] as u64,
+                        length: len[r] as u64,
+                        tasks,
+                        data_path: self.root.join(data_path),
+                        videos: spans,
+                    });
+                }
+            }
+        }
+        records.sort_by_key(|r| r.episode_index);
+        Ok(records)
+    }
+
+    fn read_episodes_v21(&self) -> Result<Vec<EpisodeRecord>, ReadError> {
+        let path = self.root.join("meta/episodes.jsonl");
+        let fps = self.fps();
+        let chunks = self.info.chunks_size.max(1);
+        let video_path = self.info.video_path.clone().unwrap_or_default();
+        let mut records = Vec::new();
+        for (n, v) in read_jsonl(&path)?.into_iter().enumerate() {
+            let (Some(ep), Some(len)) = (
+                v.get("episode_index").and_then(|v| v.as_u64()),
+                v.get("length").and_then(|v| v.as_u64()),
+            ) else {
+                return Err(err(
+                    &path,
+                    format!("line {}: needs episode_index and length", n + 1),
+                ));
+            };
+            let tasks = v
+                .get("tasks")
+                .and_then(|t| t.as_array())
+                .map(|t| {
+                    t.iter()
+                        .filter_map(|s| s.as_str().map(String::from))
+                        .collect()
+                })
+                .unwrap_or_default();
+            fn fields(ep: u64, chunks: u64, key: &str) -> Vec<(&'static str, TemplateValue<'_>)> {
+                vec![
+                    ("episode_chunk", TemplateValue::Int(ep / chunks)),
+                    ("episode_index", TemplateValue::Int(ep)),
+                    ("video_key", TemplateValue::Str(key)),
+                ]
+            }
+            let info_path = self.root.join("meta/info.json");
+            let data_path = fill_template(&self.info.data_path, &fields(ep, chunks, ""))
+                .map_err(|e| err(&info_path, e))?;
+            let mut videos = BTreeMap::new();
+            for key in self.video_keys() {
+                let p = fill_template(&video_path, &fields(ep, chunks, key))
+                    .map_err(|e| err(&info_path, e))?;
+                videos.insert(
+                    key.to_string(),
+                    VideoSpan {
+                        path: self.root.join(p),
+                        from_timestamp: 0.0,
+                        to_timestamp: fps.time_of(len),
+                    },
+                );
+            }
+            records.push(EpisodeRecord {
+                episode_index: ep,
+                length: len,
+                tasks,
+                data_path: self.root.join(data_path),
+                videos,
+            });
+        }
+        records.sort_by_key(|r| r.episode_index);
+        Ok(records)
+    }
+
+    /// Reads episode `i` (by position in the episodes metadata): its numeric, string and image
+    /// features from parquet and its cameras decoded from MP4.
+    pub fn read_episode(&self, i: usize) -> Result<Episode, ReadError> {
+        let mut ep = self.read_episode_data(i)?;
+        let rec = &self.episodes[i];
+        for (key, span) in &rec.videos {
+            let frames = self.decode_span(key, span, ep.length)?;
+            ep.images.insert(key.clone(), frames);
+        }
+        ep.check().map_err(|e| err(&rec.data_path, e.reason))?;
+        Ok(ep)
+    }
+
+    /// One video camera of episode `i`, decoded.
+    pub fn read_camera(&self, i: usize, key: &str) -> Result<ImageStream, ReadError> {
+        let rec = self.episodes.get(i).ok_or_else(|| {
+            err(
+                &self.root,
+                format!("no episode {i} (the dataset has {})", self.episodes.len()),
+            )
+        })?;
+        let span = rec.videos.get(key).ok_or_else(|| {
+            err(
+                &self.root.join("meta/info.json"),
+                format!("no video feature '{key}'"),
+            )
+        })?;
+        self.decode_span(key, span, rec.length as usize)
+    }
+
+    /// Episode `i` without its video cameras (which stay in their MP4 files; `episodes[i].videos`
+    /// says where): everything the parquet data holds.
+    pub fn read_episode_data(&self, i: usize) -> Result<Episode, ReadError> {
+        let rec = self.episodes.get(i).ok_or_else(|| {
+            err(
+                &self.root,
+                format!("no episode {i} (the dataset has {})", self.episodes.len()),
+            )
+        })?;
+        let path = &rec.data_path;
+        let want = rec.episode_index as i64;
+        let file = File::open(path).map_err(|e| err(path, e.to_string()))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+        // Read only the row groups whose episode_index range contains this episode.
+        let meta = builder.metadata().clone();
+        let ep_col = meta
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .position(|c| c.name() == "episode_index")
+            .ok_or_else(|| err(path, "no episode_index column"))?;
+        let groups: Vec<usize> = (0..meta.num_row_groups())
+            .filter(|&g| match meta.row_group(g).column(ep_col).statistics() {
+                Some(Statistics::Int64(s)) => match (s.min_opt(), s.max_opt()) {
+                    (Some(lo), Some(hi)) => *lo <= want && want <= *hi,
+                    _ => true,
+                },
+                _ => true,
+            })
+            .collect();
+        let reader = builder
+            .with_row_groups(groups)
+            .with_batch_size(64 * 1024)
+            .build()
+            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+        let origin = format!("{} episode {}", self.root.display(), rec.episode_index);
+        let mut ep = Episode {
+            origin: origin.clone(),
+            ..Episode::default()
+        };
+        let mut task_map: BTreeMap<i64, u32> = BTreeMap::new();
+        for batch in reader {
+            let batch = batch.map_err(|e| err(path, format!("corrupt parquet data: {e}")))?;
+            let eps = column(&batch, "episode_index", path)?
+                .as_primitive_opt::<Int64Type>()
+                .ok_or_else(|| err(path, "episode_index is not int64"))?;
+            let rows: Vec<usize> = (0..batch.num_rows())
+                .filter(|&r| eps.value(r) == want)
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            ep.length += rows.len();
+            let task_idx = column(&batch, "task_index", path)?
+                .as_primitive_opt::<Int64Type>()
+                .ok_or_else(|| err(path, "task_index is not int64"))?;
+            for &r in &rows {
+                let t = task_idx.value(r);
+                let local = match task_map.get(&t) {
+                    Some(&l) => l,
+                    None => {
+                        let text = usize::try_from(t).ok().and_then(|i| self.tasks.get(i)).ok_or_else(|| {
+                            err(path, format!("row {r}: task_index {t} is not in the tasks table ({} tasks)", self.tasks.len()))
+                        })?;
+                        ep.tasks.push(text.clone());
+                        let l = task_map.len() as u32;
+                        task_map.insert(t, l);
+                        l
+                    }
+                };
+                ep.frame_tasks.push(local);
+            }
+            for f in &self.features {
+                if f.is_video() || crate::format::is_default_feature(&f.key) {
+                    continue;
+                }
+                let arr = column(&batch, &f.key, path)?;
+                let ctx = |e: String| err(path, format!("feature '{}': {e}", f.key));
+                if f.is_image() {
+                    let cam = crate::arrow_values::images(arr.as_ref(), &rows).map_err(ctx)?;
+                    merge_images(&mut ep, &f.key, cam).map_err(ctx)?;
+                } else if f.is_string() {
+                    let s = crate::arrow_values::strings(arr.as_ref()).map_err(ctx)?;
+                    ep.strings
+                        .entry(f.key.clone())
+                        .or_default()
+                        .extend(rows.iter().map(|&r| s[r].clone()));
+                } else {
+                    let dtype = Dtype::parse(&f.dtype)
+                        .ok_or_else(|| ctx(format!("unsupported dtype '{}'", f.dtype)))?;
+                    let width = f.shape.iter().product::<usize>().max(1);
+                    let col = ep
+                        .numeric
+                        .entry(f.key.clone())
+                        .or_insert_with(|| Column::new(f.shape.clone(), empty_values(dtype)));
+                    crate::arrow_values::extend_numeric(
+                        arr.as_ref(),
+                        &rows,
+                        width,
+                        &mut col.values,
+                    )
+                    .map_err(ctx)?;
+                }
+            }
+        }
+        if ep.length as u64 != rec.length {
+            return Err(err(
+                path,
+                format!(
+                    "episode {} has {} rows, the episodes metadata says {}",
+                    rec.episode_index, ep.length, rec.length
+                ),
+            ));
+        }
+        Ok(ep)
+    }
+
+    fn decode_span(
+        &self,
+        key: &str,
+        span: &VideoSpan,
+        length: usize,
+    ) -> Result<ImageStream, ReadError> {
+        let mut cache = self.video_cache.borrow_mut();
+        let reopen = cache.get(key).is_none_or(|(p, _)| *p != span.path);
+        if reopen {
+            let reader =
+                video::Mp4Reader::open(&span.path).map_err(|e| err(&span.path, e.to_string()))?;
+            cache.insert(key.to_string(), (span.path.clone(), reader));
+        }
+        let (_, reader) = cache.get_mut(key).expect("inserted above");
+        // The stream must be the size info.json declares, before a frame is decoded (a header
+        // claiming 16384 x 16384 would otherwise allocate gigabytes for a few frames).
+        let info = reader.info();
+        if let Some(f) = self.features.iter().find(|f| f.key == key) {
+            let declared: Option<usize> = f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+            let actual = (info.height as usize)
+                .checked_mul(info.width as usize)
+                .and_then(|p| p.checked_mul(3));
+            if declared != actual {
+                return Err(err(
+                    &span.path,
+                    format!(
+                        "the video is {}x{}, but info.json declares '{key}' with shape {:?}",
+                        info.width, info.height, f.shape
+                    ),
+                ));
+            }
+        }
+        let frames = reader
+            .decode_range_at_most(span.from_timestamp, span.to_timestamp, length)
+            .map_err(|e| err(&span.path, format!("{e} (the episode has {length} frames)")))?;
+        if frames.len() != length {
+            return Err(err(
+                &span.path,
+                format!(
+                    "{} frames between {:.4} s and {:.4} s, the episode has {length}",
+                    frames.len(),
+                    span.from_timestamp,
+                    span.to_timestamp
+                ),
+            ));
+        }
+        let info = reader.info();
+        let mut cam = ImageStream::new(info.height, info.width);
+        cam.pixels.reserve(cam.frame_bytes() * length);
+        for f in frames {
+            cam.push_frame(&f.rgb);
+        }
+        Ok(cam)
+    }
+}
+
+fn merge_images(ep: &mut Episode, key: &str, cam: ImageStream) -> Result<(), String> {
+    match ep.images.get_mut(key) {
+        None => {
+            ep.images.insert(key.to_string(), cam);
+        }
+        Some(existing) => {
+            if (existing.height, existing.width) != (cam.height, cam.width) {
+                return Err(format!(
+                    "frames change size from {}x{} to {}x{}",
+                    existing.height, existing.width, cam.height, cam.width
+                ));
+            }
+            existing.pixels.extend_from_slice(&cam.pixels);
+        }
+    }
+    Ok(())
+}
+
+fn empty_values(dtype: Dtype) -> Values {
+    match dtype {
+        Dtype::Float32 => Values::F32(Vec::new()),
+        Dtype::Float64 => Values::F64(Vec::new()),
+        Dtype::Int64 => Values::I64(Vec::new()),
+        Dtype::Int32 => Values::I32(Vec::new()),
+        Dtype::Bool => Values::Bool(Vec::new()),
+    }
+}
+
+fn column<'a>(
+    batch: &'a RecordBatch,
+    name: &str,
+    path: &Path,
+) -> Result<&'a arrow_array::ArrayRef, ReadError> {
+    batch
+        .column_by_name(name)
+        .ok_or_else(|| err(path, format!("missing column '{name}'")))
+}
+
+fn dense_tasks(by_index: BTreeMap<i64, String>, path: &Path) -> Result<Vec<String>, ReadError> {
+    let mut tasks = Vec::with_capacity(by_index.len());
+    for (n, (i, t)) in by_index.into_iter().enumerate() {
+        if i != n as i64 {
+            return Err(err(
+                path,
+                format!("task indices are not 0..n: index {i} at position {n}"),
+            ));
+        }
+        tasks.push(t);
+    }
+    Ok(tasks)
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>, ReadError> {
+    let text = std::fs::read_to_string(path).map_err(|e| err(path, e.to_string()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str(l).map_err(|e| err(path, format!("line {}: {e}", n + 1)))
+        })
+        .collect()
+}

@@ -1,0 +1,1291 @@
+//! A LeRobot v3.0 dataset writer that takes episodes one at a time.
+//!
+//! Layout and schema follow LeRobot 0.6's own writer: `data/chunk-XXX/file-YYY.parquet` with one
+//! row group per episode and `fixed_size_list<float32>[D]` vectors, one MP4 per camera and file
+//! holding many episodes back to back (frame `i` of a file at `i / fps`, so `from_timestamp` is
+//! exact), `meta/episodes/...parquet` with per-episode `stats/*` columns, `meta/tasks.parquet`
+//! with pandas index metadata, `meta/stats.json` and `meta/info.json`.
+//!
+//! Every file is written under a `.partial` name and renamed when complete; `meta/info.json` is
+//! renamed last, so a directory without it is an unfinished dataset and nothing in it that looks
+//! complete is wrong.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::episode::{Dtype, Episode, Values};
+use crate::format::{
+    fill_template, is_default_feature, Feature, Info, TemplateValue, CODEBASE_VERSION,
+    DATA_PATH_V30, DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_FEATURES,
+    DEFAULT_VIDEO_FILE_SIZE_IN_MB, EPISODES_PATH_V30, VIDEO_PATH_V30,
+};
+use arrow_array::builder::{Float64Builder, Int64Builder, ListBuilder, StringBuilder};
+use arrow_array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
+    RecordBatch, StringArray,
+};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde_json::{json, Map, Value};
+use video::{Codec, EncoderConfig, FrameRate, Mp4Concat, Mp4Writer, Piece};
+
+use crate::stats::{self, ChannelCounts, FeatureStats, NumericAccumulator};
+
+/// A write failure, naming the file or episode and what was wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteError {
+    #[error("{}: {reason}", .path.display())]
+    File { path: PathBuf, reason: String },
+    #[error("{origin}: {reason}")]
+    Episode { origin: String, reason: String },
+    #[error(transparent)]
+    Video(#[from] video::VideoError),
+    #[error(transparent)]
+    Files(#[from] crate::files::FilesError),
+}
+
+impl WriteError {
+    /// Whether the machine, not the data, failed: a full disk, no memory, a failing device (see
+    /// [`crate::files::is_resource_errno`]). Such an error stops a build; it never quarantines.
+    pub fn is_resource(&self) -> bool {
+        match self {
+            WriteError::Files(crate::files::FilesError::Io { source, .. }) => {
+                crate::files::is_resource_error(source)
+            }
+            WriteError::Video(v) => v.errno().is_some_and(crate::files::is_resource_errno),
+            _ => false,
+        }
+    }
+}
+
+/// A failed write of `path`: an error whose cause is an I/O error of the machine's (a full disk,
+/// no memory) keeps it, so [`WriteError::is_resource`] can tell; any other says its reason.
+fn write_err(path: &Path, e: impl std::error::Error + 'static) -> WriteError {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+    while let Some(c) = cause {
+        if let Some(errno) = c
+            .downcast_ref::<std::io::Error>()
+            .and_then(std::io::Error::raw_os_error)
+            .filter(|&n| crate::files::is_resource_errno(n))
+        {
+            return WriteError::Files(crate::files::FilesError::Io {
+                path: path.to_path_buf(),
+                source: std::io::Error::from_raw_os_error(errno),
+            });
+        }
+        cause = c.source();
+    }
+    file_err(path, e)
+}
+
+fn file_err(path: &Path, reason: impl ToString) -> WriteError {
+    WriteError::File {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// The features of a dataset to write, without the five LeRobot defaults (the writer adds them).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetSpec {
+    pub fps: FrameRate,
+    pub robot_type: Option<String>,
+    pub features: Vec<Feature>,
+}
+
+impl DatasetSpec {
+    /// The spec an episode implies: every numeric, string and camera feature it holds, cameras as
+    /// `video` features named `["height", "width", "channels"]`.
+    pub fn from_episode(ep: &Episode, fps: FrameRate, robot_type: Option<String>) -> DatasetSpec {
+        let mut features = Vec::new();
+        for (key, col) in &ep.numeric {
+            features.push(Feature {
+                key: key.clone(),
+                dtype: col.values.dtype().name().to_string(),
+                shape: if col.shape.is_empty() {
+                    vec![1]
+                } else {
+                    col.shape.clone()
+                },
+                names: Value::Null,
+                info: None,
+            });
+        }
+        for key in ep.strings.keys() {
+            features.push(Feature {
+                key: key.clone(),
+                dtype: "string".into(),
+                shape: vec![1],
+                names: Value::Null,
+                info: None,
+            });
+        }
+        for (key, cam) in &ep.images {
+            features.push(video_feature(key, cam.height, cam.width));
+        }
+        DatasetSpec {
+            fps,
+            robot_type,
+            features,
+        }
+    }
+
+    /// Sets the `names` of a feature (e.g. the joint names of `observation.state`).
+    pub fn set_names(&mut self, key: &str, names: Value) {
+        if let Some(f) = self.features.iter_mut().find(|f| f.key == key) {
+            f.names = names;
+        }
+    }
+}
+
+/// A camera feature as LeRobot declares it.
+pub fn video_feature(key: &str, height: u32, width: u32) -> Feature {
+    Feature {
+        key: key.to_string(),
+        dtype: "video".into(),
+        shape: vec![height as usize, width as usize, 3],
+        names: json!(["height", "width", "channels"]),
+        info: None,
+    }
+}
+
+/// Writer settings; `Default` is LeRobot's.
+#[derive(Debug, Clone)]
+pub struct WriterOptions {
+    pub encoder: EncoderConfig,
+    pub data_files_size_in_mb: f64,
+    pub video_files_size_in_mb: f64,
+    pub chunks_size: u64,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        WriterOptions {
+            encoder: EncoderConfig::default(),
+            data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_IN_MB,
+            video_files_size_in_mb: DEFAULT_VIDEO_FILE_SIZE_IN_MB,
+            chunks_size: DEFAULT_CHUNK_SIZE,
+        }
+    }
+}
+
+/// What writing one episode produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeWritten {
+    pub episode_index: u64,
+    pub frames: u64,
+}
+
+struct OpenParquet {
+    chunk: u64,
+    file: u64,
+    partial: PathBuf,
+    target: PathBuf,
+    writer: ArrowWriter<File>,
+}
+
+impl OpenParquet {
+    /// Writes `batch` as one row group of its own.
+    fn write_row_group(&mut self, batch: &RecordBatch) -> Result<(), WriteError> {
+        self.writer
+            .write(batch)
+            .map_err(|e| write_err(&self.partial, e))?;
+        self.writer.flush().map_err(|e| write_err(&self.partial, e))
+    }
+}
+
+struct OpenVideo {
+    chunk: u64,
+    file: u64,
+    partial: PathBuf,
+    target: PathBuf,
+    mp4: Mp4Concat,
+}
+
+/// Where an episode's camera statistics come from.
+#[derive(Debug, Clone)]
+pub enum CameraStats {
+    /// Counted from the frames (also merged into the dataset's statistics).
+    Counts(Box<ChannelCounts>),
+    /// Already computed for the episode (copied from another dataset); the dataset's totals then
+    /// come from [`LeRobotWriter::add_camera_totals`].
+    Episode(FeatureStats),
+}
+
+/// One camera of an episode, encoded: the frames to copy into the dataset's video file.
+#[derive(Debug, Clone)]
+pub struct EncodedCamera {
+    pub key: String,
+    pub piece: Piece,
+    pub codec: Codec,
+    pub height: u32,
+    pub width: u32,
+    pub stats: CameraStats,
+}
+
+/// Encodes every camera of `ep` into `dir/<key>.mp4`, one file per camera, and counts its pixel
+/// values. This is the expensive part of writing an episode and needs no writer, so workers can
+/// do it in parallel; [`LeRobotWriter::append_episode`] then copies the files in.
+pub fn encode_cameras(
+    ep: &Episode,
+    dir: &Path,
+    fps: FrameRate,
+    encoder: &EncoderConfig,
+) -> Result<Vec<EncodedCamera>, WriteError> {
+    crate::files::create_dir_durably(dir)?;
+    let mut out = Vec::new();
+    for (key, cam) in &ep.images {
+        if cam.frames() != ep.length {
+            return Err(WriteError::Episode {
+                origin: ep.origin.clone(),
+                reason: format!(
+                    "camera '{key}' has {} frames, the episode {}",
+                    cam.frames(),
+                    ep.length
+                ),
+            });
+        }
+        let path = dir.join(format!("{key}.mp4"));
+        let partial = partial_of(&path);
+        let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
+        let codec = mp4.codec();
+        for i in 0..ep.length {
+            mp4.push_rgb(cam.frame(i))?;
+        }
+        let frames = mp4.finish()?;
+        commit(&partial, &path)?;
+        out.push(EncodedCamera {
+            key: key.clone(),
+            piece: Piece {
+                path,
+                from_frame: 0,
+                frames,
+            },
+            codec,
+            height: cam.height,
+            width: cam.width,
+            stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
+        });
+    }
+    Ok(out)
+}
+
+/// One row of `meta/episodes`.
+struct EpisodeRow {
+    episode_index: u64,
+    tasks: Vec<String>,
+    length: u64,
+    data_chunk: u64,
+    data_file: u64,
+    from_index: u64,
+    to_index: u64,
+    /// Per video key: chunk, file, from and to timestamp.
+    videos: Vec<(u64, u64, f64, f64)>,
+    stats: Vec<FeatureStats>,
+}
+
+enum Accumulator {
+    Numeric(NumericAccumulator),
+    Camera(Box<ChannelCounts>),
+}
+
+/// Writes one LeRobot v3.0 dataset.
+pub struct LeRobotWriter {
+    root: PathBuf,
+    spec: DatasetSpec,
+    options: WriterOptions,
+    schema: SchemaRef,
+    /// Keys of the stats-bearing features in stats order: user features, then the defaults.
+    stats_keys: Vec<String>,
+    accumulators: Vec<Accumulator>,
+    video_keys: Vec<String>,
+    /// Codec actually used per camera (small frames fall back to H.264).
+    video_codecs: Vec<Option<video::Codec>>,
+    tasks: Vec<String>,
+    task_index: HashMap<String, u64>,
+    data: Option<OpenParquet>,
+    next_data: (u64, u64),
+    videos: Vec<Option<OpenVideo>>,
+    next_video: Vec<(u64, u64)>,
+    pending_rows: Vec<EpisodeRow>,
+    episodes_file: Option<OpenParquet>,
+    next_episodes: (u64, u64),
+    total_episodes: u64,
+    total_frames: u64,
+    provenance: Option<Value>,
+    /// Whether some episode brought its camera statistics ready-made (their dataset totals must
+    /// then be added with `add_camera_totals`), and which totals were added.
+    given_camera_stats: bool,
+    camera_totals_added: Vec<bool>,
+    extra_accumulators: std::collections::BTreeMap<String, NumericAccumulator>,
+}
+
+const EPISODE_ROWS_PER_GROUP: usize = 1000;
+
+fn mb(bytes: u64) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
+}
+
+/// LeRobot's `update_chunk_file_indices`: files count up to `chunks_size - 1`, then a new chunk.
+fn next_file(chunk: u64, file: u64, chunks_size: u64) -> (u64, u64) {
+    if file + 1 >= chunks_size {
+        (chunk + 1, 0)
+    } else {
+        (chunk, file + 1)
+    }
+}
+
+use crate::files::partial_of;
+
+/// Fsyncs `partial`, renames it to `target` and fsyncs the directory.
+fn commit(partial: &Path, target: &Path) -> Result<(), WriteError> {
+    Ok(crate::files::commit(partial, target)?)
+}
+
+/// Writes `bytes` to `target` atomically and durably (temporary file, fsync, rename, fsync of the
+/// directory).
+pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+    Ok(crate::files::write_atomic(target, bytes)?)
+}
+
+fn arrow_type(dtype: Dtype) -> DataType {
+    match dtype {
+        Dtype::Float32 => DataType::Float32,
+        Dtype::Float64 => DataType::Float64,
+        Dtype::Int64 => DataType::Int64,
+        Dtype::Int32 => DataType::Int32,
+        Dtype::Bool => DataType::Boolean,
+    }
+}
+
+/// The element field of LeRobot's list columns (pyarrow names it `element`).
+fn element(dt: DataType) -> Arc<Field> {
+    Arc::new(Field::new("element", dt, true))
+}
+
+fn feature_width(f: &Feature) -> usize {
+    f.shape.iter().product::<usize>().max(1)
+}
+
+/// Whether a feature is stored as a scalar column (LeRobot: shape `(1,)` is a plain value).
+fn is_scalar(f: &Feature) -> bool {
+    f.shape == [1] || f.shape.is_empty()
+}
+
+impl LeRobotWriter {
+    /// Starts a dataset in `root`, which must not exist or be empty.
+    pub fn create(
+        root: &Path,
+        spec: DatasetSpec,
+        options: WriterOptions,
+    ) -> Result<LeRobotWriter, WriteError> {
+        if root.exists()
+            && std::fs::read_dir(root)
+                .map_err(|e| file_err(root, e))?
+                .next()
+                .is_some()
+        {
+            return Err(file_err(root, "output directory is not empty"));
+        }
+        let mut fields = Vec::new();
+        let mut stats_keys = Vec::new();
+        let mut accumulators = Vec::new();
+        let mut video_keys = Vec::new();
+        for f in &spec.features {
+            if f.key.contains('/') {
+                return Err(file_err(
+                    root,
+                    format!("feature '{}': LeRobot forbids '/' in names", f.key),
+                ));
+            }
+            if crate::format::is_default_feature(&f.key) {
+                return Err(file_err(
+                    root,
+                    format!("feature '{}' is one of LeRobot's defaults", f.key),
+                ));
+            }
+            match f.dtype.as_str() {
+                "video" => {
+                    if f.shape.len() != 3 || f.shape[2] != 3 {
+                        return Err(file_err(
+                            root,
+                            format!("camera '{}' must have shape (H, W, 3)", f.key),
+                        ));
+                    }
+                    video_keys.push(f.key.clone());
+                    stats_keys.push(f.key.clone());
+                    accumulators.push(Accumulator::Camera(Box::default()));
+                }
+                "string" => fields.push(Field::new(&f.key, DataType::Utf8, true)),
+                other => {
+                    let dtype = Dtype::parse(other).ok_or_else(|| {
+                        file_err(
+                            root,
+                            format!("feature '{}': unsupported dtype '{other}'", f.key),
+                        )
+                    })?;
+                    if f.shape.len() > 1 {
+                        return Err(file_err(
+                            root,
+                            format!(
+                                "feature '{}': only scalars and vectors are supported",
+                                f.key
+                            ),
+                        ));
+                    }
+                    let dt = if is_scalar(f) {
+                        arrow_type(dtype)
+                    } else {
+                        DataType::FixedSizeList(element(arrow_type(dtype)), feature_width(f) as i32)
+                    };
+                    fields.push(Field::new(&f.key, dt, true));
+                    stats_keys.push(f.key.clone());
+                    accumulators.push(Accumulator::Numeric(NumericAccumulator::default()));
+                }
+            }
+        }
+        for (key, dtype) in DEFAULT_FEATURES {
+            let dt = if dtype == "float32" {
+                DataType::Float32
+            } else {
+                DataType::Int64
+            };
+            fields.push(Field::new(key, dt, true));
+            stats_keys.push(key.to_string());
+            accumulators.push(Accumulator::Numeric(NumericAccumulator::default()));
+        }
+        crate::files::create_dir_durably(&root.join("meta"))?;
+        let n_video = video_keys.len();
+        Ok(LeRobotWriter {
+            root: root.to_path_buf(),
+            spec,
+            options,
+            schema: Arc::new(Schema::new(fields.clone()).with_metadata(HashMap::from([(
+                "huggingface".to_string(),
+                huggingface_features(&fields).to_string(),
+            )]))),
+            stats_keys,
+            accumulators,
+            video_codecs: vec![None; n_video],
+            video_keys,
+            tasks: Vec::new(),
+            task_index: HashMap::new(),
+            data: None,
+            next_data: (0, 0),
+            videos: (0..n_video).map(|_| None).collect(),
+            next_video: vec![(0, 0); n_video],
+            pending_rows: Vec::new(),
+            episodes_file: None,
+            next_episodes: (0, 0),
+            total_episodes: 0,
+            total_frames: 0,
+            provenance: None,
+            given_camera_stats: false,
+            camera_totals_added: vec![false; n_video],
+            extra_accumulators: Default::default(),
+        })
+    }
+
+    /// Where the data came from and how it was mapped, written as `meta/oxemix.json` (before
+    /// `meta/info.json`, so a complete dataset always has it).
+    pub fn set_provenance(&mut self, provenance: Value) {
+        self.provenance = Some(provenance);
+    }
+
+    /// Keeps another accumulator (a statistic the caller gathers itself, like the action values
+    /// whose mask is 1) in `meta/oxemix_stats.json` beside the features'.
+    pub fn set_extra_accumulator(&mut self, name: &str, acc: NumericAccumulator) {
+        self.extra_accumulators.insert(name.to_string(), acc);
+    }
+
+    pub fn spec(&self) -> &DatasetSpec {
+        &self.spec
+    }
+
+    pub fn parquet_props() -> WriterProperties {
+        WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_max_row_group_row_count(None)
+            .set_max_row_group_bytes(None)
+            .build()
+    }
+
+    /// The final path of a file from a LeRobot path template, with its directory created, and
+    /// the `.partial` path it is written under until complete.
+    fn staged_path(
+        &self,
+        template: &str,
+        video_key: &str,
+        chunk: u64,
+        file: u64,
+    ) -> Result<(PathBuf, PathBuf), WriteError> {
+        let rel = fill_template(
+            template,
+            &[
+                ("video_key", TemplateValue::Str(video_key)),
+                ("chunk_index", TemplateValue::Int(chunk)),
+                ("file_index", TemplateValue::Int(file)),
+            ],
+        )
+        .map_err(|e| file_err(&self.root, e))?;
+        let target = self.root.join(rel);
+        let dir = target.parent().expect("templates have directories");
+        crate::files::create_dir_durably(dir)?;
+        let partial = partial_of(&target);
+        Ok((target, partial))
+    }
+
+    fn open_parquet(
+        &self,
+        template: &str,
+        chunk: u64,
+        file: u64,
+        schema: SchemaRef,
+    ) -> Result<OpenParquet, WriteError> {
+        let (target, partial) = self.staged_path(template, "", chunk, file)?;
+        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
+        let writer = ArrowWriter::try_new(f, schema, Some(Self::parquet_props()))
+            .map_err(|e| write_err(&partial, e))?;
+        Ok(OpenParquet {
+            chunk,
+            file,
+            partial,
+            target,
+            writer,
+        })
+    }
+
+    fn close_parquet(open: OpenParquet) -> Result<(), WriteError> {
+        let file = open
+            .writer
+            .into_inner()
+            .map_err(|e| write_err(&open.partial, e))?;
+        file.sync_all().map_err(|e| write_err(&open.partial, e))?;
+        commit(&open.partial, &open.target)
+    }
+
+    /// Checks an episode against the spec: every declared feature present with its shape, nothing
+    /// undeclared (LeRobot refuses undeclared columns). [`LeRobotWriter::append_episode`] checks
+    /// it too; a caller that would rather skip an episode than stop asks first.
+    pub fn conform(&self, ep: &Episode, cameras: &[EncodedCamera]) -> Result<(), WriteError> {
+        let fail = |reason: String| WriteError::Episode {
+            origin: ep.origin.clone(),
+            reason,
+        };
+        ep.check().map_err(|e| fail(e.reason))?;
+        if ep.length == 0 {
+            return Err(fail("episode has no frames".into()));
+        }
+        for f in &self.spec.features {
+            match f.dtype.as_str() {
+                "video" => {
+                    let cam = cameras
+                        .iter()
+                        .find(|c| c.key == f.key)
+                        .ok_or_else(|| fail(format!("camera '{}' is missing", f.key)))?;
+                    if cam.piece.frames != ep.length as u64 {
+                        return Err(fail(format!(
+                            "camera '{}' has {} frames, the episode {}",
+                            f.key, cam.piece.frames, ep.length
+                        )));
+                    }
+                    if [cam.height as usize, cam.width as usize, 3] != f.shape[..] {
+                        return Err(fail(format!(
+                            "camera '{}' is {}x{}, the dataset declares {:?}",
+                            f.key, cam.height, cam.width, f.shape
+                        )));
+                    }
+                }
+                "string" => {
+                    ep.strings
+                        .get(&f.key)
+                        .ok_or_else(|| fail(format!("feature '{}' is missing", f.key)))?;
+                }
+                dtype => {
+                    let col = ep
+                        .numeric
+                        .get(&f.key)
+                        .ok_or_else(|| fail(format!("feature '{}' is missing", f.key)))?;
+                    if col.values.dtype().name() != dtype || col.width() != feature_width(f) {
+                        return Err(fail(format!(
+                            "feature '{}' is {}[{}], the dataset declares {dtype}{:?}",
+                            f.key,
+                            col.values.dtype().name(),
+                            col.width(),
+                            f.shape
+                        )));
+                    }
+                }
+            }
+        }
+        let declared = |k: &String| self.spec.features.iter().any(|f| &f.key == k);
+        let extra = ep
+            .numeric
+            .keys()
+            .chain(ep.strings.keys())
+            .chain(cameras.iter().map(|c| &c.key))
+            .find(|k| !declared(k));
+        if let Some(k) = extra {
+            return Err(fail(format!(
+                "feature '{k}' is not declared in the dataset"
+            )));
+        }
+        Ok(())
+    }
+
+    fn record_batch(
+        &self,
+        ep: &Episode,
+        episode_index: u64,
+        task_of_frame: &[u64],
+    ) -> Result<RecordBatch, WriteError> {
+        let n = ep.length;
+        let mut columns: Vec<ArrayRef> = Vec::new();
+        for f in &self.spec.features {
+            match f.dtype.as_str() {
+                "video" => {}
+                "string" => {
+                    columns.push(Arc::new(StringArray::from_iter_values(&ep.strings[&f.key])))
+                }
+                _ => {
+                    let col = &ep.numeric[&f.key];
+                    let values: ArrayRef = match &col.values {
+                        Values::F32(v) => Arc::new(Float32Array::from(v.clone())),
+                        Values::F64(v) => Arc::new(Float64Array::from(v.clone())),
+                        Values::I64(v) => Arc::new(Int64Array::from(v.clone())),
+                        Values::I32(v) => Arc::new(Int32Array::from(v.clone())),
+                        Values::Bool(v) => Arc::new(BooleanArray::from(v.clone())),
+                    };
+                    if is_scalar(f) {
+                        columns.push(values);
+                    } else {
+                        let dt = values.data_type().clone();
+                        let list = FixedSizeListArray::try_new(
+                            element(dt),
+                            feature_width(f) as i32,
+                            values,
+                            None,
+                        )
+                        .map_err(|e| file_err(&self.root, format!("feature '{}': {e}", f.key)))?;
+                        columns.push(Arc::new(list));
+                    }
+                }
+            }
+        }
+        let fps = self.spec.fps;
+        columns.push(Arc::new(Float32Array::from_iter_values(
+            (0..n).map(|i| fps.time_of(i as u64) as f32),
+        )));
+        columns.push(Arc::new(Int64Array::from_iter_values(0..n as i64)));
+        columns.push(Arc::new(Int64Array::from(vec![episode_index as i64; n])));
+        let start = self.total_frames as i64;
+        columns.push(Arc::new(Int64Array::from_iter_values(
+            start..start + n as i64,
+        )));
+        columns.push(Arc::new(Int64Array::from_iter_values(
+            task_of_frame.iter().map(|&t| t as i64),
+        )));
+        RecordBatch::try_new(self.schema.clone(), columns).map_err(|e| file_err(&self.root, e))
+    }
+
+    /// Appends one episode; returns its index in the dataset. Its cameras are encoded into a
+    /// scratch directory inside the dataset, copied in and removed.
+    pub fn write_episode(&mut self, ep: &Episode) -> Result<EpisodeWritten, WriteError> {
+        let scratch = self.root.join(".oxemix-scratch");
+        let cameras = encode_cameras(ep, &scratch, self.spec.fps, &self.options.encoder)?;
+        let written = self.append_episode(ep, &cameras);
+        let _ = std::fs::remove_dir_all(&scratch);
+        written
+    }
+
+    /// Appends one episode whose cameras are already encoded (see [`encode_cameras`]); its
+    /// `images`, if any, are ignored. Returns its index in the dataset.
+    pub fn append_episode(
+        &mut self,
+        ep: &Episode,
+        cameras: &[EncodedCamera],
+    ) -> Result<EpisodeWritten, WriteError> {
+        self.conform(ep, cameras)?;
+        let episode_index = self.total_episodes;
+        let n = ep.length as u64;
+        let local_to_global: Vec<u64> = ep
+            .tasks
+            .iter()
+            .map(|t| {
+                let next = self.tasks.len() as u64;
+                *self.task_index.entry(t.clone()).or_insert_with(|| {
+                    self.tasks.push(t.clone());
+                    next
+                })
+            })
+            .collect();
+        let task_of_frame: Vec<u64> = ep
+            .frame_tasks
+            .iter()
+            .map(|&t| local_to_global[t as usize])
+            .collect();
+        let batch = self.record_batch(ep, episode_index, &task_of_frame)?;
+
+        // Data parquet, rolling over like LeRobot: a new file when this episode would reach the limit.
+        let estimate = batch.get_array_memory_size() as u64;
+        if let Some(open) = &self.data {
+            if mb(open.writer.bytes_written() as u64 + estimate)
+                >= self.options.data_files_size_in_mb
+            {
+                let open = self.data.take().expect("checked");
+                self.next_data = next_file(open.chunk, open.file, self.options.chunks_size);
+                Self::close_parquet(open)?;
+            }
+        }
+        if self.data.is_none() {
+            let (c, f) = self.next_data;
+            self.data = Some(self.open_parquet(DATA_PATH_V30, c, f, self.schema.clone())?);
+        }
+        let open = self.data.as_mut().expect("opened above");
+        open.write_row_group(&batch)?;
+        let (data_chunk, data_file) = (open.chunk, open.file);
+
+        let mut video_rows = Vec::new();
+        for v in 0..self.video_keys.len() {
+            let key = &self.video_keys[v];
+            let cam = cameras.iter().find(|c| &c.key == key).expect("conformed");
+            video_rows.push(self.write_video(v, cam)?);
+        }
+
+        let stats = self.episode_stats(ep, cameras, &batch);
+        self.pending_rows.push(EpisodeRow {
+            episode_index,
+            tasks: ep.tasks.clone(),
+            length: n,
+            data_chunk,
+            data_file,
+            from_index: self.total_frames,
+            to_index: self.total_frames + n,
+            videos: video_rows,
+            stats,
+        });
+        self.total_episodes += 1;
+        self.total_frames += n;
+        if self.pending_rows.len() >= EPISODE_ROWS_PER_GROUP {
+            self.flush_episode_rows()?;
+        }
+        Ok(EpisodeWritten {
+            episode_index,
+            frames: n,
+        })
+    }
+
+    /// Copies one camera's frames into the camera's current video file. A file is closed once
+    /// it reaches the size limit, so it holds at most the limit plus one episode; the decision
+    /// uses the bytes of the packets copied, which are the same whichever machine encoded them.
+    fn write_video(
+        &mut self,
+        v: usize,
+        cam: &EncodedCamera,
+    ) -> Result<(u64, u64, f64, f64), WriteError> {
+        if self.videos[v].is_none() {
+            let (chunk, file) = self.next_video[v];
+            let key = self.video_keys[v].clone();
+            let (target, partial) = self.staged_path(VIDEO_PATH_V30, &key, chunk, file)?;
+            let mp4 = Mp4Concat::create(&partial, self.spec.fps)?;
+            self.videos[v] = Some(OpenVideo {
+                chunk,
+                file,
+                partial,
+                target,
+                mp4,
+            });
+        }
+        match self.video_codecs[v] {
+            None => self.video_codecs[v] = Some(cam.codec),
+            Some(c) if c != cam.codec => {
+                return Err(file_err(
+                    &cam.piece.path,
+                    format!(
+                        "camera '{}' is {}, earlier episodes are {}",
+                        cam.key,
+                        cam.codec.stream_name(),
+                        c.stream_name()
+                    ),
+                ))
+            }
+            Some(_) => {}
+        }
+        let open = self.videos[v].as_mut().expect("opened above");
+        let first = open.mp4.frames();
+        open.mp4.append(&cam.piece)?;
+        let fps = self.spec.fps;
+        let row = (
+            open.chunk,
+            open.file,
+            fps.time_of(first),
+            fps.time_of(first + cam.piece.frames),
+        );
+        if mb(open.mp4.bytes()) >= self.options.video_files_size_in_mb {
+            let open = self.videos[v].take().expect("checked");
+            self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
+            open.mp4.finish()?;
+            commit(&open.partial, &open.target)?;
+        }
+        Ok(row)
+    }
+
+    /// Adds a camera's dataset-wide pixel counts, for episodes appended with
+    /// [`CameraStats::Episode`] (whose counts the writer never saw).
+    pub fn add_camera_totals(
+        &mut self,
+        key: &str,
+        counts: &ChannelCounts,
+    ) -> Result<(), WriteError> {
+        let v = self
+            .video_keys
+            .iter()
+            .position(|k| k == key)
+            .ok_or_else(|| file_err(&self.root, format!("no camera '{key}' in the dataset")))?;
+        let s = self
+            .stats_keys
+            .iter()
+            .position(|k| k == key)
+            .expect("cameras have stats");
+        if let Accumulator::Camera(total) = &mut self.accumulators[s] {
+            total.merge(counts);
+        }
+        self.camera_totals_added[v] = true;
+        Ok(())
+    }
+
+    /// Exact per-episode statistics of every feature, also merged into the dataset's.
+    fn episode_stats(
+        &mut self,
+        ep: &Episode,
+        cameras: &[EncodedCamera],
+        batch: &RecordBatch,
+    ) -> Vec<FeatureStats> {
+        let mut out = Vec::with_capacity(self.stats_keys.len());
+        for (key, acc) in self.stats_keys.iter().zip(self.accumulators.iter_mut()) {
+            match acc {
+                Accumulator::Camera(total) => {
+                    let cam = cameras.iter().find(|c| &c.key == key).expect("conformed");
+                    match &cam.stats {
+                        CameraStats::Counts(counts) => {
+                            out.push(counts.stats());
+                            total.merge(counts);
+                        }
+                        CameraStats::Episode(s) => {
+                            out.push(s.clone());
+                            self.given_camera_stats = true;
+                        }
+                    }
+                }
+                Accumulator::Numeric(total) => {
+                    let (values, width) = match ep.numeric.get(key) {
+                        Some(col) => (
+                            (0..col.values.len())
+                                .map(|i| col.values.get_f64(i))
+                                .collect::<Vec<_>>(),
+                            col.width(),
+                        ),
+                        None => (default_column_f64(batch, key), 1),
+                    };
+                    let (s, moments, columns) = stats::numeric_episode_stats(&values, width);
+                    total.add_episode(&moments, &columns);
+                    out.push(s);
+                }
+            }
+        }
+        out
+    }
+
+    fn episodes_schema(&self) -> SchemaRef {
+        let i64f = |n: &str| Field::new(n, DataType::Int64, true);
+        let f64f = |n: &str| Field::new(n, DataType::Float64, true);
+        let list = |dt: DataType| DataType::List(element(dt));
+        let mut fields = vec![
+            i64f("episode_index"),
+            Field::new("tasks", list(DataType::Utf8), true),
+            i64f("length"),
+            i64f("data/chunk_index"),
+            i64f("data/file_index"),
+            i64f("dataset_from_index"),
+            i64f("dataset_to_index"),
+        ];
+        for key in &self.video_keys {
+            fields.push(i64f(&format!("videos/{key}/chunk_index")));
+            fields.push(i64f(&format!("videos/{key}/file_index")));
+            fields.push(f64f(&format!("videos/{key}/from_timestamp")));
+            fields.push(f64f(&format!("videos/{key}/to_timestamp")));
+        }
+        for (key, acc) in self.stats_keys.iter().zip(&self.accumulators) {
+            let camera = matches!(acc, Accumulator::Camera(_));
+            for stat in FeatureStats::names() {
+                let dt = if stat == "count" {
+                    list(DataType::Int64)
+                } else if camera {
+                    list(list(list(DataType::Float64)))
+                } else {
+                    list(DataType::Float64)
+                };
+                fields.push(Field::new(format!("stats/{key}/{stat}"), dt, true));
+            }
+        }
+        fields.push(i64f("meta/episodes/chunk_index"));
+        fields.push(i64f("meta/episodes/file_index"));
+        Arc::new(Schema::new(fields))
+    }
+
+    fn flush_episode_rows(&mut self) -> Result<(), WriteError> {
+        if self.pending_rows.is_empty() {
+            return Ok(());
+        }
+        let schema = self.episodes_schema();
+        if let Some(open) = &self.episodes_file {
+            if mb(open.writer.bytes_written() as u64) >= self.options.data_files_size_in_mb {
+                let open = self.episodes_file.take().expect("checked");
+                self.next_episodes = next_file(open.chunk, open.file, self.options.chunks_size);
+                Self::close_parquet(open)?;
+            }
+        }
+        if self.episodes_file.is_none() {
+            let (c, f) = self.next_episodes;
+            self.episodes_file =
+                Some(self.open_parquet(EPISODES_PATH_V30, c, f, schema.clone())?);
+        }
+        let (meta_chunk, meta_file) = {
+            let o = self.episodes_file.as_ref().expect("opened above");
+            (o.chunk, o.file)
+        };
+        let rows = std::mem::take(&mut self.pending_rows);
+        let ints = |f: &dyn Fn(&EpisodeRow) -> u64| -> ArrayRef {
+            Arc::new(Int64Array::from_iter_values(
+                rows.iter().map(|r| f(r) as i64),
+            ))
+        };
+        let mut columns: Vec<ArrayRef> = vec![ints(&|r| r.episode_index)];
+        let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(element(DataType::Utf8));
+        for r in &rows {
+            for t in &r.tasks {
+                tasks.values().append_value(t);
+            }
+            tasks.append(true);
+        }
+        columns.push(Arc::new(tasks.finish()));
+        columns.push(ints(&|r| r.length));
+        columns.push(ints(&|r| r.data_chunk));
+        columns.push(ints(&|r| r.data_file));
+        columns.push(ints(&|r| r.from_index));
+        columns.push(ints(&|r| r.to_index));
+        for v in 0..self.video_keys.len() {
+            columns.push(ints(&|r| r.videos[v].0));
+            columns.push(ints(&|r| r.videos[v].1));
+            columns.push(Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| r.videos[v].2),
+            )));
+            columns.push(Arc::new(Float64Array::from_iter_values(
+                rows.iter().map(|r| r.videos[v].3),
+            )));
+        }
+        for (s, acc) in self.accumulators.iter().enumerate() {
+            let camera = matches!(acc, Accumulator::Camera(_));
+            for stat in FeatureStats::names() {
+                if stat == "count" {
+                    let mut b =
+                        ListBuilder::new(Int64Builder::new()).with_field(element(DataType::Int64));
+                    for r in &rows {
+                        b.values().append_value(r.stats[s].count as i64);
+                        b.append(true);
+                    }
+                    columns.push(Arc::new(b.finish()));
+                } else if camera {
+                    let inner = ListBuilder::new(Float64Builder::new())
+                        .with_field(element(DataType::Float64));
+                    let mid = ListBuilder::new(inner)
+                        .with_field(element(DataType::List(element(DataType::Float64))));
+                    let mut b = ListBuilder::new(mid).with_field(element(DataType::List(element(
+                        DataType::List(element(DataType::Float64)),
+                    ))));
+                    for r in &rows {
+                        for v in r.stats[s].get(stat).unwrap_or_default() {
+                            b.values().values().values().append_value(v);
+                            b.values().values().append(true);
+                            b.values().append(true);
+                        }
+                        b.append(true);
+                    }
+                    columns.push(Arc::new(b.finish()));
+                } else {
+                    let mut b = ListBuilder::new(Float64Builder::new())
+                        .with_field(element(DataType::Float64));
+                    for r in &rows {
+                        b.values()
+                            .append_slice(&r.stats[s].get(stat).unwrap_or_default());
+                        b.append(true);
+                    }
+                    columns.push(Arc::new(b.finish()));
+                }
+            }
+        }
+        columns.push(Arc::new(Int64Array::from(vec![
+            meta_chunk as i64;
+            rows.len()
+        ])));
+        columns.push(Arc::new(Int64Array::from(vec![
+            meta_file as i64;
+            rows.len()
+        ])));
+        let batch = RecordBatch::try_new(schema, columns).map_err(|e| file_err(&self.root, e))?;
+        let open = self.episodes_file.as_mut().expect("opened above");
+        open.write_row_group(&batch)?;
+        Ok(())
+    }
+
+    /// Closes every file and writes the metadata; `meta/info.json` last.
+    pub fn finish(mut self) -> Result<Info, WriteError> {
+        if self.total_episodes == 0 {
+            return Err(file_err(&self.root, "no episodes were written"));
+        }
+        if self.given_camera_stats {
+            if let Some(v) = self.camera_totals_added.iter().position(|&a| !a) {
+                return Err(file_err(
+                    &self.root,
+                    format!(
+                        "camera '{}': episodes came with their statistics but the dataset's pixel \
+                         counts were never added",
+                        self.video_keys[v]
+                    ),
+                ));
+            }
+        }
+        if let Some(open) = self.data.take() {
+            Self::close_parquet(open)?;
+        }
+        for v in 0..self.videos.len() {
+            if let Some(open) = self.videos[v].take() {
+                open.mp4.finish()?;
+                commit(&open.partial, &open.target)?;
+            }
+        }
+        self.flush_episode_rows()?;
+        if let Some(open) = self.episodes_file.take() {
+            Self::close_parquet(open)?;
+        }
+        self.write_tasks()?;
+        let mut stats = Map::new();
+        for (key, acc) in self.stats_keys.iter().zip(&self.accumulators) {
+            let s = match acc {
+                Accumulator::Camera(c) => c.stats(),
+                Accumulator::Numeric(n) => n.stats(self.total_frames),
+            };
+            stats.insert(key.clone(), s.to_json());
+        }
+        let stats_text = serde_json::to_string_pretty(&Value::Object(stats))
+            .map_err(|e| file_err(&self.root, e))?;
+        write_atomic(&self.root.join("meta/stats.json"), stats_text.as_bytes())?;
+        let sidecar = self.accumulator_state().to_json();
+        write_atomic(
+            &self.root.join(stats::ACCUMULATORS_PATH),
+            sidecar.to_string().as_bytes(),
+        )?;
+        if let Some(p) = &self.provenance {
+            let text = serde_json::to_string_pretty(p).map_err(|e| file_err(&self.root, e))?;
+            write_atomic(&self.root.join("meta/oxemix.json"), text.as_bytes())?;
+        }
+        let info = self.info();
+        let text = serde_json::to_string_pretty(&info).map_err(|e| file_err(&self.root, e))?;
+        write_atomic(&self.root.join("meta/info.json"), text.as_bytes())?;
+        Ok(info)
+    }
+
+    /// The mergeable state behind `meta/stats.json`: per-dimension histograms of every numeric
+    /// feature and the pixel counts of every camera.
+    pub fn accumulator_state(&self) -> stats::DatasetAccumulators {
+        let mut state = stats::DatasetAccumulators::default();
+        for (key, acc) in self.stats_keys.iter().zip(&self.accumulators) {
+            match acc {
+                Accumulator::Camera(c) => {
+                    state.cameras.insert(key.clone(), (**c).clone());
+                }
+                Accumulator::Numeric(n) if !is_default_feature(key) => {
+                    state.numeric.insert(key.clone(), n.clone());
+                }
+                Accumulator::Numeric(_) => {}
+            }
+        }
+        for (k, a) in &self.extra_accumulators {
+            state.numeric.insert(k.clone(), a.clone());
+        }
+        state
+    }
+
+    fn write_tasks(&self) -> Result<(), WriteError> {
+        let pandas = json!({
+            "index_columns": ["task"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
+                                "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                 "numpy_type": "int64", "metadata": null},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                 "numpy_type": "object", "metadata": null}
+            ],
+            "attributes": {},
+            "creator": {"library": "oxemix", "version": env!("CARGO_PKG_VERSION")},
+            "pandas_version": "2.3.3"
+        });
+        let schema = Arc::new(
+            Schema::new(vec![
+                Field::new("task_index", DataType::Int64, true),
+                Field::new("task", DataType::Utf8, true),
+            ])
+            .with_metadata(std::collections::HashMap::from([(
+                "pandas".to_string(),
+                pandas.to_string(),
+            )])),
+        );
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
+                Arc::new(StringArray::from_iter_values(&self.tasks)),
+            ],
+        )
+        .map_err(|e| file_err(&self.root, e))?;
+        let target = self.root.join("meta/tasks.parquet");
+        let partial = partial_of(&target);
+        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
+        // pyarrow keeps the pandas metadata both inside ARROW:schema and as its own key; so do we,
+        // for readers that look at only one of them.
+        let props = WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
+                "pandas".to_string(),
+                pandas.to_string(),
+            )]))
+            .build();
+        let mut w = ArrowWriter::try_new(BufWriter::new(f), schema, Some(props))
+            .map_err(|e| write_err(&partial, e))?;
+        w.write(&batch).map_err(|e| write_err(&partial, e))?;
+        w.close().map_err(|e| write_err(&partial, e))?;
+        commit(&partial, &target)
+    }
+
+    fn info(&self) -> Info {
+        let mut features = Map::new();
+        let mut video_index = 0;
+        for f in &self.spec.features {
+            let mut f = f.clone();
+            if f.is_video() {
+                let codec = self.video_codecs[video_index].unwrap_or(self.options.encoder.codec);
+                video_index += 1;
+                let enc = &self.options.encoder;
+                let mut info = json!({
+                    "video.height": f.shape[0], "video.width": f.shape[1],
+                    "video.codec": codec.stream_name(), "video.pix_fmt": "yuv420p",
+                    "video.fps": self.spec.fps, "video.channels": 3, "has_audio": false,
+                    "video.g": enc.gop, "video.crf": enc.crf,
+                });
+                if codec == video::Codec::Av1 {
+                    info["video.preset"] = json!(enc.preset);
+                    info["video.fast_decode"] = json!(0);
+                }
+                info["video.video_backend"] = json!("pyav");
+                info["video.extra_options"] = json!({});
+                info["is_depth_map"] = json!(false);
+                f.info = Some(info);
+            }
+            features.insert(f.key.clone(), f.to_json());
+        }
+        for (key, dtype) in DEFAULT_FEATURES {
+            features.insert(
+                key.into(),
+                json!({"dtype": dtype, "shape": [1], "names": null}),
+            );
+        }
+        let mut splits = Map::new();
+        splits.insert("train".into(), json!(format!("0:{}", self.total_episodes)));
+        Info {
+            codebase_version: CODEBASE_VERSION.into(),
+            robot_type: self.spec.robot_type.clone(),
+            total_episodes: self.total_episodes,
+            total_frames: self.total_frames,
+            total_tasks: self.tasks.len() as u64,
+            chunks_size: self.options.chunks_size,
+            data_files_size_in_mb: Some(self.options.data_files_size_in_mb),
+            video_files_size_in_mb: Some(self.options.video_files_size_in_mb),
+            fps: self.spec.fps.as_f64(),
+            splits,
+            data_path: DATA_PATH_V30.into(),
+            video_path: (!self.video_keys.is_empty()).then(|| VIDEO_PATH_V30.to_string()),
+            features,
+            extra: Map::new(),
+        }
+    }
+}
+
+/// The `huggingface` schema metadata lerobot's writer leaves in data parquet files (the
+/// `datasets` 4.x feature description of each column).
+pub fn huggingface_features(fields: &[Field]) -> Value {
+    let value = |dt: &DataType| {
+        let name = match dt {
+            DataType::Float32 => "float32",
+            DataType::Float64 => "float64",
+            DataType::Int64 => "int64",
+            DataType::Int32 => "int32",
+            DataType::Boolean => "bool",
+            _ => "string",
+        };
+        json!({"dtype": name, "_type": "Value"})
+    };
+    let mut features = Map::new();
+    for f in fields {
+        let v = match f.data_type() {
+            DataType::FixedSizeList(e, n) => {
+                json!({"feature": value(e.data_type()), "length": n, "_type": "List"})
+            }
+            dt => value(dt),
+        };
+        features.insert(f.name().clone(), v);
+    }
+    json!({"info": {"features": features}})
+}
+
+/// A default column (timestamp, frame_index, ...) of a batch, widened to f64.
+fn default_column_f64(batch: &RecordBatch, key: &str) -> Vec<f64> {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float32Type, Int64Type};
+    let col = batch
+        .column_by_name(key)
+        .expect("default columns are in every batch");
+    match col.data_type() {
+        DataType::Float32 => col
+            .as_primitive::<Float32Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        _ => col
+            .as_primitive::<Int64Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+    }
+}
+
+/// Writes `episodes` as one dataset (a convenience over [`LeRobotWriter`]).
+pub fn write_dataset<'a>(
+    root: &Path,
+    spec: DatasetSpec,
+    options: WriterOptions,
+    episodes: impl IntoIterator<Item = &'a Episode>,
+) -> Result<Info, WriteError> {
+    let mut w = LeRobotWriter::create(root, spec, options)?;
+    for ep in episodes {
+        w.write_episode(ep)?;
+    }
+    w.finish()
+}

@@ -1,0 +1,411 @@
+//! `oxemix verbalize --corpus DIR`: adds `annotation.action_text` and `annotation.action_int` to
+//! every frame of every dataset of a corpus (the descriptions of [`crate::annotate::verbalize`]).
+//!
+//! A dataset is rewritten beside itself and swapped in: under `DIR/.oxemix-verbalize/<dataset>/`
+//! the new copy gets its rewritten data parquet files, `meta/info.json` (two more string features)
+//! and `meta/oxemix.json` (how the descriptions were made); every other file is hard-linked, so
+//! the videos are neither copied nor touched. Once the copy is complete a `staged` marker is
+//! written and the directories are swapped by two renames. A run killed before the marker leaves
+//! the dataset as it was (the next run starts that dataset again); one killed after it is finished
+//! by the next run, which sees the marker. A dataset whose `meta/oxemix.json` already records the
+//! same options and statistics is left alone, so a second run changes nothing.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow_array::{ArrayRef, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use lerobot::arrow_values::extend_numeric;
+use lerobot::nested_parquet_files;
+use lerobot::Values;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use rayon::prelude::*;
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use crate::annotate::verbalize::{
+    int_form, text_form, Chunk, Norm, Options, StatsSource, CHUNK, INT_KEY, TEXT_KEY,
+};
+use crate::corpus::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST, VALID_ACTION};
+use lerobot::stats::DatasetAccumulators;
+use lerobot::writer::{huggingface_features, write_atomic, LeRobotWriter};
+
+const WORK_DIR: &str = ".oxemix-verbalize";
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DatasetVerbalized {
+    pub name: String,
+    pub frames: u64,
+    /// Whether the natural-language form was written (physical units) or left empty.
+    pub text: bool,
+    /// Already verbalised with these options: nothing was done.
+    pub unchanged: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct VerbalizeSummary {
+    pub corpus: String,
+    pub datasets: Vec<DatasetVerbalized>,
+    /// Frames described by this run.
+    pub frames: u64,
+    pub seconds: f64,
+    pub descriptions_per_second: f64,
+}
+
+fn read_json(path: &Path) -> Result<Value, BuildError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    serde_json::from_str(&text).map_err(|e| io_err(path, format!("not JSON: {e}")))
+}
+
+fn slots(v: &Value) -> [f64; 14] {
+    let mut out = [f64::NAN; 14];
+    for (i, x) in out.iter_mut().enumerate() {
+        *x = v[i].as_f64().unwrap_or(f64::NAN);
+    }
+    out
+}
+
+/// The statistics a dataset's actions are normalised with.
+fn norm_for(corpus_stats: &Value, root: &Path, source: StatsSource) -> Result<Norm, BuildError> {
+    match source {
+        StatsSource::Corpus => Ok(Norm {
+            q01: slots(&corpus_stats["q01"]),
+            q99: slots(&corpus_stats["q99"]),
+        }),
+        StatsSource::Dataset => {
+            let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
+            let a = acc.numeric.get(VALID_ACTION).ok_or_else(|| {
+                io_err(root, format!("meta/oxemix_stats.json has no '{VALID_ACTION}' (was it made by oxemix build?)"))
+            })?;
+            let mut norm = Norm {
+                q01: [f64::NAN; 14],
+                q99: [f64::NAN; 14],
+            };
+            for d in 0..a.moments.len().min(14) {
+                let m = &a.moments[d];
+                if m.count > 0 {
+                    norm.q01[d] = a.histograms[d].quantile(0.01, m.min, m.max);
+                    norm.q99[d] = a.histograms[d].quantile(0.99, m.min, m.max);
+                }
+            }
+            Ok(norm)
+        }
+    }
+}
+
+/// What `meta/oxemix.json` records about the descriptions (and what makes a re-run a no-op).
+fn record(opts: &Options, norm: &Norm, text: bool) -> Value {
+    let opt = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
+    json!({
+        "chunk": CHUNK,
+        "options": opts,
+        "q01": norm.q01.iter().map(|&v| opt(v)).collect::<Vec<_>>(),
+        "q99": norm.q99.iter().map(|&v| opt(v)).collect::<Vec<_>>(),
+        "features": {"text": TEXT_KEY, "int": INT_KEY},
+        "action_text": if text {
+            "right arm (both with bimanual), physical units: cm and degrees"
+        } else {
+            "empty: the dataset's manifest declares its actions not physical (joint-space or unitless), so only the integer form is written"
+        },
+    })
+}
+
+/// Rewrites one data parquet file with the two description columns, one row group per row group.
+fn rewrite_data_file(
+    src: &Path,
+    dst: &Path,
+    norm: &Norm,
+    opts: &Options,
+    text: bool,
+) -> Result<u64, BuildError> {
+    let file = File::open(src).map_err(|e| io_err(src, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| io_err(src, e))?;
+    let groups = builder.metadata().num_row_groups();
+    let old_schema = builder.schema().clone();
+    let keep: Vec<usize> = (0..old_schema.fields().len())
+        .filter(|&i| {
+            let n = old_schema.field(i).name();
+            n != TEXT_KEY && n != INT_KEY
+        })
+        .collect();
+    let mut fields: Vec<Field> = keep.iter().map(|&i| old_schema.field(i).clone()).collect();
+    fields.push(Field::new(TEXT_KEY, DataType::Utf8, true));
+    fields.push(Field::new(INT_KEY, DataType::Utf8, true));
+    let mut metadata: HashMap<String, String> = old_schema
+        .metadata()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    metadata.insert(
+        "huggingface".into(),
+        huggingface_features(&fields).to_string(),
+    );
+    let schema = Arc::new(Schema::new(fields).with_metadata(metadata));
+    let partial = dst.with_extension("parquet.partial");
+    let out = File::create(&partial).map_err(|e| io_err(&partial, e))?;
+    let mut writer =
+        ArrowWriter::try_new(out, schema.clone(), Some(LeRobotWriter::parquet_props()))
+            .map_err(|e| io_err(&partial, e))?;
+    let mut frames = 0u64;
+    for g in 0..groups {
+        let file = File::open(src).map_err(|e| io_err(src, e))?;
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+            .and_then(|b| b.with_row_groups(vec![g]).with_batch_size(1 << 20).build())
+            .map_err(|e| io_err(src, e))?;
+        let batches: Vec<RecordBatch> = reader
+            .collect::<Result<_, _>>()
+            .map_err(|e| io_err(src, e))?;
+        let batch = arrow_select::concat::concat_batches(&old_schema, &batches)
+            .map_err(|e| io_err(src, e))?;
+        let n = batch.num_rows();
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .cloned()
+                .ok_or_else(|| io_err(src, format!("no '{name}' column")))
+        };
+        let rows: Vec<usize> = (0..n).collect();
+        let mut action = Values::F32(Vec::new());
+        let mut mask = Values::F32(Vec::new());
+        extend_numeric(col("action")?.as_ref(), &rows, 14, &mut action)
+            .map_err(|e| io_err(src, format!("action: {e}")))?;
+        extend_numeric(col("mask.action")?.as_ref(), &rows, 14, &mut mask)
+            .map_err(|e| io_err(src, format!("mask.action: {e}")))?;
+        let mut episode = Values::I64(Vec::new());
+        extend_numeric(col("episode_index")?.as_ref(), &rows, 1, &mut episode)
+            .map_err(|e| io_err(src, format!("episode_index: {e}")))?;
+        let (Values::F32(action), Values::F32(mask), Values::I64(episode)) =
+            (action, mask, episode)
+        else {
+            unreachable!("extend_numeric keeps the output's type")
+        };
+        let mut texts = Vec::with_capacity(n);
+        let mut ints = Vec::with_capacity(n);
+        let mut start = 0;
+        while start < n {
+            let mut end = start;
+            while end < n && episode[end] == episode[start] {
+                end += 1;
+            }
+            for t in start..end {
+                let stop = (t + CHUNK).min(end);
+                let chunk = Chunk {
+                    action: &action[t * 14..stop * 14],
+                    mask: &mask[t * 14..stop * 14],
+                };
+                texts.push(if text {
+                    text_form(&chunk, norm, opts)
+                } else {
+                    String::new()
+                });
+                ints.push(int_form(&chunk, norm, opts.int_levels));
+            }
+            start = end;
+        }
+        let mut columns: Vec<ArrayRef> = keep.iter().map(|&i| batch.column(i).clone()).collect();
+        columns.push(Arc::new(StringArray::from(texts)));
+        columns.push(Arc::new(StringArray::from(ints)));
+        let out = RecordBatch::try_new(schema.clone(), columns).map_err(|e| io_err(src, e))?;
+        writer.write(&out).map_err(|e| io_err(&partial, e))?;
+        writer.flush().map_err(|e| io_err(&partial, e))?;
+        frames += n as u64;
+    }
+    let f = writer.into_inner().map_err(|e| io_err(&partial, e))?;
+    f.sync_all().map_err(|e| io_err(&partial, e))?;
+    lerobot::files::rename_durably(&partial, dst)?;
+    Ok(frames)
+}
+
+/// Hard-links (or, across file systems, copies) every file of `from` into `to` but `skip`.
+fn link_tree(from: &Path, to: &Path, skip: &dyn Fn(&Path) -> bool) -> Result<(), BuildError> {
+    std::fs::create_dir_all(to).map_err(|e| io_err(to, e))?;
+    for e in std::fs::read_dir(from).map_err(|e| io_err(from, e))? {
+        let e = e.map_err(|e| io_err(from, e))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if e.file_type().map_err(|e| io_err(&src, e))?.is_dir() {
+            link_tree(&src, &dst, skip)?;
+        } else if !skip(&src) && std::fs::hard_link(&src, &dst).is_err() {
+            std::fs::copy(&src, &dst).map_err(|e| io_err(&dst, e))?;
+            File::open(&dst)
+                .and_then(|f| f.sync_all())
+                .map_err(|e| io_err(&dst, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Finishes a swap a killed run left half done, and clears the work directory.
+fn finish_swap(corpus: &Path, root: &Path, work: &Path) -> Result<(), BuildError> {
+    use lerobot::files::{check_within, remove_dir_within, rename_durably};
+    check_within(corpus, root)?;
+    let (new, old) = (work.join("new"), work.join("old"));
+    if work.join("staged").is_file() {
+        if new.exists() {
+            if root.exists() {
+                lerobot::files::sync_dir(root)?;
+                rename_durably(root, &old)?;
+            }
+            rename_durably(&new, root)?;
+        }
+    } else if !root.exists() && old.exists() {
+        // Not reachable through this module's own order of steps, but never lose a dataset.
+        rename_durably(&old, root)?;
+    }
+    remove_dir_within(corpus, work)?;
+    Ok(())
+}
+
+fn verbalize_dataset(
+    corpus: &Path,
+    name: &str,
+    root: &Path,
+    work: &Path,
+    norm: &Norm,
+    opts: &Options,
+    bar: &ProgressBar,
+) -> Result<DatasetVerbalized, BuildError> {
+    finish_swap(corpus, root, work)?;
+    let prov_path = root.join("meta/oxemix.json");
+    let mut prov = read_json(&prov_path)?;
+    let text = prov["physical_units"].as_bool().unwrap_or(false);
+    let rec = record(opts, norm, text);
+    let info_path = root.join("meta/info.json");
+    let mut info = read_json(&info_path)?;
+    if prov.get("verbalize") == Some(&rec) {
+        return Ok(DatasetVerbalized {
+            name: name.to_string(),
+            frames: info["total_frames"].as_u64().unwrap_or(0),
+            text,
+            unchanged: true,
+        });
+    }
+    let new = work.join("new");
+    let data_dir = root.join("data");
+    let files = nested_parquet_files(&data_dir)?;
+    let skip = |p: &Path| p == info_path || p == prov_path || files.iter().any(|f| f == p);
+    link_tree(root, &new, &skip)?;
+    let mut frames = 0;
+    for f in &files {
+        let dst = new.join(f.strip_prefix(root).expect("under the dataset"));
+        frames += rewrite_data_file(f, &dst, norm, opts, text)?;
+        bar.inc(1);
+    }
+    for key in [TEXT_KEY, INT_KEY] {
+        info["features"][key] = json!({"dtype": "string", "shape": [1], "names": null});
+    }
+    prov["verbalize"] = rec;
+    write_atomic(
+        &new.join("meta/oxemix.json"),
+        serde_json::to_string_pretty(&prov)
+            .map_err(|e| io_err(&prov_path, e))?
+            .as_bytes(),
+    )?;
+    write_atomic(
+        &new.join("meta/info.json"),
+        serde_json::to_string_pretty(&info)
+            .map_err(|e| io_err(&info_path, e))?
+            .as_bytes(),
+    )?;
+    // The new tree's links and directories must survive a power loss before the marker says so.
+    lerobot::files::sync_tree(&new)?;
+    write_atomic(&work.join("staged"), b"complete\n")?;
+    finish_swap(corpus, root, work)?;
+    Ok(DatasetVerbalized {
+        name: name.to_string(),
+        frames,
+        text,
+        unchanged: false,
+    })
+}
+
+/// Adds the descriptions to every dataset of the corpus at `corpus`.
+pub fn verbalize_corpus(
+    corpus: &Path,
+    opts: &Options,
+    progress: bool,
+) -> Result<VerbalizeSummary, BuildError> {
+    let start = Instant::now();
+    if opts.int_levels != 1000 && opts.int_levels != 1001 {
+        return Err(BuildError::Plan(format!(
+            "--int-levels {}: use 1000 or 1001",
+            opts.int_levels
+        )));
+    }
+    if !(opts.rot_step.is_finite() && opts.rot_step > 0.0) {
+        return Err(BuildError::Plan(format!(
+            "--rot-step {}: must be positive",
+            opts.rot_step
+        )));
+    }
+    let manifest_path = corpus.join(CORPUS_MANIFEST);
+    let manifest = read_json(&manifest_path)?;
+    let stats = &manifest["stats"]["action"];
+    let datasets: Vec<(String, PathBuf)> = listed_datasets(corpus, &manifest)?
+        .into_iter()
+        .filter_map(|d| Some((d.name, d.root?)))
+        .collect();
+    let total_files: usize = datasets
+        .iter()
+        .map(|(_, r)| {
+            nested_parquet_files(&r.join("data"))
+                .map(|f| f.len())
+                .unwrap_or(0)
+        })
+        .sum();
+    let bar = ProgressBar::with_draw_target(
+        Some(total_files as u64),
+        if progress {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        },
+    );
+    bar.set_style(
+        ProgressStyle::with_template(
+            "verbalize [{bar:30}] {pos}/{len} data files {elapsed} ETA {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    let work = corpus.join(WORK_DIR);
+    let lock = crate::corpus::lock_corpus(corpus, "this corpus (verbalize)")?;
+    let results: Vec<DatasetVerbalized> = datasets
+        .par_iter()
+        .map(|(name, root)| {
+            let norm = norm_for(stats, root, opts.stats)?;
+            verbalize_dataset(corpus, name, root, &work.join(name), &norm, opts, &bar)
+        })
+        .collect::<Result<_, _>>()?;
+    bar.finish_and_clear();
+    lerobot::files::remove_dir_within(corpus, &work)?;
+    let mut m = manifest.clone();
+    m["verbalize"] =
+        json!({"options": opts, "chunk": CHUNK, "features": {"text": TEXT_KEY, "int": INT_KEY}});
+    if m != manifest {
+        write_atomic(
+            &manifest_path,
+            serde_json::to_string_pretty(&m)
+                .map_err(|e| io_err(&manifest_path, e))?
+                .as_bytes(),
+        )?;
+    }
+    lock.release()?;
+    let frames: u64 = results
+        .iter()
+        .filter(|d| !d.unchanged)
+        .map(|d| d.frames)
+        .sum();
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(VerbalizeSummary {
+        corpus: corpus.display().to_string(),
+        datasets: results,
+        frames,
+        seconds,
+        descriptions_per_second: frames as f64 / seconds.max(1e-9),
+    })
+}

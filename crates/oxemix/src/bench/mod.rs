@@ -1,0 +1,459 @@
+//! `oxemix bench write`: the LeRobot writer's speed on DROID-shaped synthetic episodes, split into
+//! the codec's share (the same frames through the encoder alone) and everything else (parquet,
+//! statistics, I/O). `bench/run.sh` puts it beside lerobot's Python writer and the `ffmpeg`
+//! command on the same raw frames.
+
+pub mod synthetic;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use video::Mp4Writer;
+
+use lerobot::writer::{DatasetSpec, LeRobotWriter, WriterOptions};
+use synthetic::SyntheticSpec;
+
+/// Process CPU time (user + system) in seconds, from /proc/self/stat; 0 where unavailable.
+pub fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    // Linux reports in USER_HZ, which is 100 on every mainstream configuration.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Phase {
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    /// Dataset frames (each with every camera) per wall-clock second.
+    pub frames_per_s: f64,
+    /// Dataset frames per CPU-second: the per-core rate.
+    pub frames_per_cpu_s: f64,
+}
+
+impl Phase {
+    fn new(frames: u64, wall_s: f64, cpu_s: f64) -> Phase {
+        Phase {
+            wall_s,
+            cpu_s,
+            frames_per_s: frames as f64 / wall_s.max(1e-9),
+            frames_per_cpu_s: frames as f64 / cpu_s.max(1e-9),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct WriteBench {
+    pub episodes: usize,
+    pub frames: u64,
+    pub cameras: usize,
+    pub height: u32,
+    pub width: u32,
+    pub fps: video::FrameRate,
+    pub codec: String,
+    /// The whole writer: parquet, statistics, video, metadata.
+    pub oxemix: Phase,
+    /// The same frames through the encoder alone (one MP4 per camera).
+    pub codec_only: Phase,
+    /// The writer's work besides the codec on its own: the same episodes without cameras
+    /// (parquet, numeric statistics, metadata) plus the camera statistics over every pixel.
+    pub non_codec_only: Phase,
+    /// non_codec_only.cpu_s / oxemix.cpu_s: the share of the writer's CPU time not spent encoding.
+    pub non_codec_share: f64,
+}
+
+/// Options of `oxemix bench write`.
+#[derive(Debug, Clone)]
+pub struct WriteBenchOptions {
+    pub episodes: usize,
+    pub spec: SyntheticSpec,
+    pub fps: video::FrameRate,
+    pub writer: WriterOptions,
+    pub out: PathBuf,
+    /// Also dump the raw RGB frames here (one file per camera) for the Python and ffmpeg runs.
+    pub raw: Option<PathBuf>,
+}
+
+pub fn write_bench(opts: &WriteBenchOptions) -> anyhow::Result<WriteBench> {
+    let episodes: Vec<_> = (0..opts.episodes)
+        .map(|e| synthetic::episode(&opts.spec, e))
+        .collect();
+    let frames: u64 = episodes.iter().map(|e| e.length as u64).sum();
+    if let Some(raw) = &opts.raw {
+        dump_raw(raw, &opts.spec, &episodes, opts.fps)?;
+    }
+    let dataset = opts.out.join("dataset");
+    if dataset.exists() {
+        std::fs::remove_dir_all(&dataset)?;
+    }
+    let spec = DatasetSpec::from_episode(&episodes[0], opts.fps, Some("synthetic".into()));
+
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let mut w = LeRobotWriter::create(&dataset, spec, opts.writer.clone())?;
+    for ep in &episodes {
+        w.write_episode(ep)?;
+    }
+    w.finish()?;
+    let oxemix = Phase::new(frames, t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+
+    let codec_dir = opts.out.join("codec_only");
+    std::fs::create_dir_all(&codec_dir)?;
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    for (c, key) in opts.spec.cameras.iter().enumerate() {
+        let path = codec_dir.join(format!("cam{c}.mp4"));
+        let mut mp4 = Mp4Writer::create(
+            &path,
+            opts.spec.width,
+            opts.spec.height,
+            opts.fps,
+            &opts.writer.encoder,
+        )?;
+        for ep in &episodes {
+            let cam = &ep.images[key];
+            for t in 0..ep.length {
+                mp4.push_rgb(cam.frame(t))?;
+            }
+        }
+        mp4.finish()?;
+    }
+    let codec_only = Phase::new(frames, t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+
+    let bare: Vec<lerobot::Episode> = episodes
+        .iter()
+        .map(|e| lerobot::Episode {
+            images: Default::default(),
+            ..e.clone()
+        })
+        .collect();
+    let bare_dir = opts.out.join("non_codec");
+    if bare_dir.exists() {
+        std::fs::remove_dir_all(&bare_dir)?;
+    }
+    let bare_spec = DatasetSpec::from_episode(&bare[0], opts.fps, Some("synthetic".into()));
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let mut w = LeRobotWriter::create(&bare_dir, bare_spec, opts.writer.clone())?;
+    for ep in &bare {
+        w.write_episode(ep)?;
+    }
+    w.finish()?;
+    let mut pixels = lerobot::stats::ChannelCounts::default();
+    for ep in &episodes {
+        for cam in ep.images.values() {
+            pixels.merge(&lerobot::stats::ChannelCounts::of(&cam.pixels, ep.length));
+        }
+    }
+    std::hint::black_box(pixels.stats());
+    let non_codec_only = Phase::new(frames, t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+    Ok(WriteBench {
+        episodes: opts.episodes,
+        frames,
+        cameras: opts.spec.cameras.len(),
+        height: opts.spec.height,
+        width: opts.spec.width,
+        fps: opts.fps,
+        codec: opts.writer.encoder.codec.stream_name().into(),
+        non_codec_share: non_codec_only.cpu_s / oxemix.cpu_s.max(1e-9),
+        oxemix,
+        codec_only,
+        non_codec_only,
+    })
+}
+
+fn dump_raw(
+    dir: &Path,
+    spec: &SyntheticSpec,
+    episodes: &[lerobot::Episode],
+    fps: video::FrameRate,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    for (c, key) in spec.cameras.iter().enumerate() {
+        let mut f =
+            std::io::BufWriter::new(std::fs::File::create(dir.join(format!("cam{c}.rgb")))?);
+        for ep in episodes {
+            f.write_all(&ep.images[key].pixels)?;
+        }
+        f.flush()?;
+    }
+    let lengths: Vec<usize> = episodes.iter().map(|e| e.length).collect();
+    let meta = serde_json::json!({
+        "cameras": spec.cameras, "height": spec.height, "width": spec.width, "fps": fps,
+        "episode_lengths": lengths, "state_dim": spec.state_dim,
+    });
+    std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+    // The numeric features too, so the Python writer stores the same values.
+    let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("numeric.f32"))?);
+    for ep in episodes {
+        for key in ["observation.state", "action", "mask.action"] {
+            if let lerobot::Values::F32(v) = &ep.numeric[key].values {
+                for x in v {
+                    f.write_all(&x.to_le_bytes())?;
+                }
+            }
+        }
+    }
+    f.flush()?;
+    Ok(())
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ReadBench {
+    pub dataset: String,
+    pub threads: usize,
+    pub shards: usize,
+    pub episodes: u64,
+    pub steps: u64,
+    pub images: u64,
+    pub errors: u64,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub episodes_per_s: f64,
+    /// Steps (frames) per CPU-second: the per-core rate.
+    pub steps_per_cpu_s: f64,
+    pub steps_per_s: f64,
+}
+
+/// Reads and fully decodes (every feature, every image to RGB) a TFDS/RLDS split with `threads`
+/// workers, shards in parallel.
+pub fn read_rlds_bench(dir: &Path, split: &str, threads: usize) -> anyhow::Result<ReadBench> {
+    let ds = ingest::rlds::RldsDataset::open(dir)?;
+    let shards = ds.shards(split)?.len();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let per_episode = pool.install(|| {
+        ds.par_map_split(split, |ep| -> (u64, u64, u64) {
+            let Ok(ep) = ep else { return (0, 0, 1) };
+            let mut images = 0;
+            for t in ep.values.values() {
+                if let ingest::rlds::TfData::Bytes(list) = &t.data {
+                    for b in list {
+                        if b.starts_with(&[0xff, 0xd8, 0xff]) || b.starts_with(b"\x89PNG") {
+                            let decoded = ingest::rlds::decode_image(b)
+                                .map(|(_, _, px)| px.len())
+                                .unwrap_or(0);
+                            std::hint::black_box(decoded);
+                            images += 1;
+                        }
+                    }
+                }
+            }
+            (ep.steps as u64, images, 0)
+        })
+    })?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    let cpu_s = cpu_seconds() - cpu0;
+    let episodes = per_episode.iter().filter(|e| e.2 == 0).count() as u64;
+    let steps: u64 = per_episode.iter().map(|e| e.0).sum();
+    Ok(ReadBench {
+        dataset: dir.display().to_string(),
+        threads,
+        shards,
+        episodes,
+        steps,
+        images: per_episode.iter().map(|e| e.1).sum(),
+        errors: per_episode.iter().map(|e| e.2).sum(),
+        wall_s,
+        cpu_s,
+        episodes_per_s: episodes as f64 / wall_s.max(1e-9),
+        steps_per_s: steps as f64 / wall_s.max(1e-9),
+        steps_per_cpu_s: steps as f64 / cpu_s.max(1e-9),
+    })
+}
+
+/// What reading a source took.
+#[derive(Debug, Clone, Serialize)]
+pub struct SourceReadBench {
+    pub source: String,
+    pub episodes: u64,
+    pub frames: u64,
+    /// Camera frames decoded (LeRobot) or messages decoded (MCAP).
+    pub decoded: u64,
+    pub bytes: u64,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub per_s: f64,
+    pub per_cpu_s: f64,
+}
+
+/// Reads every episode of a LeRobot dataset, parquet rows and every camera frame decoded to RGB,
+/// on one thread (the floor is the video decoder's speed).
+pub fn read_lerobot_bench(dir: &Path) -> anyhow::Result<SourceReadBench> {
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let ds = lerobot::LeRobotDataset::open(dir)?;
+    let (mut frames, mut decoded, mut bytes) = (0u64, 0u64, 0u64);
+    for i in 0..ds.num_episodes() {
+        let ep = ds.read_episode(i)?;
+        frames += ep.length as u64;
+        for cam in ep.images.values() {
+            decoded += cam.frames() as u64;
+            bytes += cam.pixels.len() as u64;
+        }
+    }
+    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+    Ok(SourceReadBench {
+        source: dir.display().to_string(),
+        episodes: ds.num_episodes() as u64,
+        frames,
+        decoded,
+        bytes,
+        wall_s,
+        cpu_s,
+        per_s: decoded as f64 / wall_s.max(1e-9),
+        per_cpu_s: decoded as f64 / cpu_s.max(1e-9),
+    })
+}
+
+/// Reads and CDR-decodes every supported message of MCAP files, `repeat` times over.
+pub fn read_mcap_bench(files: &[PathBuf], repeat: usize) -> anyhow::Result<SourceReadBench> {
+    let (cpu0, t0) = (cpu_seconds(), Instant::now());
+    let (mut decoded, mut bytes) = (0u64, 0u64);
+    for _ in 0..repeat.max(1) {
+        for f in files {
+            decoded += ingest::mcap::read_messages(f)?.len() as u64;
+            bytes += std::fs::metadata(f)?.len();
+        }
+    }
+    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - cpu0);
+    Ok(SourceReadBench {
+        source: files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" "),
+        episodes: (files.len() * repeat.max(1)) as u64,
+        frames: 0,
+        decoded,
+        bytes,
+        wall_s,
+        cpu_s,
+        per_s: decoded as f64 / wall_s.max(1e-9),
+        per_cpu_s: decoded as f64 / cpu_s.max(1e-9),
+    })
+}
+
+/// What `oxemix bench train` measures: full training steps (forward, backward, clipping, AdamW)
+/// of a model on one fixed random batch, the same as `bench/train_torch.py` does in PyTorch.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBench {
+    pub config: train::ModelConfig,
+    pub parameters: usize,
+    pub batch: usize,
+    pub replicas: usize,
+    pub steps: usize,
+    pub threads: usize,
+    pub wall_s: f64,
+    pub cpu_s: f64,
+    pub steps_per_s: f64,
+    pub samples_per_s: f64,
+    pub first_loss: f64,
+    pub last_loss: f64,
+}
+
+/// The random batch both benchmarks use: text of 30 bytes, a 60-byte description, normal
+/// latents, uniform actions with the right arm valid.
+pub fn bench_batch(cfg: &train::ModelConfig, b: usize, replicas: usize) -> train::model::Batch {
+    use train::rng::Rng;
+    let mut r = Rng::new(1);
+    let samples: Vec<train::Sample> = (0..b)
+        .map(|_| {
+            let mut mask = vec![0f32; 16 * 14];
+            for k in 0..16 {
+                mask[k * 14 + 7..k * 14 + 14]
+                    .iter_mut()
+                    .for_each(|m| *m = 1.0);
+            }
+            let word = |r: &mut Rng, n: usize| -> String {
+                (0..n).map(|_| (b'a' + r.below(26) as u8) as char).collect()
+            };
+            train::Sample {
+                task: word(&mut r, 30),
+                z_cur: (0..cfg.latent_tokens * cfg.latent_dim)
+                    .map(|_| r.normal() as f32)
+                    .collect(),
+                z_fut: Some(
+                    (0..cfg.latent_tokens * cfg.latent_dim)
+                        .map(|_| r.normal() as f32)
+                        .collect(),
+                ),
+                actions: (0..16 * 14)
+                    .map(|_| r.uniform() as f32 * 2.0 - 1.0)
+                    .collect(),
+                mask,
+                description: word(&mut r, 60),
+            }
+        })
+        .collect();
+    train::data::make_batch(cfg, &samples, replicas, &mut Rng::new(2))
+}
+
+/// `tune_allocator` is applied unless `plain_allocator` (to measure what it gains).
+pub fn train_bench(
+    cfg: train::ModelConfig,
+    batch: usize,
+    replicas: usize,
+    steps: usize,
+    plain_allocator: bool,
+) -> anyhow::Result<TrainBench> {
+    if !plain_allocator {
+        train::tune_allocator();
+    }
+    let dev = candle_core::Device::Cpu;
+    let model = train::Model::new(cfg.clone(), 0, &dev).map_err(anyhow::Error::msg)?;
+    let mut opt = train::optim::AdamW::new(
+        &model.params,
+        train::optim::OptimConfig {
+            lr_context: 1e-4,
+            lr_expert: 1e-4,
+            min_lr: 1e-4,
+            warmup: 0,
+            steps: steps as u64 + 1,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 1e-8,
+            clip_norm: 1.0,
+        },
+    )?;
+    let b = bench_batch(&cfg, batch, replicas);
+    let weights = train::Stage::Pretrain.weights();
+    let mut step = || -> anyhow::Result<f64> {
+        let l = model.losses(&b, weights)?;
+        let g = l.total.backward()?;
+        opt.step(&g)?;
+        Ok(l.total.to_scalar::<f32>()? as f64)
+    };
+    let first_loss = step()?; // warm-up
+    let (t0, c0) = (Instant::now(), cpu_seconds());
+    let mut last_loss = first_loss;
+    for _ in 0..steps {
+        last_loss = step()?;
+    }
+    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
+    Ok(TrainBench {
+        parameters: model.params.count(),
+        config: cfg,
+        batch,
+        replicas,
+        steps,
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        wall_s,
+        cpu_s,
+        steps_per_s: steps as f64 / wall_s,
+        samples_per_s: (steps * batch) as f64 / wall_s,
+        first_loss,
+        last_loss,
+    })
+}

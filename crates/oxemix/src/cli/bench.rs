@@ -1,0 +1,299 @@
+//! `oxemix bench ...`: the benchmarks (`oxemix::bench`), each printing its figures or JSON.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+
+use oxemix::bench::synthetic::SyntheticSpec;
+use oxemix::bench::{write_bench, WriteBenchOptions};
+
+use super::Encoding;
+
+/// The benchmarks.
+#[derive(Args)]
+pub(crate) struct BenchArgs {
+    #[command(subcommand)]
+    which: BenchCommand,
+}
+
+#[derive(Subcommand)]
+pub(crate) enum BenchCommand {
+    /// Read every episode of a LeRobot dataset, every camera frame decoded (one thread).
+    ReadLerobot {
+        dir: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Read and CDR-decode every supported message of MCAP files.
+    ReadMcap {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Read the files this many times over.
+        #[arg(long, default_value_t = 1)]
+        repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time the V-JEPA 2 encoder on random single-frame inputs (frames/s), for comparing with
+    /// transformers (bench/latents_cpu.py) on the same weights.
+    Latents {
+        /// HuggingFace VJEPA2Model safetensors with its config.json beside it.
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Timed batches (after one warm-up batch).
+        #[arg(long, default_value_t = 3)]
+        iters: usize,
+        #[arg(long, default_value = "f32")]
+        dtype: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time full training steps (forward, backward, clipping, AdamW) of the trainer's model on a
+    /// fixed random batch, for comparing with the same model in PyTorch (bench/train_torch.py).
+    Train {
+        #[arg(long, default_value = "lwpi", value_parser = train::Paradigm::parse)]
+        paradigm: train::Paradigm,
+        #[command(flatten)]
+        size: super::train::ModelSize,
+        /// Latent tokens and width a frame (64 x 1024: ViT-L with AvgPool-k4).
+        #[arg(long, default_value_t = 64)]
+        latent_tokens: usize,
+        #[arg(long, default_value_t = 1024)]
+        latent_dim: usize,
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        #[arg(long, default_value_t = 4)]
+        replicas: usize,
+        /// Timed steps (after one warm-up step).
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Leave glibc's allocator settings alone (see train::tune_allocator).
+        #[arg(long)]
+        plain_allocator: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Read and fully decode a TFDS/RLDS split (every feature, every image), shards in parallel.
+    ReadRlds {
+        /// The TFDS dataset version directory.
+        dir: PathBuf,
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write N DROID-shaped episodes (three 180x320 cameras by default) and time the writer
+    /// against the codec alone.
+    Write {
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        /// Frames per episode.
+        #[arg(long, default_value_t = 120)]
+        frames: usize,
+        #[arg(long, default_value_t = 3)]
+        cameras: usize,
+        #[arg(long, default_value_t = 180)]
+        height: u32,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 15)]
+        fps: u32,
+        /// Working directory for the outputs.
+        #[arg(long)]
+        out: PathBuf,
+        /// Also dump the raw frames here, for bench/run.sh's Python and ffmpeg runs.
+        #[arg(long)]
+        raw: Option<PathBuf>,
+        #[command(flatten)]
+        encoding: Encoding,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    match args.which {
+        BenchCommand::ReadLerobot { dir, json } => {
+            let r = oxemix::bench::read_lerobot_bench(&dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} episodes, {} frames, {} camera frames decoded in {:.2} s wall, {:.2} s cpu: \
+                     {:.0} camera frames/s, {:.0} per cpu-s",
+                    r.source, r.episodes, r.frames, r.decoded, r.wall_s, r.cpu_s, r.per_s, r.per_cpu_s
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::ReadMcap {
+            files,
+            repeat,
+            json,
+        } => {
+            let r = oxemix::bench::read_mcap_bench(&files, repeat)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} files, {} messages decoded, {:.1} MB in {:.2} s wall, {:.2} s cpu: {:.0} messages/s, {:.1} MB/s",
+                    r.episodes,
+                    r.decoded,
+                    r.bytes as f64 / 1e6,
+                    r.wall_s,
+                    r.cpu_s,
+                    r.per_s,
+                    r.bytes as f64 / 1e6 / r.wall_s.max(1e-9)
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Latents {
+            weights,
+            batch,
+            iters,
+            dtype,
+            json,
+        } => {
+            let c = weights.with_file_name("config.json");
+            let config: latents::Config = serde_json::from_str(&std::fs::read_to_string(&c)?)
+                .with_context(|| format!("{}: not a V-JEPA 2 config", c.display()))?;
+            let dtype =
+                oxemix::annotate::latents::parse_dtype(&dtype).map_err(anyhow::Error::msg)?;
+            let dev = candle_core::Device::Cpu;
+            let enc = latents::Encoder::load(config.clone(), &weights, dtype, &dev)?;
+            let s = config.crop_size;
+            let x = candle_core::Tensor::randn(0f32, 1f32, (batch, 1, 3, s, s), &dev)?;
+            enc.forward(&x)?;
+            let (t0, c0) = (std::time::Instant::now(), oxemix::bench::cpu_seconds());
+            for _ in 0..iters {
+                enc.forward(&x)?;
+            }
+            let (wall, cpu) = (
+                t0.elapsed().as_secs_f64(),
+                oxemix::bench::cpu_seconds() - c0,
+            );
+            let frames = (batch * iters) as f64;
+            let r = serde_json::json!({
+                "hidden": config.hidden_size, "layers": config.num_hidden_layers, "crop": s,
+                "tokens_per_frame": (s / config.patch_size).pow(2), "batch": batch, "frames": frames,
+                "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+                "wall_s": wall, "cpu_s": cpu, "frames_per_s": frames / wall, "frames_per_cpu_s": frames / cpu,
+            });
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{r}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Train {
+            paradigm,
+            size,
+            latent_tokens,
+            latent_dim,
+            batch,
+            replicas,
+            steps,
+            plain_allocator,
+            json,
+        } => {
+            let cfg = size.config(paradigm, latent_tokens, latent_dim);
+            let r = oxemix::bench::train_bench(cfg, batch, replicas, steps, plain_allocator)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} parameters, batch {} x {} replicas: {:.3} steps/s, {:.2} samples/s ({} steps, {:.2} s wall, {:.2} CPU-s, {} threads)",
+                    r.parameters, r.batch, r.replicas, r.steps_per_s, r.samples_per_s, r.steps, r.wall_s, r.cpu_s, r.threads
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::ReadRlds {
+            dir,
+            split,
+            jobs,
+            json,
+        } => {
+            let threads =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let r = oxemix::bench::read_rlds_bench(&dir, &split, threads)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} episodes, {} steps, {} images from {} shards on {} threads: {:.2} s wall, {:.2} s cpu, \
+                     {:.1} episodes/s, {:.0} steps/s, {:.0} steps/cpu-s ({} errors)",
+                    r.dataset, r.episodes, r.steps, r.images, r.shards, r.threads, r.wall_s, r.cpu_s,
+                    r.episodes_per_s, r.steps_per_s, r.steps_per_cpu_s, r.errors
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Write {
+            episodes,
+            frames,
+            cameras,
+            height,
+            width,
+            fps,
+            out,
+            raw,
+            encoding,
+            json,
+        } => {
+            let mut spec = SyntheticSpec::droid_like(frames);
+            spec.cameras.truncate(cameras.max(1));
+            while spec.cameras.len() < cameras {
+                spec.cameras
+                    .push(format!("observation.images.extra_{}", spec.cameras.len()));
+            }
+            spec.height = height;
+            spec.width = width;
+            let result = write_bench(&WriteBenchOptions {
+                episodes,
+                spec,
+                fps: video::FrameRate::whole(fps).context("--fps must be at least 1")?,
+                writer: encoding.options(),
+                out,
+                raw,
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&result)?);
+            } else {
+                println!(
+                    "{} episodes, {} frames of {} cameras {}x{} ({}):",
+                    result.episodes,
+                    result.frames,
+                    result.cameras,
+                    result.height,
+                    result.width,
+                    result.codec
+                );
+                for (name, p) in [
+                    ("oxemix writer", &result.oxemix),
+                    ("codec alone", &result.codec_only),
+                    ("all but codec", &result.non_codec_only),
+                ] {
+                    println!(
+                        "  {name:<14} {:>7.2} s wall {:>7.2} s cpu {:>8.1} frames/s {:>8.1} frames/cpu-s",
+                        p.wall_s, p.cpu_s, p.frames_per_s, p.frames_per_cpu_s
+                    );
+                }
+                println!(
+                    "  non-codec share of the writer's CPU time: {:.1}%",
+                    result.non_codec_share * 100.0
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,102 @@
+//! `oxemix build`: a mixture manifest into a corpus (`oxemix::corpus::build`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+
+use super::{parse_global_quantiles, pool, print_datasets, Encoding};
+
+/// Build a corpus from a mixture manifest: every source read, mapped into the 14-D action
+/// space and written as one LeRobot v3.0 dataset per source, plus the corpus manifest
+/// oxemix.json with the sampling probabilities and corpus-wide statistics.
+#[derive(Args)]
+pub(crate) struct BuildArgs {
+    /// The mixture manifest (manifests/oxemix.toml, manifests/sample.toml, ...).
+    #[arg(long)]
+    manifest: PathBuf,
+    /// A named mixture of the file ([mixtures.NAME]), instead of all its datasets.
+    #[arg(long)]
+    mixture: Option<String>,
+    /// Replaces {data_root} in the manifest's data paths.
+    #[arg(long, env = "OXEMIX_DATA_ROOT")]
+    data_root: Option<PathBuf>,
+    /// The corpus directory (new or empty, unless --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Worker threads (default: all cores). The output does not depend on it.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Build only shard I of N (0-based, "I/N"); join the shards with `oxemix merge`.
+    #[arg(long, value_parser = oxemix::corpus::Shard::parse)]
+    shard: Option<oxemix::corpus::Shard>,
+    /// Continue an interrupted build in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Stop at the first bad episode instead of quarantining it.
+    #[arg(long)]
+    strict: bool,
+    /// Sampling exponent: p_i ~ (w_i * n_i)^alpha (default: the mixture's, else 1).
+    #[arg(long)]
+    alpha: Option<f64>,
+    /// Corpus-wide q01/q99: merged (quantiles of all valid values) or min-max-of-datasets
+    /// (VLAFlow's min of q01 / max of q99).
+    #[arg(long, default_value = "merged", value_parser = parse_global_quantiles)]
+    global_quantiles: oxemix::corpus::GlobalQuantiles,
+    #[command(flatten)]
+    encoding: Encoding,
+    /// Print the summary as JSON (and no progress bars).
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
+    let BuildArgs {
+        manifest,
+        mixture,
+        data_root,
+        out,
+        jobs,
+        shard,
+        resume,
+        strict,
+        alpha,
+        global_quantiles,
+        encoding,
+        json,
+    } = args;
+    let opts = oxemix::corpus::build::BuildOptions {
+        mixture: manifest,
+        select: mixture,
+        data_root,
+        out,
+        shard: shard.unwrap_or(oxemix::corpus::Shard::WHOLE),
+        resume,
+        strict,
+        writer: encoding.options(),
+        alpha,
+        global_quantiles,
+        progress: !json,
+    };
+    let summary = pool(jobs)?.install(|| oxemix::corpus::build::build(&opts))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "built {} (mixture {}, shard {}/{}) in {:.1} s: {} episodes, {} frames, {} quarantined; \
+             {} episodes prepared by this run at {:.0} frames/s",
+            summary.output,
+            summary.mixture,
+            summary.shard.index,
+            summary.shard.count,
+            summary.seconds,
+            summary.episodes,
+            summary.frames,
+            summary.quarantined,
+            summary.prepared_now,
+            summary.frames_per_second
+        );
+        print_datasets(&summary.datasets);
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,133 @@
+//! `oxemix convert`: a LeRobot v2.1/v3.0 dataset (or an RLDS one, through a source manifest)
+//! rewritten as a new LeRobot v3.0 dataset.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::Encoding;
+
+/// Convert a LeRobot v2.1/v3.0 dataset, or an RLDS dataset through a source manifest, into a
+/// new LeRobot v3.0 dataset.
+#[derive(Args)]
+pub(crate) struct ConvertArgs {
+    /// The source: a LeRobot dataset directory, or a TFDS dataset version directory.
+    source: PathBuf,
+    /// The source manifest (manifests/*.toml), required for RLDS sources.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Leave out (and list) episodes that fail to read or map instead of stopping.
+    #[arg(long)]
+    skip_bad: bool,
+    /// The output directory (must not exist or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Convert only the first N episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[command(flatten)]
+    encoding: Encoding,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
+    match args {
+        ConvertArgs {
+            source,
+            manifest,
+            skip_bad,
+            out,
+            episodes,
+            encoding,
+            json,
+        } if source.join("features.json").is_file() => {
+            let manifest = manifest.context("an RLDS source needs --manifest (see manifests/)")?;
+            let summary = oxemix::corpus::convert::convert_rlds(
+                &source,
+                &manifest,
+                &out,
+                encoding.options(),
+                episodes,
+                skip_bad,
+                |_, _| {},
+            )
+            .with_context(|| format!("converting {}", source.display()))?;
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                for s in &summary.skipped {
+                    eprintln!("skipped {}: {}", s.episode, s.reason);
+                }
+                println!(
+                    "converted {} (RLDS, {}) -> {}: {} episodes, {} frames, {} skipped, in {:.1} s ({:.0} frames/s)",
+                    summary.source,
+                    summary.manifest,
+                    summary.output,
+                    summary.episodes,
+                    summary.frames,
+                    summary.skipped.len(),
+                    summary.seconds,
+                    summary.frames_per_second
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        ConvertArgs {
+            source,
+            out,
+            episodes,
+            encoding,
+            json,
+            ..
+        } => {
+            let total = lerobot::read_info(&source)
+                .map(|i| episodes.map_or(i.total_episodes, |n| i.total_episodes.min(n as u64)))
+                .unwrap_or(0);
+            let bar = ProgressBar::new(total);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} episodes, {msg} [{elapsed} < {eta}]",
+                )
+                .expect("valid template"),
+            );
+            let mut frames = 0u64;
+            let started = std::time::Instant::now();
+            let summary = oxemix::corpus::convert::convert(
+                &source,
+                &out,
+                encoding.options(),
+                episodes,
+                |done, f| {
+                    frames += f;
+                    bar.set_position(done as u64);
+                    bar.set_message(format!(
+                        "{:.0} frames/s",
+                        frames as f64 / started.elapsed().as_secs_f64()
+                    ));
+                },
+            )
+            .with_context(|| format!("converting {}", source.display()))?;
+            bar.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "converted {} ({}) -> {}: {} episodes, {} frames in {:.1} s ({:.0} frames/s)",
+                    summary.source,
+                    summary.source_version,
+                    summary.output,
+                    summary.episodes,
+                    summary.frames,
+                    summary.seconds,
+                    summary.frames_per_second
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,27 @@
+//! `oxemix inspect PATH`: what a source holds (`oxemix::manifest::inspect`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+
+/// Show what a source holds: a TFDS/RLDS directory's feature tree, splits, shards and first
+/// episode, or a LeRobot dataset's features.
+#[derive(Args)]
+pub(crate) struct InspectArgs {
+    /// A TFDS dataset version directory (with features.json) or a LeRobot dataset directory.
+    path: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
+    let InspectArgs { path, json } = args;
+    let report = oxemix::manifest::inspect::inspect(&path)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", oxemix::manifest::inspect::render(&report));
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,80 @@
+//! One file per subcommand: each turns its arguments into one library call and prints what it
+//! made. What they share (the writer's encoding flags, the thread pool, a dataset table) is here.
+
+pub(crate) mod bench;
+pub(crate) mod build;
+pub(crate) mod convert;
+pub(crate) mod inspect;
+pub(crate) mod latents;
+pub(crate) mod merge;
+pub(crate) mod report;
+pub(crate) mod train;
+pub(crate) mod validate;
+pub(crate) mod verbalize;
+
+use clap::Args;
+use lerobot::writer::WriterOptions;
+use video::{Codec, EncoderConfig};
+
+/// Video and file settings of the LeRobot writer (defaults: lerobot's).
+#[derive(Args, Clone)]
+pub(crate) struct Encoding {
+    /// Camera codec: av1 (libsvtav1) or h264 (libx264).
+    #[arg(long, default_value = "av1")]
+    codec: Codec,
+    #[arg(long, default_value_t = 30)]
+    crf: u32,
+    /// SVT-AV1 preset.
+    #[arg(long, default_value_t = 12)]
+    preset: u32,
+    #[arg(long, default_value_t = 2)]
+    gop: u32,
+    /// Roll data parquet files over at this size.
+    #[arg(long, default_value_t = 100.0)]
+    data_file_size_mb: f64,
+    /// Roll video files over at this size.
+    #[arg(long, default_value_t = 200.0)]
+    video_file_size_mb: f64,
+}
+
+impl Encoding {
+    pub(crate) fn options(&self) -> WriterOptions {
+        WriterOptions {
+            encoder: EncoderConfig {
+                codec: self.codec,
+                crf: self.crf,
+                preset: self.preset,
+                gop: self.gop,
+                x264_preset: None,
+            },
+            data_files_size_in_mb: self.data_file_size_mb,
+            video_files_size_in_mb: self.video_file_size_mb,
+            ..WriterOptions::default()
+        }
+    }
+}
+
+pub(crate) fn parse_global_quantiles(s: &str) -> Result<oxemix::corpus::GlobalQuantiles, String> {
+    match s {
+        "merged" => Ok(oxemix::corpus::GlobalQuantiles::Merged),
+        "min-max-of-datasets" => Ok(oxemix::corpus::GlobalQuantiles::MinMaxOfDatasets),
+        _ => Err(format!("'{s}': use merged or min-max-of-datasets")),
+    }
+}
+
+pub(crate) fn pool(jobs: Option<usize>) -> anyhow::Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(j) = jobs {
+        b = b.num_threads(j.max(1));
+    }
+    Ok(b.build()?)
+}
+
+pub(crate) fn print_datasets(datasets: &[oxemix::corpus::DatasetSummary]) {
+    for d in datasets {
+        println!(
+            "  {:<28} {:>7} episodes {:>9} frames {:>8.2} h at {} fps, {} quarantined",
+            d.name, d.episodes, d.frames, d.hours, d.fps, d.quarantined
+        );
+    }
+}

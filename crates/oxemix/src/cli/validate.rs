@@ -1,0 +1,47 @@
+//! `oxemix validate DATASET...`: each dataset checked by `lerobot::validate` against what lerobot's loader
+//! relies on; exit 1 when any has problems.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+
+/// Check LeRobot v3.0 datasets against every rule lerobot's loader relies on.
+#[derive(Args)]
+pub(crate) struct ValidateArgs {
+    /// Dataset directories (each holding meta/info.json).
+    #[arg(required = true)]
+    datasets: Vec<PathBuf>,
+    /// Print one JSON report per dataset instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run(args: ValidateArgs) -> anyhow::Result<ExitCode> {
+    let ValidateArgs { datasets, json } = args;
+    let mut all_ok = true;
+    for root in &datasets {
+        let report = lerobot::validate::validate(root);
+        all_ok &= report.ok();
+        if json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else if report.ok() {
+            println!(
+                "{}: ok ({} episodes, {} frames)",
+                root.display(),
+                report.episodes,
+                report.frames
+            );
+        } else {
+            for p in &report.problems {
+                println!("{}: {p}", root.display());
+            }
+            println!("{}: {} problem(s)", root.display(), report.problems.len());
+        }
+    }
+    Ok(if all_ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}

@@ -1,0 +1,271 @@
+//! Stage 2 of a build, assemble (per dataset): the parts in episode order go through the LeRobot
+//! writer, which copies their video packets into the dataset's MP4 files without re-encoding.
+//! The dataset directory counts as done once its `meta/info.json` exists; a half-assembled one is
+//! removed and assembled again. Then the dataset's parts are deleted. An episode that does not
+//! fit the features its dataset's first episode set is quarantined here.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use lerobot::stats::{ChannelCounts, NumericAccumulator};
+use lerobot::writer::{CameraStats, EncodedCamera, LeRobotWriter, WriterOptions};
+use lerobot::{Column, Dtype, Episode, Values};
+use rayon::prelude::*;
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+
+use super::prepare::{finished_ranges, part_dir, range_dir, Bars, Source, SourceData};
+use super::{
+    add_valid_actions, io_err, read_assembled, spec_for, write_quarantine_file, Assembled,
+    BuildError, GRIPPER_SLOTS, VALID_ACTION,
+};
+use crate::manifest::mapping::ACTION_NAMES;
+use crate::manifest::mixture::MixtureDataset;
+
+/// A finished part, read back.
+enum Part {
+    Ok {
+        episode: Episode,
+        cameras: Vec<EncodedCamera>,
+    },
+    Quarantined(Value),
+}
+
+fn read_part(dir: &Path) -> Result<Part, BuildError> {
+    let pj = dir.join("part.json");
+    let text = std::fs::read_to_string(&pj).map_err(|e| io_err(&pj, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&pj, e))?;
+    let bad = |what: &str| io_err(&pj, format!("{what} is malformed"));
+    if v["status"] == "quarantined" {
+        let mut q = json!({"episode": v["episode"], "origin": v["origin"], "reason": v["reason"]});
+        if let Some(t) = v.get("through") {
+            q["through"] = t.clone();
+        }
+        return Ok(Part::Quarantined(q));
+    }
+    let data = dir.join("data.bin");
+    let bin = std::fs::read(&data).map_err(|e| io_err(&data, e))?;
+    let length = v["length"].as_u64().ok_or_else(|| bad("length"))? as usize;
+    let mut ep = Episode {
+        origin: v["origin"].as_str().unwrap_or_default().to_string(),
+        length,
+        tasks: serde_json::from_value(v["tasks"].clone()).map_err(|_| bad("tasks"))?,
+        frame_tasks: serde_json::from_value(v["frame_tasks"].clone())
+            .map_err(|_| bad("frame_tasks"))?,
+        strings: serde_json::from_value(v["strings"].clone()).map_err(|_| bad("strings"))?,
+        ..Episode::default()
+    };
+    for (key, d) in v["numeric"].as_object().ok_or_else(|| bad("numeric"))? {
+        let (s, e) = (
+            d["start"].as_u64().ok_or_else(|| bad(key))? as usize,
+            d["end"].as_u64().ok_or_else(|| bad(key))? as usize,
+        );
+        let bytes = bin.get(s..e).ok_or_else(|| bad(key))?;
+        let shape: Vec<usize> = serde_json::from_value(d["shape"].clone()).map_err(|_| bad(key))?;
+        let dtype = d["dtype"]
+            .as_str()
+            .and_then(Dtype::parse)
+            .ok_or_else(|| bad(key))?;
+        let values = match dtype {
+            Dtype::Float32 => Values::F32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect(),
+            ),
+            Dtype::Float64 => Values::F64(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect(),
+            ),
+            Dtype::Int64 => Values::I64(
+                bytes
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect(),
+            ),
+            Dtype::Int32 => Values::I32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes")))
+                    .collect(),
+            ),
+            Dtype::Bool => Values::Bool(bytes.iter().map(|&b| b != 0).collect()),
+        };
+        ep.numeric.insert(key.clone(), Column::new(shape, values));
+    }
+    let mut cameras = Vec::new();
+    for c in v["cameras"].as_array().ok_or_else(|| bad("cameras"))? {
+        let key = c["key"]
+            .as_str()
+            .ok_or_else(|| bad("camera key"))?
+            .to_string();
+        let codec = c["codec"]
+            .as_str()
+            .and_then(|s| s.parse::<video::Codec>().ok())
+            .ok_or_else(|| bad("camera codec"))?;
+        let counts = ChannelCounts::from_json(&c["counts"]).ok_or_else(|| bad("camera counts"))?;
+        cameras.push(EncodedCamera {
+            piece: video::Piece {
+                path: dir.join(format!("{key}.mp4")),
+                from_frame: 0,
+                frames: c["frames"].as_u64().ok_or_else(|| bad("camera frames"))?,
+            },
+            key,
+            codec,
+            height: c["height"].as_u64().ok_or_else(|| bad("camera height"))? as u32,
+            width: c["width"].as_u64().ok_or_else(|| bad("camera width"))? as u32,
+            stats: CameraStats::Counts(Box::new(counts)),
+        });
+    }
+    Ok(Part::Ok {
+        episode: ep,
+        cameras,
+    })
+}
+
+/// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
+fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
+    let m = &entry.manifest;
+    let source = match data {
+        SourceData::Rlds { rlds, .. } => {
+            json!({"format": "rlds", "path": entry.data.display().to_string(),
+            "name": rlds.info.name, "version": rlds.info.version, "split": entry.split})
+        }
+        SourceData::LeRobot {
+            version,
+            name,
+            notes,
+            ..
+        } => json!({"format": "lerobot",
+            "path": entry.data.display().to_string(), "name": name, "version": version,
+            "notes": notes}),
+        SourceData::Mcap { files } => json!({"format": "mcap",
+            "path": entry.data.display().to_string(), "episodes": files.len(),
+            "marker": entry.manifest.marker, "clock": entry.manifest.clock,
+            "resampling": format!("zero-order hold onto {} fps; a topic more than {} frames behind refuses the episode",
+                entry.manifest.fps, crate::manifest::mcap_source::GAP_FRAMES)}),
+    };
+    let manifest_sha = std::fs::read(&entry.manifest_path)
+        .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
+        .unwrap_or_default();
+    json!({
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "source": source,
+        "manifest": entry.manifest_path.display().to_string(),
+        "manifest_hash": manifest_sha,
+        "dataset": m.name,
+        "reproduces": m.reproduces,
+        "physical_units": m.physical_units,
+        "cameras": m.cameras.iter().map(|(r, k)| (format!("observation.images.{r}"), k.key.clone())).collect::<BTreeMap<_, _>>(),
+        "state": m.state.iter().map(|k| k.key.clone()).collect::<Vec<_>>(),
+        "action": {"names": ACTION_NAMES, "mask": "mask.action", "gripper_slots": GRIPPER_SLOTS},
+    })
+}
+
+fn assemble(
+    source: &Source<'_>,
+    parts: &Path,
+    out: &Path,
+    options: &WriterOptions,
+) -> Result<Assembled, BuildError> {
+    let entry = source.entry;
+    let root = out.join(&entry.name);
+    if root.join("meta/info.json").is_file() {
+        return read_assembled(&root);
+    }
+    lerobot::files::remove_dir_within(out, &root)?;
+    let m = &entry.manifest;
+    let mut writer: Option<LeRobotWriter> = None;
+    let mut quarantine = Vec::new();
+    let mut quarantined = 0u64;
+    let mut valid = NumericAccumulator::default();
+    let ranges = finished_ranges(parts, &entry.name);
+    let mut e = source.range.0;
+    while e < source.range.1 {
+        let (dir, next) = match ranges.iter().find(|&&(a, _)| a == e) {
+            Some(&(a, b)) => (range_dir(parts, &entry.name, a, b), b),
+            None => (part_dir(parts, &entry.name, e), e + 1),
+        };
+        let this = e;
+        e = next;
+        match read_part(&dir)? {
+            Part::Quarantined(q) => {
+                quarantined += next - this;
+                quarantine.push(q);
+            }
+            Part::Ok { episode, cameras } => {
+                // An episode that does not fit the features its dataset's first episode set is
+                // skipped, not fatal (its shapes differ from every other episode's).
+                if let Some(w) = &writer {
+                    if let Err(err) = w.conform(&episode, &cameras) {
+                        quarantined += 1;
+                        quarantine.push(json!({"episode": this, "status": "quarantined",
+                            "origin": episode.origin, "reason": format!("{err} (the dataset's features are those of its first episode)")}));
+                        continue;
+                    }
+                }
+                if writer.is_none() {
+                    let spec = spec_for(
+                        &episode,
+                        &cameras,
+                        m.fps,
+                        m.robot_type.clone(),
+                        source.state_names.as_ref(),
+                    );
+                    writer = Some(LeRobotWriter::create(&root, spec, options.clone())?);
+                }
+                add_valid_actions(&mut valid, &episode);
+                writer
+                    .as_mut()
+                    .expect("created above")
+                    .append_episode(&episode, &cameras)?;
+            }
+        }
+    }
+    let Some(mut writer) = writer else {
+        return Ok(Assembled {
+            episodes: 0,
+            frames: 0,
+            quarantined,
+            valid_action: None,
+        });
+    };
+    write_quarantine_file(&root, &quarantine)?;
+    writer.set_provenance(provenance(entry, &source.kind));
+    writer.set_extra_accumulator(VALID_ACTION, valid.clone());
+    let info = writer.finish()?;
+    lerobot::files::remove_dir_within(out, &parts.join(&entry.name))?;
+    Ok(Assembled {
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        quarantined,
+        valid_action: Some(valid),
+    })
+}
+
+/// Assembles every dataset of `sources` from its parts, in parallel over datasets.
+pub(super) fn assemble_all(
+    sources: &[Source<'_>],
+    parts: &Path,
+    out: &Path,
+    options: &WriterOptions,
+    bars: &Bars,
+) -> Result<Vec<Assembled>, BuildError> {
+    let overall = &bars.overall;
+    let bars = &bars.per_source;
+    // Stage 2: assemble each dataset from its parts, in episode order.
+    overall.set_prefix("all (assemble)");
+    sources
+        .par_iter()
+        .enumerate()
+        .map(|(s, src)| {
+            bars[s].set_message("assembling");
+            let a = assemble(src, parts, out, options);
+            bars[s].finish_with_message("done");
+            a
+        })
+        .collect::<Result<_, _>>()
+        .map_err(BuildError::blame_resources)
+}

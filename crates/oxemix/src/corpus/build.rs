@@ -1,0 +1,251 @@
+//! `oxemix build`: a mixture manifest in, a corpus of LeRobot v3.0 datasets out.
+//!
+//! The build runs in two stages ([`super::prepare`], [`super::assemble`]), so that it can run in
+//! parallel, be killed and resumed, and be spread over machines while its output stays the same.
+//! `OUT/oxemix.json`, the corpus manifest, is written last; then the work directory goes. Every
+//! episode is encoded on its own and assembled in source order, so the output does not depend on
+//! `--jobs`, on interruptions, or (see [`super::merge`]) on `--shard`. One build at a time holds
+//! `OUT` ([`super::lock_corpus`]).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use lerobot::writer::{write_atomic, WriterOptions};
+use serde::Serialize;
+use serde_json::{json, Value};
+use video::FrameRate;
+
+use super::assemble::assemble_all;
+use super::prepare::{open_sources, prepare_all, Bars};
+use super::{
+    corpus_manifest, dataset_summaries, io_err, lock_corpus, BuildError, CorpusHead, DatasetRow,
+    DatasetSummary, GlobalQuantiles, Shard, CORPUS_MANIFEST, WORK_DIR,
+};
+use crate::manifest::mixture::Mixture;
+
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    pub mixture: PathBuf,
+    /// A named sub-mixture of the file.
+    pub select: Option<String>,
+    pub data_root: Option<PathBuf>,
+    pub out: PathBuf,
+    pub shard: Shard,
+    /// Continue an interrupted build in `out` (otherwise `out` must be new or empty).
+    pub resume: bool,
+    /// Stop at the first bad episode instead of quarantining it.
+    pub strict: bool,
+    pub writer: WriterOptions,
+    /// Overrides the mixture's alpha.
+    pub alpha: Option<f64>,
+    pub global_quantiles: GlobalQuantiles,
+    /// Draw progress bars (on stderr).
+    pub progress: bool,
+}
+
+/// What a build did.
+#[derive(Debug, Clone, Serialize)]
+pub struct BuildSummary {
+    pub output: String,
+    pub mixture: String,
+    pub shard: Shard,
+    pub datasets: Vec<DatasetSummary>,
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    /// Episodes prepared by this run (the rest were already done before a resume).
+    pub prepared_now: u64,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// What a work directory was started for; a resume must match it.
+fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
+    let enc = &opts.writer.encoder;
+    json!({
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "manifest_hash": mixture.hash,
+        "mixture": mixture.name,
+        "shard": opts.shard,
+        "encoder": {"codec": enc.codec.stream_name(), "gop": enc.gop, "crf": enc.crf, "preset": enc.preset, "x264_preset": enc.x264_preset},
+        "data_files_size_in_mb": opts.writer.data_files_size_in_mb,
+        "video_files_size_in_mb": opts.writer.video_files_size_in_mb,
+        "chunks_size": opts.writer.chunks_size,
+    })
+}
+
+fn bar_style() -> ProgressStyle {
+    ProgressStyle::with_template(
+        "{prefix:>22} [{bar:30}] {pos}/{len} episodes, {msg} {elapsed} ETA {eta}",
+    )
+    .expect("static template")
+    .progress_chars("=> ")
+}
+/// Builds (or, with `resume`, finishes building) the corpus a mixture manifest describes.
+pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
+    let start = Instant::now();
+    let mixture = Mixture::load(
+        &opts.mixture,
+        opts.select.as_deref(),
+        opts.data_root.as_deref(),
+    )?;
+    let alpha = opts.alpha.unwrap_or(mixture.alpha);
+    let out = &opts.out;
+    let work = out.join(WORK_DIR);
+    let parts = work.join("parts");
+    let key = plan_key(&mixture, opts);
+    let plan_path = work.join("build.json");
+    if out.join(CORPUS_MANIFEST).is_file() {
+        if opts.resume {
+            return finished_summary(out, opts.shard, start);
+        }
+        return Err(io_err(out, "already holds a finished corpus (oxemix.json)"));
+    }
+    let lock = lock_corpus(out, "this corpus (a build)")?;
+    if out.join(CORPUS_MANIFEST).is_file() {
+        // Another build finished while this one waited to start.
+        lock.release()?;
+        if opts.resume {
+            return finished_summary(out, opts.shard, start);
+        }
+        return Err(io_err(out, "already holds a finished corpus (oxemix.json)"));
+    }
+    let entries: Vec<std::ffi::OsString> = match std::fs::read_dir(out) {
+        Ok(rd) => rd
+            .map(|e| e.map(|e| e.file_name()))
+            .collect::<Result<_, _>>()
+            .map_err(|e| io_err(out, e))?,
+        Err(_) => Vec::new(),
+    };
+    // A build killed before its plan was written left at most an empty work directory.
+    let fresh =
+        entries.is_empty() || (entries == [WORK_DIR] && !plan_path.exists() && !parts.exists());
+    if !fresh {
+        if !opts.resume {
+            return Err(io_err(
+                out,
+                "is not empty; pass --resume to continue a build there",
+            ));
+        }
+        let text = std::fs::read_to_string(&plan_path)
+            .map_err(|e| io_err(&plan_path, format!("cannot resume: {e}")))?;
+        let was: Value = serde_json::from_str(&text).map_err(|e| io_err(&plan_path, e))?;
+        if was != key {
+            return Err(io_err(
+                &plan_path,
+                format!("cannot resume: the build there was started with other settings\n  there: {was}\n  now:   {key}"),
+            ));
+        }
+    } else {
+        write_atomic(&plan_path, key.to_string().as_bytes())?;
+    }
+    let sources = open_sources(&mixture, opts.shard)?;
+
+    let multi = MultiProgress::with_draw_target(if opts.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    });
+    let bars: Vec<ProgressBar> = sources
+        .iter()
+        .map(|s| {
+            let b = multi.add(ProgressBar::new(s.range.1 - s.range.0));
+            b.set_style(bar_style());
+            b.set_prefix(s.entry.name.clone());
+            b
+        })
+        .collect();
+    let overall = multi.add(ProgressBar::new(
+        sources.iter().map(|s| s.range.1 - s.range.0).sum(),
+    ));
+    overall.set_style(bar_style());
+    overall.set_prefix("all (prepare)");
+
+    let bars = Bars {
+        multi,
+        per_source: bars,
+        overall,
+    };
+    // Stage 1: prepare every episode not yet prepared, in parallel.
+    let (frames_now, prepared_now) = prepare_all(&sources, &parts, opts, &bars, start)?;
+    // Stage 2: assemble each dataset from its parts, in episode order.
+    let assembled = assemble_all(&sources, &parts, out, &opts.writer, &bars)?;
+    let Bars {
+        per_source: bars,
+        overall,
+        ..
+    } = bars;
+    overall.finish_and_clear();
+    for b in &bars {
+        b.finish_and_clear();
+    }
+
+    let rows: Vec<DatasetRow> = sources.iter().map(|s| DatasetRow::of(s.entry)).collect();
+    let head = CorpusHead {
+        mixture: mixture.name.clone(),
+        manifest: mixture.path.display().to_string(),
+        manifest_hash: mixture.hash.clone(),
+        alpha,
+        method: opts.global_quantiles,
+    };
+    let shard = (opts.shard.count > 1).then_some(opts.shard);
+    let manifest = corpus_manifest(&head, &rows, &assembled, shard);
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
+    write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())
+        .map_err(|e| BuildError::from(e).blame_resources())?;
+    lerobot::files::remove_dir_within(out, &work)?;
+    lerobot::files::sync_dir(out)?;
+    lock.release()?;
+
+    let seconds = start.elapsed().as_secs_f64();
+    let datasets = dataset_summaries(&rows, &assembled);
+    let frames: u64 = datasets.iter().map(|d| d.frames).sum();
+    let now = frames_now;
+    Ok(BuildSummary {
+        output: out.display().to_string(),
+        mixture: mixture.name.clone(),
+        shard: opts.shard,
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        frames,
+        datasets,
+        prepared_now,
+        seconds,
+        frames_per_second: now as f64 / seconds.max(1e-9),
+    })
+}
+
+/// The summary of a build that had already finished (a `--resume` with nothing left to do).
+fn finished_summary(out: &Path, shard: Shard, start: Instant) -> Result<BuildSummary, BuildError> {
+    let path = out.join(CORPUS_MANIFEST);
+    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let bad = || io_err(&path, "not an oxemix corpus manifest");
+    let mut datasets = Vec::new();
+    for d in v["datasets"].as_array().ok_or_else(bad)? {
+        datasets.push(DatasetSummary {
+            name: d["name"].as_str().ok_or_else(bad)?.to_string(),
+            episodes: d["episodes"].as_u64().ok_or_else(bad)?,
+            frames: d["frames"].as_u64().ok_or_else(bad)?,
+            quarantined: d["quarantined"].as_u64().unwrap_or(0),
+            fps: d["fps"]
+                .as_f64()
+                .and_then(FrameRate::from_f64)
+                .ok_or_else(bad)?,
+            hours: d["hours"].as_f64().unwrap_or(0.0),
+        });
+    }
+    Ok(BuildSummary {
+        output: out.display().to_string(),
+        mixture: v["mixture"].as_str().unwrap_or_default().to_string(),
+        shard,
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        frames: datasets.iter().map(|d| d.frames).sum(),
+        quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        datasets,
+        prepared_now: 0,
+        seconds: start.elapsed().as_secs_f64(),
+        frames_per_second: 0.0,
+    })
+}

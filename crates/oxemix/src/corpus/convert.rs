@@ -1,0 +1,233 @@
+//! `oxemix convert`: any LeRobot v2.1 or v3.0 dataset to a fresh LeRobot v3.0 dataset, re-encoded
+//! with oxemix's writer (cameras as AV1 or H.264 video, lerobot's statistics recomputed).
+//!
+//! This is the LeRobot-to-LeRobot path of the pipeline on its own: v2.1 datasets (RoboCOIN,
+//! older hub datasets) come out loadable by lerobot 0.6, and `image` features come out as video.
+
+use std::path::Path;
+use std::time::Instant;
+
+use lerobot::format::is_default_feature;
+use lerobot::{LeRobotDataset, ReadError};
+use serde::Serialize;
+
+use lerobot::writer::{video_feature, DatasetSpec, LeRobotWriter, WriteError, WriterOptions};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConvertError {
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+}
+
+/// What a conversion did.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConvertSummary {
+    pub source: String,
+    pub source_version: String,
+    pub output: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// The output spec for a source dataset: its features as declared (names kept), cameras as
+/// video with the channel-axis names lerobot needs, sized from the first episode's frames.
+pub fn spec_for(src: &LeRobotDataset, first: &lerobot::Episode) -> DatasetSpec {
+    let mut features = Vec::new();
+    for f in &src.features {
+        if is_default_feature(&f.key) {
+            continue;
+        }
+        if f.is_visual() {
+            let (h, w) = first
+                .images
+                .get(&f.key)
+                .map(|c| (c.height, c.width))
+                .unwrap_or((f.shape[0] as u32, f.shape[1] as u32));
+            features.push(video_feature(&f.key, h, w));
+        } else {
+            let mut f = f.clone();
+            f.info = None;
+            if f.is_string() {
+                f.dtype = "string".into();
+            }
+            features.push(f);
+        }
+    }
+    DatasetSpec {
+        fps: src.fps(),
+        robot_type: src.info.robot_type.clone(),
+        features,
+    }
+}
+
+/// Converts `src` into a new dataset at `out`; `on_episode` is called after each episode with
+/// (episodes done, frames in the episode).
+pub fn convert(
+    src: &Path,
+    out: &Path,
+    options: WriterOptions,
+    max_episodes: Option<usize>,
+    mut on_episode: impl FnMut(usize, u64),
+) -> Result<ConvertSummary, ConvertError> {
+    let start = Instant::now();
+    let ds = LeRobotDataset::open(src)?;
+    let n = max_episodes.unwrap_or(usize::MAX).min(ds.num_episodes());
+    if n == 0 {
+        return Err(ReadError {
+            path: src.to_path_buf(),
+            reason: "the dataset has no episodes".into(),
+        }
+        .into());
+    }
+    let first = ds.read_episode(0)?;
+    let mut writer = LeRobotWriter::create(out, spec_for(&ds, &first), options)?;
+    let mut frames = 0;
+    let w = writer.write_episode(&first)?;
+    frames += w.frames;
+    on_episode(1, w.frames);
+    drop(first);
+    for i in 1..n {
+        let ep = ds.read_episode(i)?;
+        let w = writer.write_episode(&ep)?;
+        frames += w.frames;
+        on_episode(i + 1, w.frames);
+    }
+    writer.finish()?;
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(ConvertSummary {
+        source: src.display().to_string(),
+        source_version: ds.info.codebase_version.clone(),
+        output: out.display().to_string(),
+        episodes: n as u64,
+        frames,
+        seconds,
+        frames_per_second: frames as f64 / seconds.max(1e-9),
+    })
+}
+
+/// An episode that was skipped, and why.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    pub episode: String,
+    pub reason: String,
+}
+
+/// What an RLDS conversion did.
+#[derive(Debug, Clone, Serialize)]
+pub struct RldsConvertSummary {
+    pub source: String,
+    pub manifest: String,
+    pub output: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub skipped: Vec<Skipped>,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RldsConvertError {
+    #[error(transparent)]
+    Rlds(#[from] ingest::rlds::RldsError),
+    #[error(transparent)]
+    Manifest(#[from] crate::manifest::ManifestError),
+    #[error(transparent)]
+    Map(#[from] crate::manifest::mapping::MapError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+}
+
+/// Converts an RLDS split into a LeRobot v3.0 dataset through a source manifest: shards in
+/// order, episodes in order, one at a time. With `skip_bad`, an episode that fails to read or
+/// map is listed in the summary and left out; otherwise the first one stops the conversion.
+pub fn convert_rlds(
+    src: &Path,
+    manifest: &Path,
+    out: &Path,
+    options: WriterOptions,
+    max_episodes: Option<usize>,
+    skip_bad: bool,
+    mut on_episode: impl FnMut(usize, u64),
+) -> Result<RldsConvertSummary, RldsConvertError> {
+    use crate::manifest::mapping::{map_rlds_episode, ACTION_NAMES};
+    use crate::manifest::SourceManifest;
+    let start = Instant::now();
+    let ds = ingest::rlds::RldsDataset::open(src)?;
+    let m = SourceManifest::load(manifest)?;
+    m.check_against(&ds.leaves)?;
+    let limit = max_episodes.unwrap_or(usize::MAX);
+    let mut writer: Option<LeRobotWriter> = None;
+    let (mut episodes, mut frames) = (0usize, 0u64);
+    let mut skipped = Vec::new();
+    'shards: for shard in ds.shards("train")? {
+        for rec in ds.read_shard(&shard)? {
+            if episodes >= limit {
+                break 'shards;
+            }
+            let mapped = rec
+                .map_err(RldsConvertError::from)
+                .and_then(|ep| map_rlds_episode(&m, &ep).map_err(RldsConvertError::from));
+            let ep = match mapped {
+                Ok(ep) => ep,
+                Err(e) if skip_bad => {
+                    skipped.push(Skipped {
+                        episode: format!("{} #{}", shard.display(), episodes + skipped.len()),
+                        reason: e.to_string(),
+                    });
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            if writer.is_none() {
+                let mut spec = DatasetSpec::from_episode(&ep, m.fps, m.robot_type.clone());
+                spec.set_names("action", serde_json::json!(ACTION_NAMES));
+                spec.set_names("mask.action", serde_json::json!(ACTION_NAMES));
+                if let Some(names) = &m.state_names {
+                    spec.set_names("observation.state", serde_json::json!(names));
+                }
+                writer = Some(LeRobotWriter::create(out, spec, options.clone())?);
+            }
+            let w = writer.as_mut().expect("created above").write_episode(&ep)?;
+            episodes += 1;
+            frames += w.frames;
+            on_episode(episodes, w.frames);
+        }
+    }
+    let Some(mut writer) = writer else {
+        return Err(ingest::rlds::RldsError {
+            path: src.to_path_buf(),
+            offset: None,
+            episode: None,
+            reason: "no episode could be converted".into(),
+            recoverable: false,
+        }
+        .into());
+    };
+    let provenance = serde_json::json!({
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "source": {"format": "rlds", "path": src.display().to_string(), "name": ds.info.name, "version": ds.info.version},
+        "manifest": manifest.display().to_string(),
+        "dataset": m.name,
+        "reproduces": m.reproduces,
+        "physical_units": m.physical_units,
+        "cameras": m.cameras.iter().map(|(r, k)| (format!("observation.images.{r}"), k.key.clone())).collect::<std::collections::BTreeMap<_, _>>(),
+        "skipped": skipped,
+    });
+    writer.set_provenance(provenance);
+    writer.finish()?;
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(RldsConvertSummary {
+        source: src.display().to_string(),
+        manifest: manifest.display().to_string(),
+        output: out.display().to_string(),
+        episodes: episodes as u64,
+        frames,
+        skipped,
+        seconds,
+        frames_per_second: frames as f64 / seconds.max(1e-9),
+    })
+}

@@ -1,0 +1,434 @@
+//! `oxemix merge`: joins the corpora that the shards of one build wrote (`oxemix build --shard
+//! i/n`) into one corpus, equal to what one machine would have built. Nothing is re-encoded:
+//! each episode's video packets are copied out of the shard's MP4 files, its data rows are
+//! re-indexed, and the statistics are merged from the shards' histograms and pixel counts.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use arrow_array::cast::AsArray;
+use arrow_array::{Array, ArrayRef};
+use arrow_schema::DataType;
+use lerobot::format::is_default_feature;
+use lerobot::{nested_parquet_files, read_parquet, LeRobotDataset};
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::corpus::{
+    add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_quarantine_file,
+    Assembled, BuildError, CorpusHead, DatasetRow, DatasetSummary, GlobalQuantiles, Shard,
+    CORPUS_MANIFEST, QUARANTINE_PATH, VALID_ACTION,
+};
+use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator, QUANTILES};
+use lerobot::writer::{
+    video_feature, CameraStats, DatasetSpec, EncodedCamera, LeRobotWriter, WriterOptions,
+};
+
+/// What a merge did.
+#[derive(Debug, Clone, Serialize)]
+pub struct MergeSummary {
+    pub output: String,
+    pub inputs: Vec<String>,
+    pub datasets: Vec<DatasetSummary>,
+    pub episodes: u64,
+    pub frames: u64,
+    pub seconds: f64,
+}
+
+struct Input {
+    root: PathBuf,
+    manifest: Value,
+    shard: Shard,
+}
+
+fn read_corpus(root: &Path) -> Result<Input, BuildError> {
+    let path = root.join(CORPUS_MANIFEST);
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| io_err(&path, format!("not a finished corpus: {e}")))?;
+    let manifest: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    // Every name is joined onto the output and the inputs below: refuse any that is not a plain
+    // directory entry before anything is written.
+    crate::corpus::listed_datasets(root, &manifest)?;
+    let shard = match manifest.get("shard") {
+        Some(s) => serde_json::from_value(s.clone())
+            .map_err(|e| io_err(&path, format!("'shard' is malformed: {e}")))?,
+        None => Shard::WHOLE,
+    };
+    Ok(Input {
+        root: root.to_path_buf(),
+        manifest,
+        shard,
+    })
+}
+
+/// Every value of row `r` of a (nested) list column of float64 or int64, flattened.
+fn flat_row(col: &ArrayRef, r: usize) -> Option<Vec<f64>> {
+    fn flatten(a: &dyn Array, out: &mut Vec<f64>) -> Option<()> {
+        match a.data_type() {
+            DataType::List(_) => {
+                let l = a.as_list::<i32>();
+                for i in 0..l.len() {
+                    flatten(l.value(i).as_ref(), out)?;
+                }
+            }
+            DataType::Float64 => out.extend(
+                a.as_primitive::<arrow_array::types::Float64Type>()
+                    .values()
+                    .iter(),
+            ),
+            DataType::Int64 => out.extend(
+                a.as_primitive::<arrow_array::types::Int64Type>()
+                    .values()
+                    .iter()
+                    .map(|&v| v as f64),
+            ),
+            _ => return None,
+        }
+        Some(())
+    }
+    let l = col.as_list_opt::<i32>()?;
+    let mut out = Vec::new();
+    flatten(l.value(r).as_ref(), &mut out)?;
+    Some(out)
+}
+
+/// The per-episode statistics of camera `key`, by episode index, from `meta/episodes`.
+fn camera_episode_stats(root: &Path, key: &str) -> Result<Vec<FeatureStats>, BuildError> {
+    let mut rows: Vec<(i64, FeatureStats)> = Vec::new();
+    for path in nested_parquet_files(&root.join("meta/episodes"))? {
+        for batch in read_parquet(&path)? {
+            let col = |name: &str| {
+                batch
+                    .column_by_name(name)
+                    .cloned()
+                    .ok_or_else(|| io_err(&path, format!("no column '{name}'")))
+            };
+            let ep = col("episode_index")?;
+            let ep = ep
+                .as_primitive_opt::<arrow_array::types::Int64Type>()
+                .ok_or_else(|| io_err(&path, "episode_index is not int64"))?;
+            let stat = |name: &str| col(&format!("stats/{key}/{name}"));
+            let (min, max, mean, std, count) = (
+                stat("min")?,
+                stat("max")?,
+                stat("mean")?,
+                stat("std")?,
+                stat("count")?,
+            );
+            let qs: Vec<ArrayRef> = QUANTILES
+                .iter()
+                .map(|(_, q)| stat(q))
+                .collect::<Result<_, _>>()?;
+            for r in 0..batch.num_rows() {
+                let get = |c: &ArrayRef, what: &str| {
+                    flat_row(c, r).ok_or_else(|| {
+                        io_err(&path, format!("row {r}: stats/{key}/{what} is malformed"))
+                    })
+                };
+                let s = FeatureStats {
+                    min: get(&min, "min")?,
+                    max: get(&max, "max")?,
+                    mean: get(&mean, "mean")?,
+                    std: get(&std, "std")?,
+                    count: get(&count, "count")?.first().copied().unwrap_or(0.0) as u64,
+                    quantiles: qs
+                        .iter()
+                        .zip(QUANTILES)
+                        .map(|(c, (_, q))| get(c, q))
+                        .collect::<Result<_, _>>()?,
+                    per_channel: true,
+                };
+                rows.push((ep.value(r), s));
+            }
+        }
+    }
+    rows.sort_by_key(|(e, _)| *e);
+    Ok(rows.into_iter().map(|(_, s)| s).collect())
+}
+
+/// The writer's spec for a dataset as its `info.json` declares it.
+fn spec_of(ds: &LeRobotDataset) -> DatasetSpec {
+    let features = ds
+        .features
+        .iter()
+        .filter(|f| !is_default_feature(&f.key))
+        .map(|f| {
+            if f.is_video() {
+                let mut v = video_feature(&f.key, f.shape[0] as u32, f.shape[1] as u32);
+                v.names = f.names.clone();
+                v
+            } else {
+                let mut f = f.clone();
+                f.info = None;
+                f
+            }
+        })
+        .collect();
+    DatasetSpec {
+        fps: ds.fps(),
+        robot_type: ds.info.robot_type.clone(),
+        features,
+    }
+}
+
+fn merge_dataset(
+    name: &str,
+    inputs: &[Input],
+    out: &Path,
+    options: &WriterOptions,
+) -> Result<Assembled, BuildError> {
+    let root = out.join(name);
+    let mut writer: Option<LeRobotWriter> = None;
+    let mut quarantine: Vec<Value> = Vec::new();
+    let mut quarantined = 0;
+    let mut valid = NumericAccumulator::default();
+    for input in inputs {
+        let entry = input.manifest["datasets"]
+            .as_array()
+            .and_then(|l| l.iter().find(|d| d["name"] == name))
+            .ok_or_else(|| {
+                io_err(
+                    &input.root.join(CORPUS_MANIFEST),
+                    format!("no dataset '{name}'"),
+                )
+            })?;
+        quarantined += entry["quarantined"].as_u64().unwrap_or(0);
+        let src = input.root.join(name);
+        if !src.join("meta/info.json").is_file() {
+            if entry["episodes"].as_u64().unwrap_or(0) > 0 {
+                return Err(io_err(
+                    &src,
+                    "the corpus lists episodes here but the dataset is missing",
+                ));
+            }
+            continue;
+        }
+        let ds = LeRobotDataset::open(&src)?;
+        let spec = spec_of(&ds);
+        if writer.is_none() {
+            let mut w = LeRobotWriter::create(&root, spec.clone(), options.clone())?;
+            let prov = src.join("meta/oxemix.json");
+            if let Ok(text) = std::fs::read_to_string(&prov) {
+                w.set_provenance(serde_json::from_str(&text).map_err(|e| io_err(&prov, e))?);
+            }
+            writer = Some(w);
+        }
+        let w = writer.as_mut().expect("created above");
+        if w.spec() != &spec {
+            return Err(io_err(
+                &src.join("meta/info.json"),
+                format!(
+                    "its features differ from those of {name} in {}",
+                    inputs[0].root.display()
+                ),
+            ));
+        }
+        let acc = DatasetAccumulators::load(&src).map_err(|e| io_err(&src, e))?;
+        let cameras: Vec<_> = ds.features.iter().filter(|f| f.is_video()).collect();
+        let mut cam_stats = Vec::new();
+        for f in &cameras {
+            let counts = acc
+                .cameras
+                .get(&f.key)
+                .ok_or_else(|| io_err(&src, format!("no pixel counts for '{}'", f.key)))?;
+            w.add_camera_totals(&f.key, counts)?;
+            let s = camera_episode_stats(&src, &f.key)?;
+            if s.len() != ds.num_episodes() {
+                return Err(io_err(
+                    &src,
+                    format!(
+                        "camera '{}': {} episodes of statistics for {} episodes",
+                        f.key,
+                        s.len(),
+                        ds.num_episodes()
+                    ),
+                ));
+            }
+            cam_stats.push(s);
+        }
+        let fps = ds.fps().as_f64();
+        for (i, rec) in ds.episodes.iter().enumerate() {
+            let ep = ds.read_episode_data(i)?;
+            let mut encoded = Vec::new();
+            for (c, f) in cameras.iter().enumerate() {
+                let span = rec
+                    .videos
+                    .get(&f.key)
+                    .ok_or_else(|| io_err(&src, format!("episode {i} has no '{}' video", f.key)))?;
+                let codec = f
+                    .info
+                    .as_ref()
+                    .and_then(|v| v["video.codec"].as_str())
+                    .and_then(|c| c.parse::<video::Codec>().ok())
+                    .ok_or_else(|| {
+                        io_err(&src, format!("'{}' declares no known video.codec", f.key))
+                    })?;
+                let dim = |d: usize| -> Result<u32, BuildError> {
+                    f.shape
+                        .get(d)
+                        .and_then(|&v| u32::try_from(v).ok())
+                        .ok_or_else(|| {
+                            io_err(
+                                &src.join("meta/info.json"),
+                                format!(
+                                    "'{}' has shape {:?}, not [height, width, 3]",
+                                    f.key, f.shape
+                                ),
+                            )
+                        })
+                };
+                encoded.push(EncodedCamera {
+                    key: f.key.clone(),
+                    piece: video::Piece {
+                        path: span.path.clone(),
+                        from_frame: (span.from_timestamp * fps).round() as u64,
+                        frames: rec.length,
+                    },
+                    codec,
+                    height: dim(0)?,
+                    width: dim(1)?,
+                    stats: CameraStats::Episode(cam_stats[c][i].clone()),
+                });
+            }
+            add_valid_actions(&mut valid, &ep);
+            w.append_episode(&ep, &encoded)?;
+        }
+        let qpath = src.join(QUARANTINE_PATH);
+        if let Ok(text) = std::fs::read_to_string(&qpath) {
+            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+                quarantine.push(serde_json::from_str(line).map_err(|e| io_err(&qpath, e))?);
+            }
+        }
+    }
+    let Some(mut w) = writer else {
+        return Ok(Assembled {
+            episodes: 0,
+            frames: 0,
+            quarantined,
+            valid_action: None,
+        });
+    };
+    write_quarantine_file(&root, &quarantine)?;
+    w.set_extra_accumulator(VALID_ACTION, valid.clone());
+    let info = w.finish()?;
+    Ok(Assembled {
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        quarantined,
+        valid_action: Some(valid),
+    })
+}
+
+/// Merges the shard corpora `inputs` (all shards of one build, in any order) into `out`.
+pub fn merge(
+    inputs: &[PathBuf],
+    out: &Path,
+    options: &WriterOptions,
+) -> Result<MergeSummary, BuildError> {
+    use rayon::prelude::*;
+    let start = Instant::now();
+    let mut corpora = inputs
+        .iter()
+        .map(|p| read_corpus(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let first = corpora
+        .first()
+        .ok_or_else(|| BuildError::Plan("merge needs at least one corpus".into()))?;
+    let hash = first.manifest["manifest_hash"].clone();
+    let count = first.shard.count;
+    for c in &corpora {
+        if c.manifest["manifest_hash"] != hash || c.manifest["mixture"] != first.manifest["mixture"]
+        {
+            return Err(io_err(
+                &c.root,
+                format!(
+                    "was built from another mixture than {}",
+                    first.root.display()
+                ),
+            ));
+        }
+        if c.shard.count != count {
+            return Err(io_err(
+                &c.root,
+                format!(
+                    "is shard {}/{}, but {} is one of {count}",
+                    c.shard.index,
+                    c.shard.count,
+                    first.root.display()
+                ),
+            ));
+        }
+    }
+    corpora.sort_by_key(|c| c.shard.index);
+    for (i, c) in corpora.iter().enumerate() {
+        if c.shard.index != i as u64 {
+            let have: Vec<String> = corpora
+                .iter()
+                .map(|c| format!("{}/{}", c.shard.index, c.shard.count))
+                .collect();
+            return Err(BuildError::Plan(format!(
+                "merge needs every shard of the build exactly once: have {}, need 0/{count} to {}/{count}",
+                have.join(", "),
+                count - 1
+            )));
+        }
+    }
+    if corpora.len() as u64 != count {
+        return Err(BuildError::Plan(format!(
+            "merge needs all {count} shards, got {}",
+            corpora.len()
+        )));
+    }
+    let lock = crate::corpus::lock_corpus(out, "this corpus (a merge)")?;
+    let busy = std::fs::read_dir(out)
+        .map_err(|e| io_err(out, e))?
+        .filter_map(|e| e.ok())
+        .any(|e| e.file_name() != ".oxemix");
+    if busy {
+        return Err(io_err(out, "is not empty"));
+    }
+    let head_json = &corpora[0].manifest;
+    let rows: Vec<DatasetRow> =
+        serde_json::from_value(head_json["datasets"].clone()).map_err(|e| {
+            io_err(
+                &corpora[0].root.join(CORPUS_MANIFEST),
+                format!("'datasets' is malformed: {e}"),
+            )
+        })?;
+    let method: GlobalQuantiles =
+        serde_json::from_value(head_json["stats"]["action"]["quantile_method"].clone())
+            .unwrap_or(GlobalQuantiles::Merged);
+    let head = CorpusHead {
+        mixture: head_json["mixture"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string(),
+        manifest: head_json["manifest"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string(),
+        manifest_hash: hash.as_str().unwrap_or_default().to_string(),
+        alpha: head_json["sampling"]["alpha"].as_f64().unwrap_or(1.0),
+        method,
+    };
+    let assembled: Vec<Assembled> = rows
+        .par_iter()
+        .map(|r| merge_dataset(&r.name, &corpora, out, options))
+        .collect::<Result<_, _>>()?;
+    let manifest = corpus_manifest(&head, &rows, &assembled, None);
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
+    lerobot::writer::write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;
+    lock.release()?;
+    let datasets = dataset_summaries(&rows, &assembled);
+    Ok(MergeSummary {
+        output: out.display().to_string(),
+        inputs: corpora
+            .iter()
+            .map(|c| c.root.display().to_string())
+            .collect(),
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        frames: datasets.iter().map(|d| d.frames).sum(),
+        datasets,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,555 @@
+//! The corpus: the `oxemix.json` model every stage shares, and the stages that make a corpus.
+//!
+//! - here: the corpus model: its files (`oxemix.json`, each dataset's quarantine list and
+//!   valid-action statistics), the datasets it lists (names validated, [`listed_datasets`]), its
+//!   lock ([`lock_corpus`]), its corpus-wide statistics and sampling, shards, and [`BuildError`];
+//! - [`build`]: `oxemix build`, a mixture in, a corpus out, in two stages: `prepare` (read, map
+//!   and encode every episode into journaled parts) and `assemble` (parts into datasets);
+//! - [`merge`]: shard corpora into one; [`convert`]: one LeRobot dataset re-written;
+//!   [`report`]: what a corpus is made of.
+//!
+//! Reads sources through the manifests (`crate::manifest`) and writes only below the output
+//! directory the user named, through `lerobot::files` (atomic, durable, confined); imports no
+//! annotation pass.
+
+use std::path::{Path, PathBuf};
+
+use lerobot::files::{WriterLock, LOCK_FILE};
+use lerobot::stats::{DatasetAccumulators, Moments, NumericAccumulator};
+use lerobot::writer::{write_atomic, DatasetSpec, EncodedCamera, WriteError};
+use lerobot::Episode;
+use serde::Serialize;
+use serde_json::{json, Value};
+use video::FrameRate;
+
+use crate::manifest::mapping::ACTION_NAMES;
+use crate::manifest::mixture::{sampling_probabilities, MixtureDataset};
+
+mod assemble;
+pub mod build;
+pub mod convert;
+pub mod merge;
+mod prepare;
+pub mod report;
+
+/// The name of a dataset's accumulator of valid (mask 1) action values, per slot.
+pub const VALID_ACTION: &str = "action@valid";
+
+/// A dataset's quarantine list: one JSON object per skipped episode.
+pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
+
+/// The corpus manifest at the root of a corpus.
+pub const CORPUS_MANIFEST: &str = "oxemix.json";
+
+/// The work directory of a corpus: build's parts and plan, and the writers' lock file.
+pub(crate) const WORK_DIR: &str = ".oxemix";
+
+/// Gripper slots (left, right): binary, left out of normalisation.
+pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
+
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(transparent)]
+    Manifest(#[from] crate::manifest::ManifestError),
+    #[error(transparent)]
+    Rlds(#[from] ingest::rlds::RldsError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    #[error(transparent)]
+    Read(#[from] lerobot::ReadError),
+    #[error("{}: {reason}", .path.display())]
+    File { path: PathBuf, reason: String },
+    /// An episode failed under `--strict`.
+    #[error("{origin}: {reason} (--strict stops at the first bad episode)")]
+    Strict { origin: String, reason: String },
+    #[error("{0}")]
+    Plan(String),
+    #[error(transparent)]
+    Files(#[from] lerobot::files::FilesError),
+    /// The machine failed, not the data: nothing was quarantined for it.
+    #[error("{context}{error}\n  the machine failed, not the data (a full disk, no memory or a failing device): nothing was quarantined; free space or memory, then run the same command with --resume")]
+    Resource {
+        context: String,
+        error: Box<BuildError>,
+    },
+}
+
+impl BuildError {
+    /// Whether the machine failed (a full disk, no memory, a failing device) rather than the data;
+    /// see [`lerobot::files::is_resource_errno`].
+    pub fn is_resource(&self) -> bool {
+        match self {
+            BuildError::Write(w) => w.is_resource(),
+            BuildError::Files(lerobot::files::FilesError::Io { source, .. }) => {
+                lerobot::files::is_resource_error(source)
+            }
+            BuildError::Resource { .. } => true,
+            _ => false,
+        }
+    }
+
+    /// The error, said to be the machine's when it is, so the user frees space and resumes
+    /// instead of looking for bad data.
+    pub(crate) fn blame_resources(self) -> BuildError {
+        match self {
+            e @ BuildError::Resource { .. } => e,
+            e if e.is_resource() => BuildError::Resource {
+                context: String::new(),
+                error: Box::new(e),
+            },
+            e => e,
+        }
+    }
+}
+
+pub(crate) fn files_io(path: &Path, source: std::io::Error) -> BuildError {
+    BuildError::Files(lerobot::files::FilesError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+pub(crate) fn io_err(path: &Path, e: impl ToString) -> BuildError {
+    BuildError::File {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+/// This machine's part of a many-machine build: shard `index` of `count` (0-based).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub index: u64,
+    pub count: u64,
+}
+
+impl Shard {
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    /// Parses `i/n`.
+    pub fn parse(s: &str) -> Result<Shard, String> {
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("'{s}' is not i/n"))?;
+        let (index, count): (u64, u64) = (
+            i.trim()
+                .parse()
+                .map_err(|_| format!("'{i}' is not a number"))?,
+            n.trim()
+                .parse()
+                .map_err(|_| format!("'{n}' is not a number"))?,
+        );
+        if count == 0 || index >= count {
+            return Err(format!("shard {index}/{count}: need 0 <= i < n"));
+        }
+        Ok(Shard { index, count })
+    }
+
+    /// This shard's episodes of a dataset of `total`: a contiguous range, so the shards' outputs
+    /// joined in shard order hold the episodes in source order.
+    pub fn range(&self, total: u64) -> (u64, u64) {
+        let at = |i: u64| ((total as u128 * i as u128) / self.count as u128) as u64;
+        (at(self.index), at(self.index + 1))
+    }
+}
+
+/// How the corpus-wide q01/q99 of each action slot are taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GlobalQuantiles {
+    /// Quantiles of every valid value of the mixture, from the merged per-dataset histograms.
+    Merged,
+    /// VLAFlow's: the minimum of the datasets' q01 and the maximum of their q99 (not quantiles
+    /// of anything; offered for reproducing VLAFlow).
+    MinMaxOfDatasets,
+}
+
+/// One dataset of a finished build.
+#[derive(Debug, Clone, Serialize)]
+pub struct DatasetSummary {
+    pub name: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    pub fps: FrameRate,
+    pub hours: f64,
+}
+
+/// The spec of a mapped dataset: the features of its first episode, cameras from its encoded
+/// cameras, the 14-D action's slot names and the manifest's state names.
+pub(crate) fn spec_for(
+    ep: &Episode,
+    cameras: &[EncodedCamera],
+    fps: FrameRate,
+    robot_type: Option<String>,
+    state_names: Option<&Vec<String>>,
+) -> DatasetSpec {
+    let mut spec = DatasetSpec::from_episode(ep, fps, robot_type);
+    for c in cameras {
+        spec.features
+            .push(lerobot::writer::video_feature(&c.key, c.height, c.width));
+    }
+    spec.set_names("action", json!(ACTION_NAMES));
+    spec.set_names("mask.action", json!(ACTION_NAMES));
+    if let Some(names) = state_names {
+        spec.set_names("observation.state", json!(names));
+    }
+    spec
+}
+
+/// Adds an episode's valid (mask 1) action values, slot by slot, to `acc`.
+pub(crate) fn add_valid_actions(acc: &mut NumericAccumulator, ep: &Episode) {
+    let (Some(action), Some(mask)) = (ep.numeric.get("action"), ep.numeric.get("mask.action"))
+    else {
+        return;
+    };
+    let w = action.width();
+    if w == 0 || mask.width() != w {
+        return;
+    }
+    let mut columns: Vec<Vec<f64>> = vec![Vec::new(); w];
+    for f in 0..ep.length {
+        for (d, col) in columns.iter_mut().enumerate() {
+            let i = f * w + d;
+            if mask.values.get_f64(i) != 0.0 {
+                col.push(action.values.get_f64(i));
+            }
+        }
+    }
+    let moments: Vec<Moments> = columns.iter().map(|c| Moments::of(c)).collect();
+    acc.add_episode(&moments, &columns);
+}
+
+/// A finished dataset of the corpus: counts and the accumulators for corpus-wide statistics.
+pub(crate) struct Assembled {
+    pub episodes: u64,
+    pub frames: u64,
+    pub quarantined: u64,
+    pub valid_action: Option<NumericAccumulator>,
+}
+
+/// Reads what a finished dataset directory says about itself.
+pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
+    let info = lerobot::read_info(root)?;
+    let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
+    let qpath = root.join(QUARANTINE_PATH);
+    let quarantined = match std::fs::read_to_string(&qpath) {
+        Ok(t) => quarantined_episodes(&t),
+        Err(_) => 0,
+    };
+    Ok(Assembled {
+        episodes: info.total_episodes,
+        frames: info.total_frames,
+        quarantined,
+        valid_action: acc.numeric.get(VALID_ACTION).cloned(),
+    })
+}
+
+/// How many episodes a quarantine list covers: one per line, or `through - episode` for a line
+/// that stands for a run of unreadable episodes.
+pub(crate) fn quarantined_episodes(text: &str) -> u64 {
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
+            match (v["episode"].as_u64(), v["through"].as_u64()) {
+                (Some(a), Some(b)) if b > a => b - a,
+                _ => 1,
+            }
+        })
+        .sum()
+}
+
+/// Joins two adjacent lines that stand for one run of unreadable episodes of one file (a run a
+/// shard boundary cut in two), so merged shards list what one build lists.
+pub(crate) fn coalesce_runs(lines: Vec<Value>) -> Vec<Value> {
+    let mut out: Vec<Value> = Vec::with_capacity(lines.len());
+    let end = |v: &Value| {
+        v["through"]
+            .as_u64()
+            .or(v["episode"].as_u64().map(|e| e + 1))
+    };
+    for l in lines {
+        if let Some(prev) = out.last_mut() {
+            let run = |v: &Value| v.get("through").is_some();
+            let same = prev["origin"] == l["origin"] && run(prev) && run(&l);
+            if same && prev["reason"] == l["reason"] && end(prev) == l["episode"].as_u64() {
+                prev["through"] = l["through"].clone();
+                continue;
+            }
+        }
+        out.push(l);
+    }
+    out
+}
+
+pub(crate) fn write_quarantine_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
+    if lines.is_empty() {
+        return Ok(());
+    }
+    let mut text = String::new();
+    for l in &coalesce_runs(lines.to_vec()) {
+        text.push_str(&l.to_string());
+        text.push('\n');
+    }
+    write_atomic(&root.join(QUARANTINE_PATH), text.as_bytes())?;
+    Ok(())
+}
+
+/// Corpus-wide statistics of the valid action values of every dataset.
+pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantiles) -> Value {
+    let mut merged = NumericAccumulator::default();
+    let mut per_dataset_q = Vec::new();
+    for d in datasets {
+        if let Some(acc) = &d.valid_action {
+            merged.merge(acc);
+            per_dataset_q.push(acc);
+        }
+    }
+    if merged.moments.is_empty() {
+        return Value::Null;
+    }
+    let opt = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
+    let slots = merged.moments.len();
+    let quantile = |acc: &NumericAccumulator, d: usize, q: f64| {
+        let m = &acc.moments[d];
+        if m.count == 0 {
+            f64::NAN
+        } else {
+            acc.histograms[d].quantile(q, m.min, m.max)
+        }
+    };
+    let (q01, q99): (Vec<Value>, Vec<Value>) = (0..slots)
+        .map(|d| match method {
+            GlobalQuantiles::Merged => (
+                opt(quantile(&merged, d, 0.01)),
+                opt(quantile(&merged, d, 0.99)),
+            ),
+            GlobalQuantiles::MinMaxOfDatasets => {
+                let lo = per_dataset_q
+                    .iter()
+                    .map(|a| quantile(a, d, 0.01))
+                    .filter(|v| v.is_finite())
+                    .fold(f64::INFINITY, f64::min);
+                let hi = per_dataset_q
+                    .iter()
+                    .map(|a| quantile(a, d, 0.99))
+                    .filter(|v| v.is_finite())
+                    .fold(f64::NEG_INFINITY, f64::max);
+                (opt(lo), opt(hi))
+            }
+        })
+        .unzip();
+    let m = &merged.moments;
+    json!({
+        "names": ACTION_NAMES,
+        "over": "frames whose mask.action slot is 1",
+        "quantile_method": method,
+        "quantile_error_bound": "merged: within 6.2e-5 of each slot's range of the exact (numpy linear) quantile",
+        "count": m.iter().map(|m| m.count).collect::<Vec<_>>(),
+        "min": m.iter().map(|m| opt(m.min)).collect::<Vec<_>>(),
+        "max": m.iter().map(|m| opt(m.max)).collect::<Vec<_>>(),
+        "mean": m.iter().map(|m| if m.count > 0 { opt(m.mean) } else { Value::Null }).collect::<Vec<_>>(),
+        "std": m.iter().map(|m| if m.count > 0 { opt(m.std()) } else { Value::Null }).collect::<Vec<_>>(),
+        "q01": q01,
+        "q99": q99,
+        "binary_slots": GRIPPER_SLOTS,
+        "normalization": "a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1; binary_slots are left as they are",
+    })
+}
+
+/// What the corpus manifest says about a dataset besides its counts.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub(crate) struct DatasetRow {
+    pub name: String,
+    #[serde(default)]
+    pub group: String,
+    pub source: String,
+    pub manifest: String,
+    pub units: String,
+    pub robot_type: Option<String>,
+    pub weight: f64,
+    pub fps: FrameRate,
+}
+
+impl DatasetRow {
+    fn of(m: &MixtureDataset) -> DatasetRow {
+        DatasetRow {
+            name: m.name.clone(),
+            group: m.group.clone(),
+            source: m.data.display().to_string(),
+            manifest: m.manifest_path.display().to_string(),
+            units: if m.manifest.physical_units {
+                "physical"
+            } else {
+                "not physical"
+            }
+            .into(),
+            robot_type: m.manifest.robot_type.clone(),
+            weight: m.weight,
+            fps: m.manifest.fps,
+        }
+    }
+}
+
+/// What the corpus manifest says about the mixture as a whole.
+#[derive(Debug, Clone)]
+pub(crate) struct CorpusHead {
+    pub mixture: String,
+    pub manifest: String,
+    pub manifest_hash: String,
+    pub alpha: f64,
+    pub method: GlobalQuantiles,
+}
+
+/// The corpus manifest (`oxemix.json`).
+pub(crate) fn corpus_manifest(
+    head: &CorpusHead,
+    rows: &[DatasetRow],
+    datasets: &[Assembled],
+    shard: Option<Shard>,
+) -> Value {
+    let weights: Vec<f64> = rows.iter().map(|r| r.weight).collect();
+    let frames: Vec<u64> = datasets.iter().map(|a| a.frames).collect();
+    let p = sampling_probabilities(&weights, &frames, head.alpha);
+    let mut total_frames = 0;
+    let mut total_episodes = 0;
+    let mut total_hours = 0.0;
+    let list: Vec<Value> = rows
+        .iter()
+        .zip(datasets)
+        .zip(&p)
+        .map(|((r, a), p)| {
+            let hours = a.frames as f64 / r.fps.as_f64() / 3600.0;
+            total_frames += a.frames;
+            total_episodes += a.episodes;
+            total_hours += hours;
+            json!({
+                "name": r.name,
+                "group": r.group,
+                "path": if a.episodes > 0 { json!(r.name) } else { Value::Null },
+                "source": r.source,
+                "manifest": r.manifest,
+                "units": r.units,
+                "robot_type": r.robot_type,
+                "weight": r.weight,
+                "episodes": a.episodes,
+                "frames": a.frames,
+                "quarantined": a.quarantined,
+                "fps": r.fps,
+                "hours": hours,
+                "probability": p,
+            })
+        })
+        .collect();
+    let mut v = json!({
+        "format": "oxemix-corpus/1",
+        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        "mixture": head.mixture,
+        "manifest": head.manifest,
+        "manifest_hash": head.manifest_hash,
+        "sampling": {"alpha": head.alpha, "rule": "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length"},
+        "datasets": list,
+        "totals": {"episodes": total_episodes, "frames": total_frames, "hours": total_hours},
+        "stats": {"action": global_action_stats(datasets, head.method)},
+    });
+    if let Some(s) = shard {
+        v["shard"] = json!(s);
+    }
+    v
+}
+
+/// One dataset listed in a corpus manifest, its name and directory validated: `oxemix.json` is
+/// read back from disk, so a name in it is never trusted to be a plain directory entry.
+pub(crate) struct ListedDataset {
+    pub name: String,
+    /// `CORPUS/<path>`; `None` for a dataset with no episodes (the manifest's `path: null`).
+    pub root: Option<PathBuf>,
+    pub entry: Value,
+}
+
+/// The datasets of the corpus manifest `manifest` of `corpus`, in order. A name or path that is
+/// not a plain directory entry ([`lerobot::files::EntryName`]) is an error naming the entry.
+pub(crate) fn listed_datasets(
+    corpus: &Path,
+    manifest: &Value,
+) -> Result<Vec<ListedDataset>, BuildError> {
+    let path = corpus.join(CORPUS_MANIFEST);
+    let list = manifest["datasets"]
+        .as_array()
+        .ok_or_else(|| io_err(&path, "no 'datasets' list"))?;
+    list.iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let bad = |reason: String| io_err(&path, format!("datasets[{i}]: {reason}"));
+            let name = d["name"].as_str().ok_or_else(|| bad("no 'name'".into()))?;
+            lerobot::files::EntryName::new(name).map_err(|e| bad(format!("'name': {e}")))?;
+            let root = match &d["path"] {
+                Value::Null => None,
+                Value::String(p) => {
+                    let p = lerobot::files::EntryName::new(p)
+                        .map_err(|e| bad(format!("'path': {e}")))?;
+                    Some(corpus.join(p.as_str()))
+                }
+                other => return Err(bad(format!("'path' is {other}, not a string"))),
+            };
+            Ok(ListedDataset {
+                name: name.to_string(),
+                root,
+                entry: d.clone(),
+            })
+        })
+        .collect()
+}
+
+/// One writer at a time on a corpus: `verbalize`, `latents` and `merge` hold the lock file that
+/// `build` holds in its work directory (`CORPUS/.oxemix/.oxemix.lock`) while they write, and
+/// refuse to start while another process holds it. Releasing it leaves the corpus's files as
+/// they were.
+pub(crate) fn lock_corpus(corpus: &Path, what: &str) -> Result<WriterLock, BuildError> {
+    Ok(WriterLock::acquire(
+        &corpus.join(WORK_DIR).join(LOCK_FILE),
+        what,
+    )?)
+}
+
+pub(crate) fn dataset_summaries(
+    rows: &[DatasetRow],
+    assembled: &[Assembled],
+) -> Vec<DatasetSummary> {
+    rows.iter()
+        .zip(assembled)
+        .map(|(r, a)| DatasetSummary {
+            name: r.name.clone(),
+            episodes: a.episodes,
+            frames: a.frames,
+            quarantined: a.quarantined,
+            fps: r.fps,
+            hours: a.frames as f64 / r.fps.as_f64() / 3600.0,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_every_dataset_into_contiguous_ranges_that_cover_it() {
+        for total in [0u64, 1, 2, 7, 100] {
+            for count in 1..5u64 {
+                let mut next = 0;
+                for index in 0..count {
+                    let (lo, hi) = Shard { index, count }.range(total);
+                    assert_eq!(lo, next);
+                    assert!(hi >= lo);
+                    next = hi;
+                }
+                assert_eq!(next, total);
+            }
+        }
+        assert_eq!(Shard::parse("1/3"), Ok(Shard { index: 1, count: 3 }));
+        assert!(Shard::parse("3/3").is_err());
+        assert!(Shard::parse("x").is_err());
+    }
+}

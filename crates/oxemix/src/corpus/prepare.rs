@@ -1,0 +1,677 @@
+//! Stage 1 of a build, prepare (parallel over every episode of every dataset): read the episode,
+//! map it into the 14-D space and encode its cameras, into
+//! `OUT/.oxemix/parts/<dataset>/<episode>/`. Its `part.json` is written last and is the journal
+//! entry: a part with it is finished, one without it is redone. An episode that fails for its
+//! data becomes a part that records why (the quarantine), unless `--strict`; a run of episodes a
+//! shard cannot hold is one such part (`<from>-<through>/`). A failure of the machine (a full
+//! disk, no memory) stops the build and is never recorded.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use indicatif::{MultiProgress, ProgressBar};
+use ingest::rlds::tfrecord::TfRecordReader;
+use ingest::rlds::RldsDataset;
+use lerobot::writer::{encode_cameras, write_atomic, CameraStats, EncodedCamera};
+use lerobot::{Episode, LeRobotDataset, Values};
+use rayon::prelude::*;
+use serde_json::{json, Value};
+
+use super::build::BuildOptions;
+use super::{files_io, io_err, BuildError, Shard};
+use crate::manifest::mapping::{map_episode, map_rlds_episode};
+use crate::manifest::mixture::{Mixture, MixtureDataset};
+use crate::manifest::SourceKind;
+
+/// One source dataset, opened, with its share of episodes.
+pub(super) struct Source<'a> {
+    pub entry: &'a MixtureDataset,
+    pub kind: SourceData,
+    pub range: (u64, u64),
+    /// The names of `observation.state`: the manifest's, else (LeRobot sources) the source's own.
+    pub state_names: Option<Vec<String>>,
+}
+
+pub(super) enum SourceData {
+    Rlds {
+        rlds: RldsDataset,
+        /// (file, first episode index, episodes) per shard file.
+        files: Vec<(PathBuf, u64, u64)>,
+        /// The features the manifest reads: the only ones decoded.
+        keys: std::collections::BTreeSet<String>,
+    },
+    LeRobot {
+        /// Which build opened it: the key of the workers' own handles (see [`read_lerobot`]).
+        generation: u64,
+        version: String,
+        name: String,
+        /// Where info.json disagreed with the data (the data was believed).
+        notes: Vec<String>,
+    },
+    Mcap {
+        /// The episodes in file-name order: a recording, and with episode markers the log-time
+        /// span `[from, to)` of one of its episodes.
+        files: Vec<crate::manifest::mcap_source::McapEpisode>,
+    },
+}
+
+/// Builds started in this process, so workers' cached LeRobot handles of an earlier build are
+/// never reused for a later one.
+static GENERATION: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Each worker's open LeRobot datasets (a handle keeps its video files open and is not
+    /// shareable between threads), by (build generation, source index).
+    static LEROBOT_HANDLES: std::cell::RefCell<BTreeMap<(u64, usize), LeRobotDataset>> =
+        const { std::cell::RefCell::new(BTreeMap::new()) };
+}
+
+/// An episode to prepare: its record's bytes, or why it could not be read.
+enum Work {
+    Record {
+        source: usize,
+        episode: u64,
+        file: PathBuf,
+        offset: u64,
+        index_in_file: usize,
+        bytes: Vec<u8>,
+    },
+    /// Episode `episode` (with `through`, episodes `episode..through`: the rest of a file that
+    /// cannot be read, one quarantine entry for them all) cannot be read.
+    Unreadable {
+        source: usize,
+        episode: u64,
+        through: Option<u64>,
+        origin: String,
+        reason: String,
+    },
+    /// An episode of a LeRobot source, read by the worker.
+    LeRobot { source: usize, episode: u64 },
+    /// A recording of an MCAP source, read by the worker.
+    Mcap { source: usize, episode: u64 },
+}
+
+impl Work {
+    fn place(&self) -> (usize, u64) {
+        match self {
+            Work::Record {
+                source, episode, ..
+            }
+            | Work::Unreadable {
+                source, episode, ..
+            }
+            | Work::LeRobot { source, episode }
+            | Work::Mcap { source, episode } => (*source, *episode),
+        }
+    }
+}
+
+pub(super) fn part_dir(parts: &Path, dataset: &str, episode: u64) -> PathBuf {
+    parts.join(dataset).join(format!("{episode:010}"))
+}
+
+/// The part of a run of unreadable episodes `from..through` (one quarantine entry).
+pub(super) fn range_dir(parts: &Path, dataset: &str, from: u64, through: u64) -> PathBuf {
+    parts
+        .join(dataset)
+        .join(format!("{from:010}-{through:010}"))
+}
+
+/// The finished runs of unreadable episodes of a dataset's parts, as `(from, through)`.
+pub(super) fn finished_ranges(parts: &Path, dataset: &str) -> Vec<(u64, u64)> {
+    let dir = parts.join(dataset);
+    let Ok(rd) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    let mut out: Vec<(u64, u64)> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let (a, b) = name.split_once('-')?;
+            let range = (a.parse().ok()?, b.parse().ok()?);
+            e.path().join("part.json").is_file().then_some(range)
+        })
+        .collect();
+    out.sort_unstable();
+    out
+}
+
+/// The records of one shard file that fall in `range` and are not prepared yet, in order; after
+/// a break in the file's framing, every episode it should still have held is unreadable.
+struct FileWork<'a> {
+    source: usize,
+    file: &'a Path,
+    first: u64,
+    count: u64,
+    lo: u64,
+    hi: u64,
+    done: &'a (dyn Fn(u64) -> bool + Sync),
+    reader: Option<std::iter::Enumerate<TfRecordReader<BufReader<File>>>>,
+    next: u64,
+    /// Set once the file can yield no more records: the episodes left, all unreadable.
+    rest: Option<std::vec::IntoIter<Work>>,
+}
+
+impl<'a> FileWork<'a> {
+    fn new(
+        source: usize,
+        (file, first, count): &'a (PathBuf, u64, u64),
+        range: (u64, u64),
+        done: &'a (dyn Fn(u64) -> bool + Sync),
+    ) -> FileWork<'a> {
+        let (lo, hi) = (range.0.max(*first), range.1.min(first + count));
+        let mut w = FileWork {
+            source,
+            file,
+            first: *first,
+            count: *count,
+            lo,
+            hi,
+            done,
+            reader: None,
+            next: *first,
+            rest: None,
+        };
+        if lo < hi {
+            match File::open(file) {
+                Ok(f) => {
+                    w.reader =
+                        Some(TfRecordReader::new(BufReader::with_capacity(1 << 20, f)).enumerate())
+                }
+                Err(e) => w.give_up(lo, format!("cannot open: {e}")),
+            }
+        } else {
+            w.rest = Some(Vec::new().into_iter());
+        }
+        w
+    }
+
+    /// Everything from `from` on cannot be read: one work item per run of episodes not yet done
+    /// (one quarantine entry each, however many episodes the metadata declared).
+    fn give_up(&mut self, from: u64, reason: String) {
+        let mut rest: Vec<Work> = Vec::new();
+        let mut e = from.max(self.lo);
+        while e < self.hi {
+            if (self.done)(e) {
+                e += 1;
+                continue;
+            }
+            let start = e;
+            while e < self.hi && !(self.done)(e) {
+                e += 1;
+            }
+            rest.push(Work::Unreadable {
+                source: self.source,
+                episode: start,
+                through: Some(e),
+                origin: self.file.display().to_string(),
+                reason: reason.clone(),
+            });
+        }
+        self.rest = Some(rest.into_iter());
+    }
+}
+
+impl Iterator for FileWork<'_> {
+    type Item = Work;
+
+    fn next(&mut self) -> Option<Work> {
+        loop {
+            if let Some(rest) = self.rest.as_mut() {
+                return rest.next();
+            }
+            if self.next >= self.hi {
+                return None;
+            }
+            let Some((i, rec)) = self.reader.as_mut().and_then(|r| r.next()) else {
+                let reason = format!(
+                    "declared {}, found {}: the file ends after {} records; dataset_info.json lists {}",
+                    self.count,
+                    self.next - self.first,
+                    self.next - self.first,
+                    self.count
+                );
+                self.give_up(self.next, reason);
+                continue;
+            };
+            let e = self.next;
+            self.next += 1;
+            if e < self.lo || (self.done)(e) {
+                continue;
+            }
+            return Some(match rec {
+                Ok(r) => Work::Record {
+                    source: self.source,
+                    episode: e,
+                    file: self.file.to_path_buf(),
+                    offset: r.offset,
+                    index_in_file: i,
+                    bytes: r.data,
+                },
+                Err(err) if err.recoverable() => Work::Unreadable {
+                    source: self.source,
+                    episode: e,
+                    through: None,
+                    origin: format!("{} (episode {i} of the file)", self.file.display()),
+                    reason: err.to_string(),
+                },
+                Err(err) => {
+                    let reason = format!("record {i}: {err}; the rest of the file is unreadable");
+                    self.give_up(e, reason);
+                    continue;
+                }
+            });
+        }
+    }
+}
+
+/// The on-disk form of a prepared episode's numeric and string data (`part.json` describes it,
+/// `data.bin` holds the numbers as little-endian bytes, so they come back bit for bit).
+fn write_part(
+    dir: &Path,
+    episode: u64,
+    ep: &Episode,
+    cameras: &[EncodedCamera],
+) -> Result<(), BuildError> {
+    let mut bin = Vec::new();
+    let mut numeric = serde_json::Map::new();
+    for (key, col) in &ep.numeric {
+        let start = bin.len();
+        match &col.values {
+            Values::F32(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::F64(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::I64(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::I32(v) => v
+                .iter()
+                .for_each(|x| bin.extend_from_slice(&x.to_le_bytes())),
+            Values::Bool(v) => bin.extend(v.iter().map(|&b| b as u8)),
+        }
+        numeric.insert(
+            key.clone(),
+            json!({"dtype": col.values.dtype().name(), "shape": col.shape, "start": start, "end": bin.len()}),
+        );
+    }
+    let data = dir.join("data.bin");
+    File::create(&data)
+        .and_then(|mut f| f.write_all(&bin).and_then(|_| f.sync_all()))
+        .map_err(|e| files_io(&data, e))?;
+    let cams: Vec<Value> = cameras
+        .iter()
+        .map(|c| {
+            let counts = match &c.stats {
+                CameraStats::Counts(c) => c.to_json(),
+                CameraStats::Episode(_) => Value::Null,
+            };
+            json!({"key": c.key, "frames": c.piece.frames, "codec": c.codec.stream_name(),
+                   "height": c.height, "width": c.width, "counts": counts})
+        })
+        .collect();
+    let part = json!({
+        "episode": episode, "status": "ok", "origin": ep.origin, "length": ep.length,
+        "tasks": ep.tasks, "frame_tasks": ep.frame_tasks, "numeric": numeric,
+        "strings": ep.strings, "cameras": cams,
+    });
+    write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
+    Ok(())
+}
+
+fn write_quarantined(
+    out: &Path,
+    dir: &Path,
+    (episode, through): (u64, Option<u64>),
+    origin: &str,
+    reason: &str,
+) -> Result<(), BuildError> {
+    lerobot::files::remove_dir_within(out, dir)?;
+    let mut part =
+        json!({"episode": episode, "status": "quarantined", "origin": origin, "reason": reason});
+    if let Some(t) = through {
+        part["through"] = json!(t);
+    }
+    write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
+    Ok(())
+}
+
+pub(super) fn open_sources<'a>(
+    mixture: &'a Mixture,
+    shard: Shard,
+) -> Result<Vec<Source<'a>>, BuildError> {
+    let mut sources = Vec::new();
+    let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
+    for entry in &mixture.datasets {
+        let mut state_names = entry.manifest.state_names.clone();
+        let (kind, total) = match entry.manifest.source {
+            SourceKind::Rlds => open_rlds(entry)?,
+            SourceKind::Mcap => {
+                let recordings = crate::manifest::mcap_source::episode_files(&entry.data)
+                    .map_err(BuildError::Plan)?;
+                let leaves =
+                    crate::manifest::mcap_source::leaves_for(&recordings[0], &entry.manifest)
+                        .map_err(BuildError::Plan)?;
+                entry.manifest.check_against(&leaves)?;
+                let files = crate::manifest::mcap_source::episodes_for(recordings, &entry.manifest)
+                    .map_err(BuildError::Plan)?;
+                let total = files.len() as u64;
+                (SourceData::Mcap { files }, total)
+            }
+            SourceKind::LeRobot => {
+                let ds = LeRobotDataset::open(&entry.data)?;
+                entry
+                    .manifest
+                    .check_against(&crate::manifest::lerobot_source::leaves(&ds))?;
+                if ds.fps() != entry.manifest.fps {
+                    return Err(BuildError::Plan(format!(
+                        "{}: the dataset runs at {} fps but {} says {} (give its mixture entry `fps = {}`)",
+                        entry.data.display(),
+                        ds.fps(),
+                        entry.manifest_path.display(),
+                        entry.manifest.fps,
+                        ds.fps()
+                    )));
+                }
+                if state_names.is_none() {
+                    state_names =
+                        crate::manifest::lerobot_source::state_names(&ds.features, &entry.manifest);
+                }
+                let total = ds.num_episodes() as u64;
+                for note in &ds.shape_notes {
+                    eprintln!("{}: {note}", entry.data.display());
+                }
+                let kind = SourceData::LeRobot {
+                    generation,
+                    notes: ds.shape_notes.clone(),
+                    version: ds.info.codebase_version.clone(),
+                    name: entry
+                        .data
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                };
+                (kind, total)
+            }
+        };
+        sources.push(Source {
+            entry,
+            kind,
+            range: shard.range(total),
+            state_names,
+        });
+    }
+    Ok(sources)
+}
+
+fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
+    let rlds = RldsDataset::open(&entry.data)?;
+    entry.manifest.check_against(&rlds.leaves)?;
+    let split = rlds
+        .info
+        .splits
+        .iter()
+        .find(|s| s.name == entry.split)
+        .ok_or_else(|| {
+            BuildError::Plan(format!(
+                "{}: no split '{}'",
+                entry.data.display(),
+                entry.split
+            ))
+        })?
+        .clone();
+    if split.shard_lengths.is_empty() {
+        return Err(io_err(
+            &entry.data.join("dataset_info.json"),
+            format!(
+                "split '{}' lists no shardLengths, so its episodes cannot be counted",
+                entry.split
+            ),
+        ));
+    }
+    let paths = rlds.shards(&entry.split)?;
+    let info_path = entry.data.join("dataset_info.json");
+    let mut files = Vec::new();
+    let mut first: u64 = 0;
+    for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
+        // A declared count is believed only as far as the file could hold it.
+        if let Ok(meta) = std::fs::metadata(&p) {
+            let most = ingest::rlds::tfrecord::max_records_in(meta.len());
+            if n > most {
+                return Err(io_err(
+                    &info_path,
+                    format!(
+                        "split '{}': shardLengths declares {n} records for {}, whose {} bytes hold at most {most}",
+                        entry.split,
+                        p.display(),
+                        meta.len()
+                    ),
+                ));
+            }
+        }
+        files.push((p, first, n));
+        first = first.checked_add(n).ok_or_else(|| {
+            io_err(
+                &info_path,
+                format!("split '{}': shardLengths overflow", entry.split),
+            )
+        })?;
+    }
+    let keys = entry
+        .manifest
+        .key_refs()
+        .into_iter()
+        .map(|k| k.key.clone())
+        .collect();
+    Ok((SourceData::Rlds { rlds, files, keys }, first))
+}
+
+/// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
+fn read_lerobot(src: &Source<'_>, s: usize, generation: u64, e: u64) -> Result<Episode, String> {
+    let read = LEROBOT_HANDLES.with(|cell| {
+        let mut handles = cell.borrow_mut();
+        handles.retain(|(g, _), _| *g == generation);
+        if let std::collections::btree_map::Entry::Vacant(v) = handles.entry((generation, s)) {
+            v.insert(LeRobotDataset::open(&src.entry.data).map_err(|err| err.to_string())?);
+        }
+        handles[&(generation, s)]
+            .read_episode(e as usize)
+            .map_err(|err| err.to_string())
+    })?;
+    let (input, decoded) =
+        crate::manifest::lerobot_source::mapper_input(read, &src.entry.data, e as usize);
+    map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
+}
+
+/// The progress bars of a build: one per dataset and one for all.
+pub(super) struct Bars {
+    pub multi: MultiProgress,
+    pub per_source: Vec<ProgressBar>,
+    pub overall: ProgressBar,
+}
+
+/// Prepares every episode of `sources` not prepared yet, in parallel; returns the frames and the
+/// episodes this run prepared.
+pub(super) fn prepare_all(
+    sources: &[Source<'_>],
+    parts: &Path,
+    opts: &BuildOptions,
+    bars: &Bars,
+    start: Instant,
+) -> Result<(u64, u64), BuildError> {
+    let out = &opts.out;
+    let (multi, overall) = (&bars.multi, &bars.overall);
+    let bars = &bars.per_source;
+    // Stage 1: prepare every episode not yet prepared, in parallel.
+    let ranges: BTreeMap<&str, Vec<(u64, u64)>> = sources
+        .iter()
+        .map(|s| (s.entry.name.as_str(), finished_ranges(parts, &s.entry.name)))
+        .collect();
+    let done = |name: &str, e: u64| {
+        part_dir(parts, name, e).join("part.json").is_file()
+            || ranges
+                .get(name)
+                .is_some_and(|r| r.iter().any(|&(a, b)| a <= e && e < b))
+    };
+    for (s, src) in sources.iter().enumerate() {
+        let already = (src.range.0..src.range.1)
+            .filter(|&e| done(&src.entry.name, e))
+            .count() as u64;
+        bars[s].inc(already);
+        overall.inc(already);
+    }
+    let frames_now = AtomicU64::new(0);
+    let prepared_now = AtomicU64::new(0);
+    let done_in: Vec<Box<dyn Fn(u64) -> bool + Sync>> = sources
+        .iter()
+        .map(|src| {
+            let name = src.entry.name.clone();
+            let done = &done;
+            Box::new(move |e| done(&name, e)) as Box<dyn Fn(u64) -> bool + Sync>
+        })
+        .collect();
+    let work_items = sources.iter().enumerate().flat_map(|(s, src)| {
+        let done = done_in[s].as_ref();
+        let items: Box<dyn Iterator<Item = Work> + Send + '_> = match &src.kind {
+            SourceData::Rlds { files, .. } => Box::new(
+                files
+                    .iter()
+                    .flat_map(move |f| FileWork::new(s, f, src.range, done)),
+            ),
+            SourceData::LeRobot { .. } => Box::new(
+                (src.range.0..src.range.1)
+                    .filter(move |&e| !done(e))
+                    .map(move |episode| Work::LeRobot { source: s, episode }),
+            ),
+            SourceData::Mcap { .. } => Box::new(
+                (src.range.0..src.range.1)
+                    .filter(move |&e| !done(e))
+                    .map(move |episode| Work::Mcap { source: s, episode }),
+            ),
+        };
+        items
+    });
+    let prepare = |item: Work| -> Result<(), BuildError> {
+        let (s, e) = item.place();
+        let src = &sources[s];
+        let through = match &item {
+            Work::Unreadable { through, .. } => *through,
+            _ => None,
+        };
+        let dir = match through {
+            Some(t) if t > e + 1 => range_dir(parts, &src.entry.name, e, t),
+            _ => part_dir(parts, &src.entry.name, e),
+        };
+        lerobot::files::remove_dir_within(out, &dir)?;
+        lerobot::files::create_dir_durably(&dir)?;
+        type Outcome = Result<u64, (String, String)>;
+        let finish =
+            |mapped: Result<Episode, String>, origin: String| -> Result<Outcome, BuildError> {
+                let ep = match mapped {
+                    Err(reason) => return Ok(Err((origin, reason))),
+                    Ok(ep) => ep,
+                };
+                if let Err(err) = ep.check() {
+                    return Ok(Err((origin, err.reason)));
+                }
+                match encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder) {
+                    // A full disk or no memory is not the episode's fault: stop, keep nothing.
+                    Err(error) if error.is_resource() => {
+                        let _ = lerobot::files::remove_dir_within(out, &dir);
+                        Err(BuildError::Resource {
+                            context: format!("{origin}: "),
+                            error: Box::new(BuildError::Write(error)),
+                        })
+                    }
+                    Err(err) => Ok(Err((origin, err.to_string()))),
+                    Ok(cameras) => {
+                        write_part(&dir, e, &ep, &cameras)?;
+                        Ok(Ok(ep.length as u64))
+                    }
+                }
+            };
+        let outcome: Outcome = match item {
+            Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
+            Work::Mcap { .. } => {
+                let SourceData::Mcap { files } = &src.kind else {
+                    unreachable!("MCAP work comes from MCAP sources")
+                };
+                let episode = &files[e as usize];
+                let mapped = crate::manifest::mcap_source::mapper_input(
+                    episode,
+                    e as usize,
+                    src.entry.manifest.fps,
+                    src.entry.manifest.clock.as_deref(),
+                )
+                .and_then(|(input, decoded)| {
+                    map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
+                });
+                finish(mapped, episode.to_string())?
+            }
+            Work::LeRobot { .. } => {
+                let SourceData::LeRobot { generation, .. } = &src.kind else {
+                    unreachable!("LeRobot work comes from LeRobot sources")
+                };
+                let origin = format!("{} episode {e}", src.entry.data.display());
+                finish(read_lerobot(src, s, *generation, e), origin)?
+            }
+            Work::Record {
+                file,
+                offset,
+                index_in_file,
+                bytes,
+                ..
+            } => {
+                let origin = format!(
+                    "{}: byte {offset} (episode {index_in_file} of the file)",
+                    file.display()
+                );
+                let SourceData::Rlds { rlds, keys, .. } = &src.kind else {
+                    unreachable!("records come from RLDS sources")
+                };
+                let mapped = rlds
+                    .decode_record_only(&file, offset, index_in_file, &bytes, &|k| keys.contains(k))
+                    .map_err(|err| err.to_string())
+                    .and_then(|rec| {
+                        map_rlds_episode(&src.entry.manifest, &rec).map_err(|err| err.to_string())
+                    });
+                drop(bytes);
+                finish(mapped, origin)?
+            }
+        };
+        match outcome {
+            Ok(frames) => {
+                let total = frames_now.fetch_add(frames, Ordering::Relaxed) + frames;
+                let rate = total as f64 / start.elapsed().as_secs_f64().max(1e-9);
+                overall.set_message(format!("{rate:.0} frames/s"));
+            }
+            Err((origin, reason)) => {
+                if opts.strict {
+                    let _ = lerobot::files::remove_dir_within(out, &dir);
+                    return Err(BuildError::Strict { origin, reason });
+                }
+                multi.suspend(|| eprintln!("quarantined {origin}: {reason}"));
+                write_quarantined(out, &dir, (e, through), &origin, &reason)?;
+            }
+        }
+        prepared_now.fetch_add(1, Ordering::Relaxed);
+        bars[s].inc(1);
+        overall.inc(1);
+        Ok(())
+    };
+    work_items
+        .par_bridge()
+        .try_for_each(prepare)
+        .map_err(BuildError::blame_resources)?;
+
+    Ok((
+        frames_now.load(Ordering::Relaxed),
+        prepared_now.load(Ordering::Relaxed),
+    ))
+}

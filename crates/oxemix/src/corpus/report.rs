@@ -1,0 +1,241 @@
+//! `oxemix report`: what a corpus is made of, as the paper shows it: hours and trajectories per
+//! source dataset and per group (DROID, OXE, OXE-AugE, RoboCOIN), a markdown table and an SVG
+//! bar chart, plus what was quarantined.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::corpus::{io_err, BuildError, CORPUS_MANIFEST, QUARANTINE_PATH};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportRow {
+    pub name: String,
+    pub group: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub hours: f64,
+    pub probability: f64,
+    pub quarantined: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub mixture: String,
+    pub datasets: Vec<ReportRow>,
+    /// Per group: (episodes, hours), in order of first appearance.
+    pub groups: Vec<(String, u64, f64)>,
+    /// Per dataset with quarantined episodes: up to five (episode, origin, reason) examples.
+    pub quarantine: BTreeMap<String, Vec<Value>>,
+}
+
+/// Reads a corpus's `oxemix.json` and quarantine lists.
+pub fn report(corpus: &Path) -> Result<Report, BuildError> {
+    let path = corpus.join(CORPUS_MANIFEST);
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| io_err(&path, format!("not a finished corpus: {e}")))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let bad = |what: &str| io_err(&path, format!("'{what}' is missing or malformed"));
+    let mut datasets = Vec::new();
+    let mut groups: Vec<(String, u64, f64)> = Vec::new();
+    let mut quarantine = BTreeMap::new();
+    for listed in crate::corpus::listed_datasets(corpus, &v)? {
+        let d = &listed.entry;
+        let name = listed.name.clone();
+        let group = match d["group"].as_str() {
+            Some(g) if !g.is_empty() => g.to_string(),
+            _ => "other".to_string(),
+        };
+        let row = ReportRow {
+            episodes: d["episodes"].as_u64().ok_or_else(|| bad("episodes"))?,
+            frames: d["frames"].as_u64().ok_or_else(|| bad("frames"))?,
+            hours: d["hours"].as_f64().ok_or_else(|| bad("hours"))?,
+            probability: d["probability"].as_f64().unwrap_or(0.0),
+            quarantined: d["quarantined"].as_u64().unwrap_or(0),
+            name: name.clone(),
+            group: group.clone(),
+        };
+        match groups.iter_mut().find(|g| g.0 == group) {
+            Some(g) => {
+                g.1 += row.episodes;
+                g.2 += row.hours;
+            }
+            None => groups.push((group, row.episodes, row.hours)),
+        }
+        if let Some(dir) = &listed.root {
+            let q = dir.join(QUARANTINE_PATH);
+            if let Ok(text) = std::fs::read_to_string(&q) {
+                let examples: Vec<Value> = text
+                    .lines()
+                    .filter(|l| !l.trim().is_empty())
+                    .take(5)
+                    .map(|l| serde_json::from_str(l).map_err(|e| io_err(&q, e)))
+                    .collect::<Result<_, _>>()?;
+                if !examples.is_empty() {
+                    quarantine.insert(name, examples);
+                }
+            }
+        }
+        datasets.push(row);
+    }
+    Ok(Report {
+        mixture: v["mixture"].as_str().unwrap_or_default().to_string(),
+        datasets,
+        groups,
+        quarantine,
+    })
+}
+
+impl Report {
+    /// The composition as markdown tables.
+    pub fn markdown(&self) -> String {
+        let mut s = String::new();
+        let total_h: f64 = self.datasets.iter().map(|d| d.hours).sum();
+        let total_e: u64 = self.datasets.iter().map(|d| d.episodes).sum();
+        let _ = writeln!(s, "# Corpus `{}`\n", self.mixture);
+        let _ = writeln!(s, "| group | trajectories | hours | share of hours |");
+        let _ = writeln!(s, "|---|---:|---:|---:|");
+        for (g, e, h) in &self.groups {
+            let _ = writeln!(
+                s,
+                "| {g} | {e} | {} | {:.1}% |",
+                hours(*h),
+                pct(*h, total_h)
+            );
+        }
+        let _ = writeln!(
+            s,
+            "| **total** | **{total_e}** | **{total_h:.2}** | 100% |\n"
+        );
+        let _ = writeln!(
+            s,
+            "| dataset | group | trajectories | frames | hours | sampling p | quarantined |"
+        );
+        let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|");
+        for d in &self.datasets {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {:.4} | {} |",
+                d.name,
+                d.group,
+                d.episodes,
+                d.frames,
+                hours(d.hours),
+                d.probability,
+                d.quarantined
+            );
+        }
+        let q: u64 = self.datasets.iter().map(|d| d.quarantined).sum();
+        let _ = writeln!(s, "\n## Quarantine\n");
+        if q == 0 {
+            let _ = writeln!(s, "No episode was left out.");
+        } else {
+            let _ = writeln!(s, "{q} episode(s) left out.\n");
+            for (name, examples) in &self.quarantine {
+                for e in examples {
+                    let _ = writeln!(
+                        s,
+                        "- {name} episode {}: {}: {}",
+                        e["episode"],
+                        e["origin"].as_str().unwrap_or_default(),
+                        e["reason"].as_str().unwrap_or_default()
+                    );
+                }
+            }
+        }
+        s
+    }
+
+    /// Hours per dataset as a horizontal bar chart, coloured by group, with the group totals.
+    pub fn svg(&self) -> String {
+        const PALETTE: [&str; 6] = [
+            "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#b07aa1",
+        ];
+        let colour = |g: &str| {
+            let i = self.groups.iter().position(|x| x.0 == g).unwrap_or(0);
+            PALETTE[i % PALETTE.len()]
+        };
+        let (label_w, bar_w, row_h, top) = (260.0, 420.0, 22.0, 50.0);
+        let max_h = self
+            .datasets
+            .iter()
+            .map(|d| d.hours)
+            .fold(0.0, f64::max)
+            .max(1e-9);
+        let height = top + row_h * (self.datasets.len() + self.groups.len() + 2) as f64 + 20.0;
+        let width = label_w + bar_w + 120.0;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-family="sans-serif" font-size="13">"#
+        );
+        let _ = writeln!(
+            s,
+            r#"<rect width="100%" height="100%" fill="white"/><text x="10" y="25" font-size="16" font-weight="bold">{} : hours per dataset</text>"#,
+            escape(&self.mixture)
+        );
+        let mut y = top;
+        for d in &self.datasets {
+            let w = bar_w * d.hours / max_h;
+            let _ = writeln!(
+                s,
+                r#"<text x="{}" y="{}" text-anchor="end">{}</text><rect x="{label_w}" y="{}" width="{w:.1}" height="{}" fill="{}"/><text x="{:.1}" y="{}">{} h, {} traj.</text>"#,
+                label_w - 8.0,
+                y + 15.0,
+                escape(&d.name),
+                y + 3.0,
+                row_h - 6.0,
+                colour(&d.group),
+                label_w + w + 6.0,
+                y + 15.0,
+                hours(d.hours),
+                d.episodes
+            );
+            y += row_h;
+        }
+        y += row_h;
+        for (g, e, h) in &self.groups {
+            let _ = writeln!(
+                s,
+                r#"<rect x="10" y="{}" width="14" height="14" fill="{}"/><text x="30" y="{}">{}: {} h, {} trajectories</text>"#,
+                y + 2.0,
+                colour(g),
+                y + 14.0,
+                escape(g),
+                hours(*h),
+                e
+            );
+            y += row_h;
+        }
+        s.push_str("</svg>\n");
+        s
+    }
+}
+
+/// Hours with enough digits to be worth reading at any scale.
+fn hours(h: f64) -> String {
+    if h >= 10.0 {
+        format!("{h:.1}")
+    } else if h >= 0.1 {
+        format!("{h:.2}")
+    } else {
+        format!("{h:.4}")
+    }
+}
+
+fn pct(x: f64, total: f64) -> f64 {
+    if total > 0.0 {
+        100.0 * x / total
+    } else {
+        0.0
+    }
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}

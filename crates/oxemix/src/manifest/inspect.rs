@@ -1,0 +1,258 @@
+//! `oxemix inspect`: what a source holds, without converting it. A TFDS/RLDS directory shows
+//! its feature tree (keys, dtypes, shapes, encodings), splits and shards and a summary of the
+//! first episode; a LeRobot directory shows the same from `meta/info.json`; an MCAP file shows
+//! its topics, schemas, message counts and rates.
+
+use std::path::Path;
+
+use ingest::rlds::{decode_image, RldsDataset, TfData};
+use lerobot::LeRobotDataset;
+use serde_json::{json, Value};
+
+/// Inspects `path` and returns the report as JSON (see [`render`] for text).
+pub fn inspect(path: &Path) -> anyhow::Result<Value> {
+    if path.is_file() && path.extension().is_some_and(|e| e == "mcap") {
+        let topics = ingest::mcap::summarize(path)?;
+        Ok(json!({"format": "mcap", "path": path.display().to_string(), "topics": topics}))
+    } else if path.join("features.json").is_file() {
+        inspect_tfds(path)
+    } else if path.join("meta/info.json").is_file() {
+        inspect_lerobot(path)
+    } else {
+        anyhow::bail!(
+            "{}: neither a TFDS dataset directory (features.json), a LeRobot dataset (meta/info.json) nor an .mcap file",
+            path.display()
+        )
+    }
+}
+
+fn preview(data: &TfData) -> Value {
+    match data {
+        TfData::F32(v) => json!(v.iter().take(4).collect::<Vec<_>>()),
+        TfData::F64(v) => json!(v.iter().take(4).collect::<Vec<_>>()),
+        TfData::I64(v) => json!(v.iter().take(4).collect::<Vec<_>>()),
+        TfData::Bytes(v) => match v.first() {
+            Some(b) if b.starts_with(&[0xff, 0xd8, 0xff]) || b.starts_with(b"\x89PNG") => {
+                match decode_image(b) {
+                    Ok((h, w, _)) => json!(format!(
+                        "{} {h}x{w}, {} bytes",
+                        if b[0] == 0xff { "jpeg" } else { "png" },
+                        b.len()
+                    )),
+                    Err(e) => json!(e),
+                }
+            }
+            Some(b) => json!(String::from_utf8_lossy(&b[..b.len().min(80)])),
+            None => Value::Null,
+        },
+    }
+}
+
+fn inspect_tfds(dir: &Path) -> anyhow::Result<Value> {
+    let ds = RldsDataset::open(dir)?;
+    let features: Vec<Value> = ds
+        .leaves
+        .iter()
+        .map(|l| json!({"key": l.key, "per_step": l.per_step, "type": l.describe()}))
+        .collect();
+    let splits: Vec<Value> = ds
+        .info
+        .splits
+        .iter()
+        .map(|s| {
+            json!({"name": s.name, "episodes": s.shard_lengths.iter().sum::<u64>(),
+                   "shards": s.shard_lengths.len(), "bytes": s.num_bytes})
+        })
+        .collect();
+    let mut first = Value::Null;
+    if let Some(split) = ds.info.splits.first() {
+        if let Some(shard) = ds.shards(&split.name)?.first() {
+            if let Some(ep) = ds.read_shard(shard)?.next() {
+                let ep = ep?;
+                let values: serde_json::Map<String, Value> = ep
+                    .values
+                    .iter()
+                    .map(|(k, t)| {
+                        (
+                            k.clone(),
+                            json!({"shape": t.shape, "first": preview(&t.data)}),
+                        )
+                    })
+                    .collect();
+                first = json!({"shard": shard.file_name().map(|f| f.to_string_lossy().to_string()),
+                               "steps": ep.steps, "values": values});
+            }
+        }
+    }
+    Ok(
+        json!({"format": "tfds", "path": dir.display().to_string(), "name": ds.info.name,
+              "version": ds.info.version, "splits": splits, "features": features, "first_episode": first}),
+    )
+}
+
+fn inspect_lerobot(root: &Path) -> anyhow::Result<Value> {
+    let ds = LeRobotDataset::open(root)?;
+    let features: Vec<Value> = ds
+        .features
+        .iter()
+        .map(|f| json!({"key": f.key, "dtype": f.dtype, "shape": f.shape, "names": f.names}))
+        .collect();
+    let first = ds
+        .episodes
+        .first()
+        .map(|e| json!({"episode_index": e.episode_index, "length": e.length, "tasks": e.tasks}));
+    Ok(
+        json!({"format": "lerobot", "path": root.display().to_string(),
+              "codebase_version": ds.info.codebase_version, "fps": ds.fps(), "robot_type": ds.info.robot_type,
+              "episodes": ds.info.total_episodes, "frames": ds.info.total_frames, "tasks": ds.tasks.len(),
+              "features": features, "first_episode": first}),
+    )
+}
+
+/// The report as text, one fact per line.
+pub fn render(r: &Value) -> String {
+    let mut out = String::new();
+    let s = |v: &Value| {
+        v.as_str()
+            .map(String::from)
+            .unwrap_or_else(|| v.to_string())
+    };
+    match r["format"].as_str() {
+        Some("mcap") => {
+            out += &format!("{} (MCAP)\n", s(&r["path"]));
+            for t in r["topics"].as_array().into_iter().flatten() {
+                out += &format!(
+                    "  {:<32} {:<34} {:>6} messages {:>8.2} Hz  {}{}\n",
+                    s(&t["topic"]),
+                    s(&t["schema"]),
+                    t["messages"],
+                    t["rate_hz"].as_f64().unwrap_or(0.0),
+                    s(&t["message_encoding"]),
+                    if t["supported"] == true {
+                        ""
+                    } else {
+                        "  (not decoded by oxemix)"
+                    }
+                );
+            }
+        }
+        Some("tfds") => {
+            out += &format!(
+                "{} (TFDS {} {})\n",
+                s(&r["path"]),
+                s(&r["name"]),
+                s(&r["version"])
+            );
+            for sp in r["splits"].as_array().into_iter().flatten() {
+                out += &format!(
+                    "  split {}: {} episodes in {} shards, {} bytes\n",
+                    s(&sp["name"]),
+                    sp["episodes"],
+                    sp["shards"],
+                    sp["bytes"]
+                );
+            }
+            out += "  features:\n";
+            for f in r["features"].as_array().into_iter().flatten() {
+                let scope = if f["per_step"] == json!(true) {
+                    "per step"
+                } else {
+                    "per episode"
+                };
+                out += &format!("    {:<48} {:<34} {scope}\n", s(&f["key"]), s(&f["type"]));
+            }
+            if let Some(ep) = r["first_episode"].as_object() {
+                out += &format!(
+                    "  first episode ({}): {} steps\n",
+                    s(&ep["shard"]),
+                    ep["steps"]
+                );
+                for (k, v) in ep["values"].as_object().into_iter().flatten() {
+                    out += &format!(
+                        "    {k:<48} {:<16} {}\n",
+                        v["shape"].to_string(),
+                        v["first"]
+                    );
+                }
+            }
+        }
+        _ => {
+            out += &format!(
+                "{} (LeRobot {}, {} fps, robot {})\n  {} episodes, {} frames, {} tasks\n  features:\n",
+                s(&r["path"]), s(&r["codebase_version"]), r["fps"], s(&r["robot_type"]), r["episodes"], r["frames"], r["tasks"]
+            );
+            for f in r["features"].as_array().into_iter().flatten() {
+                out += &format!(
+                    "    {:<40} {:<8} {:<16} {}\n",
+                    s(&f["key"]),
+                    s(&f["dtype"]),
+                    f["shape"].to_string(),
+                    f["names"]
+                );
+            }
+            if let Some(ep) = r["first_episode"].as_object() {
+                out += &format!(
+                    "  first episode: {} frames, tasks {}\n",
+                    ep["length"], ep["tasks"]
+                );
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixtures() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures")
+    }
+
+    #[test]
+    fn inspect_shows_the_rlds_feature_tree_splits_and_first_episode() {
+        let r = inspect(&fixtures().join("rlds/fractal_like")).unwrap();
+        assert_eq!(
+            r["splits"][0],
+            json!({"name": "train", "episodes": 4, "shards": 2, "bytes": r["splits"][0]["bytes"]})
+        );
+        let keys: Vec<&str> = r["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f["key"].as_str().unwrap())
+            .collect();
+        assert!(keys.contains(&"steps/action/world_vector"));
+        let wv = r["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|f| f["key"] == "steps/action/terminate_episode")
+            .unwrap();
+        assert_eq!(wv["type"], "int32[3]");
+        let steps = r["first_episode"]["steps"].as_u64().unwrap() as usize;
+        assert_eq!(
+            r["first_episode"]["values"]["steps/action/world_vector"]["shape"],
+            json!([steps, 3])
+        );
+        let text = render(&r);
+        assert!(
+            text.contains("split train: 4 episodes in 2 shards"),
+            "{text}"
+        );
+        assert!(text.contains("image uint8[64,80,3] jpeg"), "{text}");
+    }
+
+    #[test]
+    fn inspect_shows_a_lerobot_dataset_from_info_json() {
+        let r = inspect(&fixtures().join("lerobot_v21")).unwrap();
+        assert_eq!(r["codebase_version"], "v2.1");
+        assert_eq!(r["episodes"], 3);
+        let text = render(&r);
+        assert!(text.contains("observation.images.front"), "{text}");
+        assert!(inspect(&fixtures())
+            .unwrap_err()
+            .to_string()
+            .contains("neither a TFDS dataset directory"));
+    }
+}

@@ -1,0 +1,556 @@
+//! The one generic mapper: a [`SourceManifest`] applied to an RLDS episode gives an [`Episode`]
+//! with `action` float32[14] and `mask.action` float32[14] in the unified space (SPEC section 4),
+//! `observation.state`, and `observation.images.<role>` cameras.
+//!
+//! Per arm 7 slots: translation delta xyz, rotation delta roll/pitch/yaw, gripper (1 = open);
+//! left arm 0..7, right arm 7..14; single-arm data use the right arm. Slots the manifest gives no
+//! source for are 0 with mask 0, and so is the last step of a delta computed from consecutive
+//! poses (there is no next pose).
+
+use std::collections::BTreeMap;
+
+use ingest::rlds::{decode_image, RldsEpisode, TfData};
+use lerobot::{Column, Episode, ImageStream, Values};
+
+use crate::manifest::{Arm, KeyRef, Slots, SourceManifest};
+
+/// The names of the 14 action slots, as written into `info.json`.
+pub const ACTION_NAMES: [&str; 14] = [
+    "left_x",
+    "left_y",
+    "left_z",
+    "left_roll",
+    "left_pitch",
+    "left_yaw",
+    "left_gripper",
+    "right_x",
+    "right_y",
+    "right_z",
+    "right_roll",
+    "right_pitch",
+    "right_yaw",
+    "right_gripper",
+];
+
+/// A mapping failure, naming the episode (shard, byte offset, index) and the reason.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{origin}: {reason}")]
+pub struct MapError {
+    pub origin: String,
+    pub reason: String,
+}
+
+/// Per-step rows of `width` values of a key, sliced as the reference says.
+fn rows(ep: &RldsEpisode, k: &KeyRef) -> Result<Vec<Vec<f64>>, String> {
+    let t = ep
+        .values
+        .get(&k.key)
+        .ok_or_else(|| format!("no feature '{}'", k.key))?;
+    let steps = t.shape.first().copied().unwrap_or(0);
+    if steps != ep.steps {
+        return Err(format!("'{}' is not a per-step feature", k.key));
+    }
+    let per: usize = t.shape[1..].iter().product::<usize>().max(1);
+    let get = |i: usize| -> f64 {
+        match &t.data {
+            TfData::F32(v) => v[i] as f64,
+            TfData::F64(v) => v[i],
+            TfData::I64(v) => v[i] as f64,
+            TfData::Bytes(_) => f64::NAN,
+        }
+    };
+    if matches!(t.data, TfData::Bytes(_)) {
+        return Err(format!("'{}' holds bytes, not numbers", k.key));
+    }
+    let end = k.end.unwrap_or(per);
+    if end > per || k.start >= end {
+        return Err(format!(
+            "'{}[{}:{end}]' is outside its {per} values",
+            k.key, k.start
+        ));
+    }
+    Ok((0..steps)
+        .map(|s| (k.start..end).map(|j| get(s * per + j)).collect())
+        .collect())
+}
+
+/// Rotation matrix of extrinsic x-y-z Euler angles (roll about x, then pitch about y, then yaw
+/// about z, fixed axes): R = Rz(yaw) Ry(pitch) Rx(roll).
+pub fn rpy_to_matrix(r: f64, p: f64, y: f64) -> [[f64; 3]; 3] {
+    let (sr, cr) = r.sin_cos();
+    let (sp, cp) = p.sin_cos();
+    let (sy, cy) = y.sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+/// Roll, pitch, yaw of a rotation matrix (the inverse of [`rpy_to_matrix`]), each in (-pi, pi].
+pub fn matrix_to_rpy(m: &[[f64; 3]; 3]) -> [f64; 3] {
+    let pitch = (-m[2][0]).clamp(-1.0, 1.0).asin();
+    let roll = m[2][1].atan2(m[2][2]);
+    let yaw = m[1][0].atan2(m[0][0]);
+    [wrap(roll), wrap(pitch), wrap(yaw)]
+}
+
+/// Wraps an angle into (-pi, pi].
+pub fn wrap(a: f64) -> f64 {
+    let pi = std::f64::consts::PI;
+    let mut w = (a + pi).rem_euclid(2.0 * pi) - pi;
+    if w <= -pi {
+        w += 2.0 * pi;
+    }
+    w
+}
+
+/// The relative rotation R_t^T R_{t+1} of two roll/pitch/yaw triples, as roll/pitch/yaw.
+pub fn relative_rpy(a: &[f64], b: &[f64]) -> [f64; 3] {
+    let ra = rpy_to_matrix(a[0], a[1], a[2]);
+    let rb = rpy_to_matrix(b[0], b[1], b[2]);
+    let mut m = [[0.0; 3]; 3];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = (0..3).map(|k| ra[k][i] * rb[k][j]).sum();
+        }
+    }
+    matrix_to_rpy(&m)
+}
+
+/// The rotation matrix of a quaternion (normalised first), given as x, y, z, w.
+pub fn quaternion_to_matrix(q: [f64; 4]) -> [[f64; 3]; 3] {
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let [x, y, z, w] = q.map(|v| v / n);
+    [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ]
+}
+
+/// The rotation from quaternion `a` to quaternion `b` in `a`'s frame, `R_a^T R_b`, as roll,
+/// pitch, yaw; `w_first` when stored w, x, y, z.
+pub fn relative_rpy_of_quaternions(a: &[f64], b: &[f64], w_first: bool) -> [f64; 3] {
+    let xyzw = |q: &[f64]| {
+        if w_first {
+            [q[1], q[2], q[3], q[0]]
+        } else {
+            [q[0], q[1], q[2], q[3]]
+        }
+    };
+    let (ra, rb) = (quaternion_to_matrix(xyzw(a)), quaternion_to_matrix(xyzw(b)));
+    let mut m = [[0.0; 3]; 3];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = (0..3).map(|k| ra[k][i] * rb[k][j]).sum();
+        }
+    }
+    matrix_to_rpy(&m)
+}
+
+/// OpenVLA's `binarize_gripper_actions`: > 0.95 open (1), < 0.05 closed (0); values in between
+/// take the next definite state; a trailing run of them keeps its values.
+pub fn binarize(g: &mut [f64]) {
+    let mut next: Option<f64> = None;
+    for v in g.iter_mut().rev() {
+        if *v > 0.95 {
+            *v = 1.0;
+            next = Some(1.0);
+        } else if *v < 0.05 {
+            *v = 0.0;
+            next = Some(0.0);
+        } else if let Some(n) = next {
+            *v = n;
+        }
+    }
+}
+
+/// OpenVLA's `rel2abs_gripper_actions`: relative commands (+1 close, -1 open, |x| <= 0.1 no
+/// change) to absolute (1 open, 0 closed); the state before the first command is its opposite.
+pub fn rel2abs(g: &mut [f64]) {
+    let cmd: Vec<f64> = g
+        .iter()
+        .map(|&a| {
+            if a < -0.1 {
+                1.0
+            } else if a > 0.1 {
+                -1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let first = cmd.iter().copied().find(|&c| c != 0.0).unwrap_or(-1.0);
+    let mut carry = -first;
+    for (v, c) in g.iter_mut().zip(cmd) {
+        if c != 0.0 {
+            carry = c;
+        }
+        *v = carry / 2.0 + 0.5;
+    }
+}
+
+fn apply_gripper_ops(g: &mut [f64], ops: &[String]) {
+    for op in ops {
+        match op.as_str() {
+            "invert" => g.iter_mut().for_each(|v| *v = 1.0 - *v),
+            "clip01" => g.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0)),
+            "binarize" => binarize(g),
+            "rel2abs" => rel2abs(g),
+            _ => unreachable!("ops are checked when the manifest loads"),
+        }
+    }
+}
+
+/// Values and per-step validity of one slot group.
+fn slot_values(ep: &RldsEpisode, s: &Slots) -> Result<(Vec<Vec<f64>>, Vec<bool>), String> {
+    let n = ep.steps;
+    match s {
+        Slots::Direct(k) => Ok((rows(ep, k)?, vec![true; n])),
+        Slots::DeltaOf(k) => {
+            let r = rows(ep, k)?;
+            let mut out = vec![vec![0.0; r.first().map_or(0, Vec::len)]; n];
+            let mut valid = vec![false; n];
+            for t in 0..n.saturating_sub(1) {
+                out[t] = r[t + 1].iter().zip(&r[t]).map(|(b, a)| b - a).collect();
+                valid[t] = true;
+            }
+            Ok((out, valid))
+        }
+        Slots::RpyOfQuaternion(k, w_first) => {
+            let r = rows(ep, k)?;
+            let out = r
+                .iter()
+                .map(|q| {
+                    let q = if *w_first {
+                        [q[1], q[2], q[3], q[0]]
+                    } else {
+                        [q[0], q[1], q[2], q[3]]
+                    };
+                    matrix_to_rpy(&quaternion_to_matrix(q)).to_vec()
+                })
+                .collect();
+            Ok((out, vec![true; n]))
+        }
+        Slots::RelativeRotationOf(k) | Slots::RelativeRotationOfQuaternion(k, _) => {
+            let r = rows(ep, k)?;
+            let mut out = vec![vec![0.0; 3]; n];
+            let mut valid = vec![false; n];
+            for t in 0..n.saturating_sub(1) {
+                out[t] = match s {
+                    Slots::RelativeRotationOfQuaternion(_, w_first) => {
+                        relative_rpy_of_quaternions(&r[t], &r[t + 1], *w_first).to_vec()
+                    }
+                    _ => relative_rpy(&r[t], &r[t + 1]).to_vec(),
+                };
+                valid[t] = true;
+            }
+            Ok((out, valid))
+        }
+    }
+}
+
+fn map_arm(
+    ep: &RldsEpisode,
+    arm: &Arm,
+    offset: usize,
+    action: &mut [f32],
+    mask: &mut [f32],
+) -> Result<(), String> {
+    let groups: [(&Option<Slots>, usize); 3] =
+        [(&arm.translation, 0), (&arm.rotation, 3), (&arm.gripper, 6)];
+    for (slots, at) in groups {
+        let Some(s) = slots else { continue };
+        let (mut values, valid) = slot_values(ep, s)?;
+        if at == 6 {
+            let mut g: Vec<f64> = values.iter().map(|r| r[0]).collect();
+            apply_gripper_ops(&mut g, &arm.gripper_ops);
+            values = g.into_iter().map(|v| vec![v]).collect();
+        }
+        for (t, (row, ok)) in values.iter().zip(&valid).enumerate() {
+            if !ok {
+                continue;
+            }
+            for (j, v) in row.iter().enumerate() {
+                action[t * 14 + offset + at + j] = *v as f32;
+                mask[t * 14 + offset + at + j] = 1.0;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Applies a manifest to one RLDS episode.
+pub fn map_rlds_episode(m: &SourceManifest, ep: &RldsEpisode) -> Result<Episode, MapError> {
+    map_episode(m, ep, &BTreeMap::new())
+}
+
+/// Applies a manifest to one episode in the mapper's form; cameras whose key is in `decoded`
+/// come already decoded (LeRobot sources), the others are decoded from their image bytes.
+pub fn map_episode(
+    m: &SourceManifest,
+    ep: &RldsEpisode,
+    decoded: &BTreeMap<String, ImageStream>,
+) -> Result<Episode, MapError> {
+    let origin = format!(
+        "{}: byte {} (episode {} of the shard)",
+        ep.shard.display(),
+        ep.offset,
+        ep.index_in_shard
+    );
+    let fail = |reason: String| MapError {
+        origin: origin.clone(),
+        reason,
+    };
+    let n = ep.steps;
+    if n <= m.drop_first {
+        return Err(fail(format!(
+            "{n} steps, nothing left after dropping the first {}",
+            m.drop_first
+        )));
+    }
+    let keep = m.drop_first..n;
+    let len = keep.len();
+
+    let mut action = vec![0f32; n * 14];
+    let mut mask = vec![0f32; n * 14];
+    for (i, arm) in m.arms.iter().enumerate() {
+        if let Some(arm) = arm {
+            map_arm(ep, arm, i * 7, &mut action, &mut mask).map_err(fail)?;
+        }
+    }
+    let tasks_per_step: Vec<String> = match &m.language {
+        None => vec![String::new(); n],
+        Some((k, codepoints)) => {
+            let t = ep
+                .values
+                .get(&k.key)
+                .ok_or_else(|| fail(format!("no feature '{}'", k.key)))?;
+            let strings: Vec<String> = match (&t.data, codepoints) {
+                // Parquet strings are UTF-8: an instruction that is not is refused, never mended.
+                (TfData::Bytes(b), false) => b
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| {
+                        String::from_utf8(s.clone()).map_err(|e| {
+                            let at = e.utf8_error().valid_up_to();
+                            let bad = &s[at..s.len().min(at + 4)];
+                            fail(format!(
+                                "'{}' step {i}: the instruction is not UTF-8 (bytes {bad:02x?} at byte {at})",
+                                k.key
+                            ))
+                        })
+                    })
+                    .collect::<Result<_, _>>()?,
+                (TfData::I64(cp), true) => {
+                    let per: usize = t
+                        .shape
+                        .iter()
+                        .skip(usize::from(t.shape.first() == Some(&n)))
+                        .product::<usize>()
+                        .max(1);
+                    cp.chunks(per)
+                        .map(|c| {
+                            c.iter()
+                                .take_while(|&&x| x != 0)
+                                .filter_map(|&x| char::from_u32(x as u32))
+                                .collect()
+                        })
+                        .collect()
+                }
+                _ => return Err(fail(format!("language key '{}' has the wrong type", k.key))),
+            };
+            match strings.len() {
+                1 => vec![strings[0].clone(); n],
+                l if l == n => strings,
+                l => return Err(fail(format!("{l} instructions for {n} steps"))),
+            }
+        }
+    };
+    let mut out = Episode {
+        origin: origin.clone(),
+        length: len,
+        ..Episode::default()
+    };
+    for s in &tasks_per_step[keep.clone()] {
+        let idx = match out.tasks.iter().position(|t| t == s) {
+            Some(i) => i,
+            None => {
+                out.tasks.push(s.clone());
+                out.tasks.len() - 1
+            }
+        };
+        out.frame_tasks.push(idx as u32);
+    }
+    let slice14 = |v: &[f32]| v[keep.start * 14..keep.end * 14].to_vec();
+    out.numeric
+        .insert("action".into(), Column::f32(14, slice14(&action)));
+    out.numeric.insert(
+        "mask.action".into(),
+        Column::new(vec![14], Values::F32(slice14(&mask))),
+    );
+    if !m.state.is_empty() {
+        let parts: Vec<Vec<Vec<f64>>> = m
+            .state
+            .iter()
+            .map(|k| rows(ep, k))
+            .collect::<Result<_, _>>()
+            .map_err(fail)?;
+        let width: usize = parts.iter().map(|p| p.first().map_or(0, Vec::len)).sum();
+        let mut state = Vec::with_capacity(len * width);
+        for t in keep.clone() {
+            for p in &parts {
+                state.extend(p[t].iter().map(|&v| v as f32));
+            }
+        }
+        out.numeric
+            .insert("observation.state".into(), Column::f32(width, state));
+    }
+    for (role, k) in &m.cameras {
+        if let Some(cam) = decoded.get(&k.key) {
+            if cam.frames() != n {
+                return Err(fail(format!(
+                    "camera '{}' has {} frames for {n} steps",
+                    k.key,
+                    cam.frames()
+                )));
+            }
+            let mut c = ImageStream::new(cam.height, cam.width);
+            c.pixels = cam.pixels[keep.start * cam.frame_bytes()..].to_vec();
+            out.images.insert(format!("observation.images.{role}"), c);
+            continue;
+        }
+        let t = ep
+            .values
+            .get(&k.key)
+            .ok_or_else(|| fail(format!("no feature '{}'", k.key)))?;
+        let TfData::Bytes(images) = &t.data else {
+            return Err(fail(format!("camera '{}' holds no images", k.key)));
+        };
+        let mut cam: Option<ImageStream> = None;
+        for (s, bytes) in images.iter().enumerate().skip(keep.start) {
+            let (h, w, px) = decode_image(bytes)
+                .map_err(|e| fail(format!("camera '{}' step {s}: {e}", k.key)))?;
+            let c = cam.get_or_insert_with(|| ImageStream::new(h, w));
+            if (c.height, c.width) != (h, w) {
+                return Err(fail(format!(
+                    "camera '{}' step {s} is {h}x{w}, earlier steps {}x{}",
+                    k.key, c.height, c.width
+                )));
+            }
+            c.push_frame(&px);
+        }
+        out.images.insert(
+            format!("observation.images.{role}"),
+            cam.unwrap_or_else(|| ImageStream::new(0, 0)),
+        );
+    }
+    out.check().map_err(|e| fail(e.reason))?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binarize_relabels_intermediates_with_the_next_definite_state() {
+        let mut g = vec![1.0, 0.5, 0.3, 0.0, 0.02, 0.6, 0.97, 0.5];
+        binarize(&mut g);
+        assert_eq!(g, vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.5]);
+    }
+
+    #[test]
+    fn rel2abs_carries_commands_and_starts_opposite_the_first() {
+        // RT-1: +1 closes, -1 opens. First command is close, so it starts open.
+        let mut g = vec![0.0, 0.0, 1.0, 0.0, -1.0, 0.05, 1.0];
+        rel2abs(&mut g);
+        assert_eq!(g, vec![1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0]);
+        let mut none = vec![0.0, 0.0];
+        rel2abs(&mut none);
+        assert_eq!(none, vec![1.0, 1.0], "no command: open");
+    }
+
+    /// Quaternions of the same rotations give the same relative rotation as the Euler path, in
+    /// either storage order; a quaternion and its negation are the same rotation.
+    #[test]
+    fn relative_rotation_of_quaternions_matches_the_euler_form() {
+        // q = qz(yaw) qy(pitch) qx(roll), x y z w.
+        let quat = |r: f64, p: f64, y: f64| {
+            let (cr, sr) = ((r / 2.0).cos(), (r / 2.0).sin());
+            let (cp, sp) = ((p / 2.0).cos(), (p / 2.0).sin());
+            let (cy, sy) = ((y / 2.0).cos(), (y / 2.0).sin());
+            [
+                cy * cp * sr - sy * sp * cr,
+                cy * sp * cr + sy * cp * sr,
+                sy * cp * cr - cy * sp * sr,
+                cy * cp * cr + sy * sp * sr,
+            ]
+        };
+        let (a, b) = ([3.1, -0.2, 0.4], [-3.05, -0.15, 0.5]);
+        let want = relative_rpy(&a, &b);
+        let (qa, qb) = (quat(a[0], a[1], a[2]), quat(b[0], b[1], b[2]));
+        let got = relative_rpy_of_quaternions(&qa, &qb, false);
+        let neg: Vec<f64> = qb.iter().map(|v| -v).collect();
+        let got_neg = relative_rpy_of_quaternions(&qa, &neg, false);
+        let wf = |q: [f64; 4]| [q[3], q[0], q[1], q[2]];
+        let got_w = relative_rpy_of_quaternions(&wf(qa), &wf(qb), true);
+        for i in 0..3 {
+            assert!((got[i] - want[i]).abs() < 1e-12, "{got:?} {want:?}");
+            assert!((got_neg[i] - want[i]).abs() < 1e-12);
+            assert!((got_w[i] - want[i]).abs() < 1e-12);
+        }
+        assert!(
+            want[0].abs() < 0.2,
+            "a small roll step across +-pi: {want:?}"
+        );
+    }
+
+    #[test]
+    fn relative_rotation_is_not_euler_subtraction() {
+        // Yaw from 179 to -179 degrees is a +2 degree turn, not -358.
+        let d = std::f64::consts::PI / 180.0;
+        let r = relative_rpy(&[0.0, 0.0, 179.0 * d], &[0.0, 0.0, -179.0 * d]);
+        assert!(
+            (r[2] - 2.0 * d).abs() < 1e-12 && r[0].abs() < 1e-12 && r[1].abs() < 1e-12,
+            "{r:?}"
+        );
+        // With roll, a pure pitch change of the world frame is not a pure pitch delta.
+        let a = [90.0 * d, 0.0, 0.0];
+        let b = [90.0 * d, 10.0 * d, 0.0];
+        let r = relative_rpy(&a, &b);
+        let back = rpy_to_matrix(b[0], b[1], b[2]);
+        let ra = rpy_to_matrix(a[0], a[1], a[2]);
+        let rr = rpy_to_matrix(r[0], r[1], r[2]);
+        for i in 0..3 {
+            for j in 0..3 {
+                let composed: f64 = (0..3).map(|k| ra[i][k] * rr[k][j]).sum();
+                assert!(
+                    (composed - back[i][j]).abs() < 1e-12,
+                    "R_a * R_rel must equal R_b"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn wrap_keeps_angles_in_minus_pi_exclusive_to_pi_inclusive() {
+        let pi = std::f64::consts::PI;
+        assert_eq!(wrap(pi), pi);
+        assert!((wrap(-pi) - pi).abs() < 1e-15);
+        assert!((wrap(3.0 * pi / 2.0) + pi / 2.0).abs() < 1e-12);
+    }
+}

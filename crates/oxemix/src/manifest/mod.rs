@@ -1,0 +1,735 @@
+//! The manifests and the 14-D mapping: what a source dataset is and how its episodes become
+//! LeRobot episodes in the unified action space.
+//!
+//! - here: source manifests, one declarative TOML file per source dataset saying which keys hold
+//!   the cameras, state, language and action, and which named operations turn the action into
+//!   the unified 14-D space (`docs/MANIFESTS.md`; every error names the manifest file and line);
+//! - [`mixture`]: mixture manifests (which datasets, where, with which weights);
+//! - [`mapping`]: the one generic mapper, a manifest applied to a source's episode;
+//! - [`lerobot_source`], [`mcap_source`]: the adapters that give LeRobot and MCAP sources the
+//!   mapper's form (RLDS needs none); [`inspect`]: what a source holds, for a manifest's author.
+//!
+//! Reads source files only, through `ingest` and `lerobot`; writes nothing; imports no other
+//! stage of this crate.
+
+pub mod inspect;
+pub mod lerobot_source;
+pub mod mapping;
+pub mod mcap_source;
+pub mod mixture;
+
+use std::path::{Path, PathBuf};
+
+use ingest::rlds::tfds::{Leaf, TfdsFeature};
+use serde::Deserialize;
+use toml::Spanned;
+use video::FrameRate;
+
+/// A manifest problem, naming the file and the line.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}:{line}: {reason}", .path.display())]
+pub struct ManifestError {
+    pub path: PathBuf,
+    pub line: usize,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSection {
+    pub name: String,
+    pub source: Spanned<String>,
+    /// Frames per second: a whole number, or a decimal such as 3.75 (kept as an exact fraction).
+    pub fps: Spanned<f64>,
+    pub robot_type: Option<String>,
+    /// `physical` (metres/radians per step), `joint` or `unitless`: only physical actions get
+    /// the natural-language description.
+    pub units: Spanned<String>,
+    /// The OpenVLA/Octo transform this manifest reproduces.
+    pub reproduces: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LanguageSection {
+    pub key: Spanned<String>,
+    /// The key holds Unicode code points (int32, NUL-padded), as language_table's does.
+    #[serde(default)]
+    pub codepoints: bool,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct StateSection {
+    pub keys: Vec<Spanned<String>>,
+    #[serde(default)]
+    pub names: Option<Spanned<Vec<String>>>,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeSection {
+    /// Steps dropped at the start (Bridge OXE's all-zero first action).
+    #[serde(default)]
+    pub drop_first: usize,
+    /// MCAP sources: frames are this topic's messages (DROID's layout, where every timestep's
+    /// messages share one log time) instead of a fixed grid at `fps`.
+    #[serde(default)]
+    pub clock: Option<Spanned<String>>,
+    /// MCAP sources: a topic whose messages (any type) start episodes; a recording holds one
+    /// episode per marker, from it to the next (the last to the end of the file).
+    #[serde(default)]
+    pub marker: Option<Spanned<String>>,
+}
+
+/// Where a group of action slots comes from.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum SlotSource {
+    /// `"KEY[a:b]"`: the values as stored.
+    Direct(String),
+    Derived(Derived),
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Derived {
+    /// Per-step difference of consecutive values: `x[t+1] - x[t]` (the last step is masked).
+    pub delta_of: Option<String>,
+    /// Relative rotation `R_t^T R_{t+1}` of consecutive Euler angles (roll, pitch, yaw; extrinsic
+    /// xyz), as roll/pitch/yaw wrapped to (-pi, pi] (the last step is masked).
+    pub relative_rotation_of: Option<String>,
+    /// The same of consecutive unit quaternions (4 values, in `quaternion_order`).
+    pub relative_rotation_of_quaternion: Option<String>,
+    /// A quaternion per step (4 values) as its own roll/pitch/yaw (OpenVLA's
+    /// `tft.euler.from_quaternion` of an absolute orientation target); every step is valid.
+    pub rpy_of_quaternion: Option<String>,
+    /// `xyzw` (the default: scipy, ROS, robosuite) or `wxyz` (MuJoCo, Eigen's coefficients order
+    /// aside).
+    pub quaternion_order: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSection {
+    pub translation: Option<Spanned<SlotSource>>,
+    pub rotation: Option<Spanned<SlotSource>>,
+    pub gripper: Option<Spanned<SlotSource>>,
+    /// Operations on the gripper, in order: invert, clip01, binarize, rel2abs.
+    #[serde(default)]
+    pub gripper_ops: Vec<Spanned<String>>,
+}
+
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ArmsSection {
+    pub left: Option<ArmSection>,
+    pub right: Option<ArmSection>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ManifestFile {
+    dataset: DatasetSection,
+    language: Option<LanguageSection>,
+    #[serde(default)]
+    cameras: std::collections::BTreeMap<String, Spanned<String>>,
+    #[serde(default)]
+    state: StateSection,
+    #[serde(default)]
+    episode: EpisodeSection,
+    arm: ArmsSection,
+}
+
+/// The camera roles oxemix knows (SPEC section 3).
+pub const CAMERA_ROLES: [&str; 5] = ["primary", "secondary", "wrist", "wrist_left", "wrist_right"];
+/// The gripper operations (OpenVLA's data_utils.py names).
+pub const GRIPPER_OPS: [&str; 4] = ["invert", "clip01", "binarize", "rel2abs"];
+
+/// A parsed key reference `KEY[a:b]`, `KEY[i]` or `KEY`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyRef {
+    pub key: String,
+    pub start: usize,
+    /// `None`: to the end of the value.
+    pub end: Option<usize>,
+    pub line: usize,
+}
+
+impl KeyRef {
+    pub fn width(&self, leaf_width: usize) -> usize {
+        self.end.unwrap_or(leaf_width).saturating_sub(self.start)
+    }
+}
+
+/// How one group of slots (3 translation, 3 rotation or 1 gripper) is filled.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Slots {
+    Direct(KeyRef),
+    DeltaOf(KeyRef),
+    RelativeRotationOf(KeyRef),
+    /// Consecutive quaternions; `true` when stored w first (wxyz).
+    RelativeRotationOfQuaternion(KeyRef, bool),
+    /// Each step's quaternion as roll/pitch/yaw; `true` when stored w first.
+    RpyOfQuaternion(KeyRef, bool),
+}
+
+impl Slots {
+    pub fn key(&self) -> &KeyRef {
+        match self {
+            Slots::Direct(k)
+            | Slots::DeltaOf(k)
+            | Slots::RelativeRotationOf(k)
+            | Slots::RelativeRotationOfQuaternion(k, _)
+            | Slots::RpyOfQuaternion(k, _) => k,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Arm {
+    pub translation: Option<Slots>,
+    pub rotation: Option<Slots>,
+    pub gripper: Option<Slots>,
+    pub gripper_ops: Vec<String>,
+}
+
+/// What a source manifest reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SourceKind {
+    /// A TFDS/RLDS version directory (features.json, dataset_info.json, TFRecord shards).
+    Rlds,
+    /// A LeRobot v2.1 or v3.0 dataset; keys are its feature names, plus `task`.
+    LeRobot,
+    /// A directory of ROS 2 MCAP recordings, one episode each; keys are topic fields.
+    Mcap,
+}
+
+/// A checked source manifest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceManifest {
+    pub path: PathBuf,
+    pub name: String,
+    pub source: SourceKind,
+    pub fps: FrameRate,
+    pub robot_type: Option<String>,
+    pub physical_units: bool,
+    pub reproduces: String,
+    pub language: Option<(KeyRef, bool)>,
+    /// (role, key) in role order.
+    pub cameras: Vec<(String, KeyRef)>,
+    pub state: Vec<KeyRef>,
+    pub state_names: Option<Vec<String>>,
+    pub drop_first: usize,
+    /// MCAP sources: the topic whose messages are the frames (none: a grid at `fps`).
+    pub clock: Option<String>,
+    /// MCAP sources: the topic whose messages start episodes (none: an episode per file).
+    pub marker: Option<String>,
+    /// Index 0: left arm (slots 0..7), 1: right arm (slots 7..14).
+    pub arms: [Option<Arm>; 2],
+}
+
+pub(crate) fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
+}
+
+impl SourceManifest {
+    /// Every key the manifest reads: cameras, language, state and the arms' slots. A source
+    /// reader decodes these and nothing else.
+    pub fn key_refs(&self) -> Vec<&KeyRef> {
+        let mut out: Vec<&KeyRef> = self.cameras.iter().map(|(_, k)| k).collect();
+        out.extend(self.language.iter().map(|(k, _)| k));
+        out.extend(&self.state);
+        for arm in self.arms.iter().flatten() {
+            for s in [&arm.translation, &arm.rotation, &arm.gripper]
+                .into_iter()
+                .flatten()
+            {
+                out.push(s.key());
+            }
+        }
+        out
+    }
+
+    pub fn load(path: &Path) -> Result<SourceManifest, ManifestError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ManifestError {
+            path: path.to_path_buf(),
+            line: 0,
+            reason: e.to_string(),
+        })?;
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> Result<SourceManifest, ManifestError> {
+        let err = |line: usize, reason: String| ManifestError {
+            path: path.to_path_buf(),
+            line,
+            reason,
+        };
+        if let Some(at) = text.lines().position(|l| l.trim() == "[mixture]") {
+            return Err(err(
+                at + 1,
+                "this is a mixture manifest (it names datasets); use it with `oxemix build \
+                 --manifest`, and give `convert` a source manifest"
+                    .into(),
+            ));
+        }
+        let file: ManifestFile = toml::from_str(text).map_err(|e| {
+            let line = e.span().map(|s| line_of(text, s.start)).unwrap_or(0);
+            err(line, e.message().to_string())
+        })?;
+        let line = |s: &std::ops::Range<usize>| line_of(text, s.start);
+        let keyref = |s: &Spanned<String>| -> Result<KeyRef, ManifestError> {
+            parse_keyref(s.get_ref(), line(&s.span())).map_err(|r| err(line(&s.span()), r))
+        };
+        let d = &file.dataset;
+        let fps = FrameRate::from_f64(*d.fps.get_ref()).ok_or_else(|| {
+            err(
+                line(&d.fps.span()),
+                format!("fps {} is not {}", d.fps.get_ref(), video::NOT_A_RATE),
+            )
+        })?;
+        let source = match d.source.get_ref().as_str() {
+            "rlds" => SourceKind::Rlds,
+            "lerobot" => SourceKind::LeRobot,
+            "mcap" => SourceKind::Mcap,
+            other => {
+                return Err(err(
+                    line(&d.source.span()),
+                    format!("unknown source '{other}' (expected rlds, lerobot or mcap)"),
+                ))
+            }
+        };
+        let mcap_only = |v: &Option<Spanned<String>>, what: &str| match v {
+            Some(c) if source != SourceKind::Mcap => Err(err(
+                line(&c.span()),
+                format!("episode.{what} is for MCAP sources (source = \"mcap\")"),
+            )),
+            Some(c) => Ok(Some(c.get_ref().clone())),
+            None => Ok(None),
+        };
+        let physical_units = match d.units.get_ref().as_str() {
+            "physical" => true,
+            "joint" | "unitless" => false,
+            other => {
+                return Err(err(
+                    line(&d.units.span()),
+                    format!("unknown units '{other}' (physical, joint or unitless)"),
+                ))
+            }
+        };
+        let mut cameras = Vec::new();
+        for (role, key) in &file.cameras {
+            if !CAMERA_ROLES.contains(&role.as_str()) {
+                return Err(err(
+                    line(&key.span()),
+                    format!("unknown camera role '{role}' (expected one of {CAMERA_ROLES:?})"),
+                ));
+            }
+            cameras.push((role.clone(), keyref(key)?));
+        }
+        cameras.sort_by_key(|(r, _)| CAMERA_ROLES.iter().position(|x| x == r));
+        let slots = |s: &Option<Spanned<SlotSource>>| -> Result<Option<Slots>, ManifestError> {
+            let Some(s) = s else { return Ok(None) };
+            let l = line(&s.span());
+            let key = |k: &str| parse_keyref(k, l).map_err(|r| err(l, r));
+            Ok(Some(match s.get_ref() {
+                SlotSource::Direct(k) => Slots::Direct(key(k)?),
+                SlotSource::Derived(d) => {
+                    let order_w_first = match d.quaternion_order.as_deref() {
+                        None | Some("xyzw") => false,
+                        Some("wxyz") => true,
+                        Some(o) => {
+                            return Err(err(
+                                l,
+                                format!("unknown quaternion_order '{o}' (xyzw or wxyz)"),
+                            ))
+                        }
+                    };
+                    let plain = d.quaternion_order.is_none();
+                    match (
+                        &d.delta_of,
+                        &d.relative_rotation_of,
+                        &d.relative_rotation_of_quaternion,
+                        &d.rpy_of_quaternion,
+                    ) {
+                        (Some(k), None, None, None) if plain => Slots::DeltaOf(key(k)?),
+                        (None, Some(k), None, None) if plain => Slots::RelativeRotationOf(key(k)?),
+                        (None, None, Some(k), None) => {
+                            Slots::RelativeRotationOfQuaternion(key(k)?, order_w_first)
+                        }
+                        (None, None, None, Some(k)) => Slots::RpyOfQuaternion(key(k)?, order_w_first),
+                        _ => return Err(err(
+                            l,
+                            "a derived slot needs exactly one of delta_of, relative_rotation_of, relative_rotation_of_quaternion, rpy_of_quaternion (quaternion_order only with the last two)".into(),
+                        )),
+                    }
+                }
+            }))
+        };
+        let arm = |a: &Option<ArmSection>| -> Result<Option<Arm>, ManifestError> {
+            let Some(a) = a else { return Ok(None) };
+            for op in &a.gripper_ops {
+                if !GRIPPER_OPS.contains(&op.get_ref().as_str()) {
+                    return Err(err(
+                        line(&op.span()),
+                        format!(
+                            "unknown gripper op '{}' (expected one of {GRIPPER_OPS:?})",
+                            op.get_ref()
+                        ),
+                    ));
+                }
+            }
+            Ok(Some(Arm {
+                translation: slots(&a.translation)?,
+                rotation: slots(&a.rotation)?,
+                gripper: slots(&a.gripper)?,
+                gripper_ops: a.gripper_ops.iter().map(|o| o.get_ref().clone()).collect(),
+            }))
+        };
+        let arms = [arm(&file.arm.left)?, arm(&file.arm.right)?];
+        if arms.iter().all(Option::is_none) {
+            return Err(err(
+                0,
+                "the manifest maps no arm ([arm.right] for single-arm data)".into(),
+            ));
+        }
+        Ok(SourceManifest {
+            path: path.to_path_buf(),
+            name: d.name.clone(),
+            source,
+            fps,
+            robot_type: d.robot_type.clone(),
+            physical_units,
+            reproduces: d.reproduces.clone(),
+            language: match &file.language {
+                Some(l) => Some((keyref(&l.key)?, l.codepoints)),
+                None => None,
+            },
+            cameras,
+            state: file
+                .state
+                .keys
+                .iter()
+                .map(keyref)
+                .collect::<Result<_, _>>()?,
+            state_names: file.state.names.as_ref().map(|n| n.get_ref().clone()),
+            drop_first: file.episode.drop_first,
+            clock: mcap_only(&file.episode.clock, "clock")?,
+            marker: mcap_only(&file.episode.marker, "marker")?,
+            arms,
+        })
+    }
+
+    /// Checks every key against a dataset's feature tree: it exists, is per step, has the width
+    /// its use needs (3 for translation and rotation, 1 for a gripper), cameras are images, the
+    /// state names match the state's width.
+    pub fn check_against(&self, leaves: &[Leaf]) -> Result<(), ManifestError> {
+        let err = |line: usize, reason: String| ManifestError {
+            path: self.path.clone(),
+            line,
+            reason,
+        };
+        let find = |k: &KeyRef| -> Result<&Leaf, ManifestError> {
+            leaves.iter().find(|l| l.key == k.key).ok_or_else(|| {
+                err(
+                    k.line,
+                    format!("key '{}' is not in the dataset's features.json", k.key),
+                )
+            })
+        };
+        let width_of = |k: &KeyRef, leaf: &Leaf| -> Result<usize, ManifestError> {
+            let w: usize = leaf
+                .shape()
+                .iter()
+                .map(|d| d.unwrap_or(0))
+                .product::<usize>()
+                .max(usize::from(leaf.shape().is_empty()));
+            let end = k.end.unwrap_or(w);
+            if k.start >= end || end > w {
+                return Err(err(
+                    k.line,
+                    format!(
+                        "'{}[{}:{}]' is outside its {} values",
+                        k.key, k.start, end, w
+                    ),
+                ));
+            }
+            Ok(end - k.start)
+        };
+        for (role, k) in &self.cameras {
+            let leaf = find(k)?;
+            if !matches!(leaf.feature, TfdsFeature::Image { .. }) || !leaf.per_step {
+                return Err(err(
+                    k.line,
+                    format!(
+                        "camera '{role}': '{}' is not a per-step image ({})",
+                        k.key,
+                        leaf.describe()
+                    ),
+                ));
+            }
+        }
+        if let Some((k, codepoints)) = &self.language {
+            let leaf = find(k)?;
+            let ok = if *codepoints {
+                matches!(leaf.feature, TfdsFeature::Tensor { .. })
+            } else {
+                matches!(leaf.feature, TfdsFeature::Text)
+            };
+            if !ok {
+                return Err(err(
+                    k.line,
+                    format!("language key '{}' is {}", k.key, leaf.describe()),
+                ));
+            }
+        }
+        let mut state_width = 0;
+        for k in &self.state {
+            let leaf = find(k)?;
+            if !leaf.per_step || !matches!(leaf.feature, TfdsFeature::Tensor { .. }) {
+                return Err(err(
+                    k.line,
+                    format!("state key '{}' is not a per-step tensor", k.key),
+                ));
+            }
+            state_width += width_of(k, leaf)?;
+        }
+        if let Some(names) = &self.state_names {
+            if names.len() != state_width {
+                return Err(err(
+                    0,
+                    format!(
+                        "{} state names for a state of width {state_width}",
+                        names.len()
+                    ),
+                ));
+            }
+        }
+        for arm in self.arms.iter().flatten() {
+            for (what, slots, need) in [
+                ("translation", &arm.translation, 3),
+                ("rotation", &arm.rotation, 3),
+                ("gripper", &arm.gripper, 1),
+            ] {
+                let Some(s) = slots else { continue };
+                let k = s.key();
+                let leaf = find(k)?;
+                if !leaf.per_step || !matches!(leaf.feature, TfdsFeature::Tensor { .. }) {
+                    return Err(err(
+                        k.line,
+                        format!("{what}: '{}' is not a per-step tensor", k.key),
+                    ));
+                }
+                let w = width_of(k, leaf)?;
+                let need = if matches!(
+                    s,
+                    Slots::RelativeRotationOfQuaternion(..) | Slots::RpyOfQuaternion(..)
+                ) {
+                    4
+                } else {
+                    need
+                };
+                // A planar translation (x, y; language_table) leaves z masked.
+                let planar = what == "translation" && w == 2;
+                if w != need && !planar {
+                    return Err(err(
+                        k.line,
+                        format!("{what} takes {need} values, '{}' gives {w}", k.key),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn parse_keyref(s: &str, line: usize) -> Result<KeyRef, String> {
+    let Some(open) = s.find('[') else {
+        return Ok(KeyRef {
+            key: s.to_string(),
+            start: 0,
+            end: None,
+            line,
+        });
+    };
+    let inner = s[open + 1..]
+        .strip_suffix(']')
+        .ok_or_else(|| format!("'{s}': a slice ends with ']'"))?;
+    let num = |x: &str| {
+        x.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("'{s}': '{x}' is not an index"))
+    };
+    let (start, end) = match inner.split_once(':') {
+        Some((a, b)) => (num(a)?, Some(num(b)?)),
+        None => {
+            let i = num(inner)?;
+            (i, Some(i + 1))
+        }
+    };
+    Ok(KeyRef {
+        key: s[..open].to_string(),
+        start,
+        end,
+        line,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+[dataset]
+name = "x"
+source = "rlds"
+fps = 5
+units = "physical"
+reproduces = "test"
+
+[cameras]
+primary = "steps/observation/image"
+
+[arm.right]
+translation = "steps/action[0:3]"
+gripper = "steps/action[6]"
+gripper_ops = ["binarize"]
+"#;
+
+    #[test]
+    fn key_references_parse_slices_and_indices() {
+        assert_eq!(
+            parse_keyref("steps/action[3:6]", 4).unwrap(),
+            KeyRef {
+                key: "steps/action".into(),
+                start: 3,
+                end: Some(6),
+                line: 4
+            }
+        );
+        assert_eq!(parse_keyref("steps/action[6]", 1).unwrap().end, Some(7));
+        assert_eq!(parse_keyref("steps/a", 1).unwrap().end, None);
+        assert!(parse_keyref("steps/a[x:2]", 1)
+            .unwrap_err()
+            .contains("'x' is not an index"));
+    }
+
+    #[test]
+    fn a_planar_translation_and_a_quaternion_rotation_fit_their_widths() {
+        use ingest::rlds::tfds::{TensorEncoding, TfDtype};
+        let tensor = |key: &str, n: usize| Leaf {
+            key: key.into(),
+            per_step: true,
+            feature: TfdsFeature::Tensor {
+                shape: vec![Some(n)],
+                dtype: TfDtype::Float32,
+                encoding: TensorEncoding::None,
+            },
+        };
+        let image = Leaf {
+            key: "steps/observation/image".into(),
+            per_step: true,
+            feature: TfdsFeature::Image {
+                shape: vec![Some(8), Some(8), Some(3)],
+                dtype: TfDtype::Uint8,
+                format: None,
+            },
+        };
+        let leaves = vec![image, tensor("steps/action", 8)];
+        let text = GOOD
+            .replace("steps/action[0:3]", "steps/action[0:2]")
+            .replace(
+                "gripper = ",
+                "rotation = { rpy_of_quaternion = \"steps/action[2:6]\", quaternion_order = \"wxyz\" }\ngripper = ",
+            );
+        let m = SourceManifest::parse(Path::new("m.toml"), &text).unwrap();
+        assert_eq!(
+            m.arms[1].as_ref().unwrap().rotation,
+            Some(Slots::RpyOfQuaternion(
+                KeyRef {
+                    key: "steps/action".into(),
+                    start: 2,
+                    end: Some(6),
+                    line: 14
+                },
+                true
+            ))
+        );
+        m.check_against(&leaves).unwrap();
+        // One value is not a translation; three are not a quaternion.
+        let one =
+            SourceManifest::parse(Path::new("m.toml"), &text.replace("[0:2]", "[0:1]")).unwrap();
+        assert!(one
+            .check_against(&leaves)
+            .unwrap_err()
+            .reason
+            .contains("translation takes 3"));
+        let three =
+            SourceManifest::parse(Path::new("m.toml"), &text.replace("[2:6]", "[2:5]")).unwrap();
+        assert!(three
+            .check_against(&leaves)
+            .unwrap_err()
+            .reason
+            .contains("rotation takes 4"));
+    }
+
+    #[test]
+    fn an_episode_clock_is_for_mcap_sources_only() {
+        let with_clock = format!("{GOOD}\n[episode]\nclock = \"/robot_state\"\n");
+        let e = SourceManifest::parse(Path::new("m.toml"), &with_clock).unwrap_err();
+        assert!(
+            e.to_string().starts_with("m.toml:18:") && e.reason.contains("MCAP"),
+            "{e}"
+        );
+        let mcap = with_clock.replace("source = \"rlds\"", "source = \"mcap\"");
+        let m = SourceManifest::parse(Path::new("m.toml"), &mcap).unwrap();
+        assert_eq!(m.clock.as_deref(), Some("/robot_state"));
+    }
+
+    #[test]
+    fn a_good_manifest_parses_and_bad_ones_name_their_line() {
+        let m = SourceManifest::parse(Path::new("m.toml"), GOOD).unwrap();
+        assert!(m.arms[0].is_none());
+        assert_eq!(m.arms[1].as_ref().unwrap().gripper_ops, vec!["binarize"]);
+        let bad_op = GOOD.replace("[\"binarize\"]", "[\"binarise\"]");
+        let e = SourceManifest::parse(Path::new("m.toml"), &bad_op).unwrap_err();
+        assert_eq!(e.line, 15);
+        assert!(
+            e.to_string()
+                .starts_with("m.toml:15: unknown gripper op 'binarise'"),
+            "{e}"
+        );
+        let bad_field = GOOD.replace("fps = 5", "fps = 5\nframerate = 5");
+        let e = SourceManifest::parse(Path::new("m.toml"), &bad_field).unwrap_err();
+        assert_eq!(e.line, 6, "{e}");
+        let bad_role = GOOD.replace("primary =", "front =");
+        let e = SourceManifest::parse(Path::new("m.toml"), &bad_role).unwrap_err();
+        assert!(e.to_string().contains("unknown camera role 'front'"), "{e}");
+    }
+
+    #[test]
+    fn frame_rates_may_be_decimals_but_must_be_rates() {
+        assert_eq!(
+            SourceManifest::parse(Path::new("m.toml"), GOOD)
+                .unwrap()
+                .fps,
+            FrameRate::whole(5).unwrap()
+        );
+        let dobbe = GOOD.replace("fps = 5", "fps = 3.75");
+        let m = SourceManifest::parse(Path::new("m.toml"), &dobbe).unwrap();
+        assert_eq!(m.fps, FrameRate::new(15, 4).unwrap());
+        for bad in ["fps = 0", "fps = -3", "fps = 3.14159265"] {
+            let text = GOOD.replace("fps = 5", bad);
+            let e = SourceManifest::parse(Path::new("m.toml"), &text).unwrap_err();
+            assert!(
+                e.to_string().starts_with("m.toml:5: fps ") && e.reason.contains("frame rate"),
+                "{bad}: {e}"
+            );
+        }
+    }
+}
