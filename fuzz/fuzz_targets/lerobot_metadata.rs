@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-use ingest::lerobot::LeRobotDataset;
+use lerobot::LeRobotDataset;
 use libfuzzer_sys::fuzz_target;
 
 fn root() -> &'static PathBuf {

@@ -4,7 +4,7 @@
 //! action space; [`corpus`] builds a corpus from a mixture (prepare, assemble), merges shard
 //! corpora, converts LeRobot datasets and reports on a corpus; [`annotate`] adds the action
 //! descriptions and the V-JEPA 2 latents to a built corpus. The `oxemix` binary (`src/cli/`)
-//! turns each subcommand's arguments into one call of these; [`bench`] times them.
+//! turns each subcommand's arguments into one call of these; [`mod@bench`] times them.
 //!
 //! ```no_run
 //! use oxemix::corpus::build::{build, BuildOptions};

@@ -1,11 +1,11 @@
 //! `oxemix build`: a mixture manifest in, a corpus of LeRobot v3.0 datasets out.
 //!
-//! The build runs in two stages ([`super::prepare`], [`super::assemble`]), so that it can run in
+//! The build runs in two stages (`prepare`, `assemble`), so that it can run in
 //! parallel, be killed and resumed, and be spread over machines while its output stays the same.
 //! `OUT/oxemix.json`, the corpus manifest, is written last; then the work directory goes. Every
 //! episode is encoded on its own and assembled in source order, so the output does not depend on
 //! `--jobs`, on interruptions, or (see [`super::merge`]) on `--shard`. One build at a time holds
-//! `OUT` ([`super::lock_corpus`]).
+//! `OUT` (`lock_corpus`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -1,8 +1,8 @@
 //! The corpus: the `oxemix.json` model every stage shares, and the stages that make a corpus.
 //!
 //! - here: the corpus model: its files (`oxemix.json`, each dataset's quarantine list and
-//!   valid-action statistics), the datasets it lists (names validated, [`listed_datasets`]), its
-//!   lock ([`lock_corpus`]), its corpus-wide statistics and sampling, shards, and [`BuildError`];
+//!   valid-action statistics), the datasets it lists (names validated, `listed_datasets`), its
+//!   lock (`lock_corpus`), its corpus-wide statistics and sampling, shards, and [`BuildError`];
 //! - [`build`]: `oxemix build`, a mixture in, a corpus out, in two stages: `prepare` (read, map
 //!   and encode every episode into journaled parts) and `assemble` (parts into datasets);
 //! - [`merge`]: shard corpora into one; [`convert`]: one LeRobot dataset re-written;

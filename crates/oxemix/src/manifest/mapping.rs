@@ -1,5 +1,5 @@
 //! The one generic mapper: a [`SourceManifest`] applied to an RLDS episode gives an [`Episode`]
-//! with `action` float32[14] and `mask.action` float32[14] in the unified space (SPEC section 4),
+//! with `action` `float32[14]` and `mask.action` `float32[14]` in the unified space (SPEC section 4),
 //! `observation.state`, and `observation.images.<role>` cameras.
 //!
 //! Per arm 7 slots: translation delta xyz, rotation delta roll/pitch/yaw, gripper (1 = open);

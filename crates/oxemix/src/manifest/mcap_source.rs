@@ -640,7 +640,10 @@ mod tests {
     /// process: a regression that allocates without bound fails the test instead of the
     /// machine, and the process-wide recording cache sees no other test.
     fn capped(name: &str, body: impl FnOnce()) {
-        let full = format!("{}::{name}", module_path!().split_once("::").map_or("", |(_, m)| m));
+        let full = format!(
+            "{}::{name}",
+            module_path!().split_once("::").map_or("", |(_, m)| m)
+        );
         if std::env::var("OXEMIX_CAPPED_TEST").as_deref() == Ok(full.as_str()) {
             body();
             return;

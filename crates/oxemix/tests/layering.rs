@@ -1,0 +1,144 @@
+//! The layering rules of `docs/ARCHITECTURE.md`, checked rather than hoped for: the crates form
+//! a stack (`video` <- `lerobot` <- `ingest` <- `oxemix`, `latents` beside, `train` on `lerobot`
+//! and `latents`), no dependency runs upward or sideways, and a stage folder of `oxemix` imports
+//! only the manifests and the corpus model, never another stage.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::{BTreeMap, BTreeSet};
+
+/// The project crates each crate may depend on (normal and build dependencies).
+const ALLOWED: &[(&str, &[&str])] = &[
+    ("video", &[]),
+    ("lerobot", &["video"]),
+    ("ingest", &["lerobot", "video"]),
+    ("latents", &[]),
+    ("train", &["lerobot", "latents", "video"]),
+    (
+        "oxemix",
+        &["video", "lerobot", "ingest", "latents", "train"],
+    ),
+];
+
+/// The project crates a crate's Cargo.toml names outside its dev-dependencies.
+fn project_dependencies(krate: &str) -> BTreeSet<String> {
+    let path = common::repo().join("crates").join(krate).join("Cargo.toml");
+    let manifest: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let projects: BTreeSet<&str> = ALLOWED.iter().map(|(c, _)| *c).collect();
+    let mut out = BTreeSet::new();
+    let mut tables: Vec<&toml::Table> = Vec::new();
+    for key in ["dependencies", "build-dependencies"] {
+        if let Some(t) = manifest.get(key).and_then(|v| v.as_table()) {
+            tables.push(t);
+        }
+    }
+    for t in tables {
+        for name in t.keys() {
+            if projects.contains(name.as_str()) {
+                out.insert(name.clone());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn crate_dependencies_only_run_down_the_stack() {
+    let on_disk: BTreeSet<String> = std::fs::read_dir(common::repo().join("crates"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join("Cargo.toml").is_file())
+        .map(|e| e.file_name().into_string().unwrap())
+        .collect();
+    let listed: BTreeSet<String> = ALLOWED.iter().map(|(c, _)| c.to_string()).collect();
+    assert_eq!(
+        on_disk, listed,
+        "a crate is missing from the layering table"
+    );
+    let mut wrong = Vec::new();
+    for (krate, allowed) in ALLOWED {
+        for dep in project_dependencies(krate) {
+            if !allowed.contains(&dep.as_str()) {
+                wrong.push(format!("{krate} depends on {dep}"));
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "upward or sideways dependencies: {wrong:?}"
+    );
+    // The format crate stands alone: nothing of robots, sources or corpora.
+    assert_eq!(
+        project_dependencies("lerobot"),
+        BTreeSet::from(["video".to_string()])
+    );
+}
+
+/// The stage folders of `crates/oxemix/src` and the `crate::` modules each may use.
+fn allowed_imports() -> BTreeMap<&'static str, Vec<&'static str>> {
+    BTreeMap::from([
+        ("manifest", vec!["manifest"]),
+        ("corpus", vec!["manifest", "corpus"]),
+        ("annotate", vec!["manifest", "corpus", "annotate"]),
+    ])
+}
+
+/// The corpus's stages proper: what another stage folder may not reach into (the model in
+/// `corpus/mod.rs` is shared).
+const CORPUS_STAGES: [&str; 6] = ["build", "prepare", "assemble", "merge", "convert", "report"];
+
+#[test]
+fn stage_folders_import_the_manifests_and_the_corpus_model_but_no_other_stage() {
+    let src = common::repo().join("crates/oxemix/src");
+    let mut wrong = Vec::new();
+    for (stage, allowed) in allowed_imports() {
+        for file in common::files(&src.join(stage)) {
+            let text = std::fs::read_to_string(&file).unwrap();
+            for (n, line) in text.lines().enumerate() {
+                let code = line.split("//").next().unwrap_or_default();
+                let mut rest = code;
+                while let Some(at) = rest.find("crate::") {
+                    let after = &rest[at + "crate::".len()..];
+                    let module: String = after
+                        .chars()
+                        .take_while(|c| c.is_alphanumeric() || *c == '_')
+                        .collect();
+                    let place = format!("{}:{}: crate::{module}", file.display(), n + 1);
+                    // `super::` and `self::` stay inside a folder; a `crate::` path names its top.
+                    if !module.is_empty() && !allowed.contains(&module.as_str()) {
+                        wrong.push(place.clone());
+                    }
+                    if module == "corpus" && stage != "corpus" {
+                        let sub: String = after["corpus".len()..]
+                            .trim_start_matches("::")
+                            .chars()
+                            .take_while(|c| c.is_alphanumeric() || *c == '_')
+                            .collect();
+                        if CORPUS_STAGES.contains(&sub.as_str()) {
+                            wrong.push(format!("{place}::{sub} (a corpus stage, not its model)"));
+                        }
+                    }
+                    rest = after;
+                }
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "stage folders importing other stages: {wrong:#?}"
+    );
+}
+
+#[test]
+fn every_stage_folder_opens_with_what_it_does() {
+    let src = common::repo().join("crates/oxemix/src");
+    for stage in ["manifest", "corpus", "annotate", "cli", "bench"] {
+        let text = std::fs::read_to_string(src.join(stage).join("mod.rs")).unwrap();
+        assert!(
+            text.starts_with("//! "),
+            "{stage}/mod.rs does not open with a doc comment"
+        );
+    }
+}
