@@ -125,6 +125,16 @@ impl Info {
                     .map(|d| d.as_u64().map(|d| d as usize))
                     .collect::<Option<Vec<_>>>()
                     .ok_or_else(|| format!("feature '{key}' has a non-integer shape"))?;
+                // Every later size (a row's width, a frame's bytes) is a product of these.
+                shape
+                    .iter()
+                    .try_fold(1usize, |a, &d| a.checked_mul(d))
+                    .filter(|&n| n <= MAX_VALUES_PER_FRAME)
+                    .ok_or_else(|| {
+                        format!(
+                            "feature '{key}' has shape {shape:?}: over {MAX_VALUES_PER_FRAME} values a frame"
+                        )
+                    })?;
                 Ok(Feature {
                     key: key.clone(),
                     dtype,
@@ -188,6 +198,9 @@ pub fn fill_template(
     Ok(out)
 }
 
+/// The most values one feature may hold per frame (a 16384 x 16384 RGB image is 805,306,368).
+pub const MAX_VALUES_PER_FRAME: usize = 1 << 30;
+
 /// The widest zero-padded number a path template may ask for (a u64 has 20 digits).
 pub const MAX_TEMPLATE_WIDTH: usize = 20;
 
@@ -216,6 +229,22 @@ mod tests {
         assert_eq!(p, "videos/observation.images.wrist/chunk-001/file-023.mp4");
         let e = fill_template("data/{nope}.parquet", &[]).unwrap_err();
         assert!(e.contains("unknown field 'nope'"), "{e}");
+    }
+
+    #[test]
+    fn feature_shapes_whose_product_overflows_are_refused() {
+        let info = |shape: &str| -> Info {
+            serde_json::from_str(&format!(
+                r#"{{"codebase_version": "v3.0", "total_episodes": 0, "total_frames": 0,
+                "total_tasks": 0, "fps": 10, "data_path": "d", "features":
+                {{"x": {{"dtype": "float32", "shape": {shape}}}}}}}"#
+            ))
+            .unwrap()
+        };
+        assert!(info("[7]").feature_list().is_ok());
+        let e = info("[4294967296, 4294967296]").feature_list().unwrap_err();
+        assert!(e.contains("feature 'x'"), "{e}");
+        assert!(info("[1073741825]").feature_list().is_err());
     }
 
     #[test]

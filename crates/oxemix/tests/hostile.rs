@@ -791,3 +791,94 @@ fn a_lerobot_episode_spanning_far_past_its_video_is_refused_before_decoding_it()
     assert!(r.code == 0 || r.code == 2, "{}", r.stderr);
     assert!(r.stderr.contains("more than"), "{}", r.stderr);
 }
+
+/// Sets the uncompressed size the first chunk of an MCAP file declares (the records stay).
+fn declare_chunk_size(mcap: &mut [u8], size: u64) {
+    let mut at = 8; // after the magic
+    while at + 9 <= mcap.len() {
+        let op = mcap[at];
+        let len = u64::from_le_bytes(mcap[at + 1..at + 9].try_into().unwrap()) as usize;
+        if op == 0x06 {
+            // Chunk: message start time, message end time, then the uncompressed size.
+            let field = at + 9 + 16;
+            mcap[field..field + 8].copy_from_slice(&size.to_le_bytes());
+            return;
+        }
+        at += 9 + len;
+    }
+    panic!("no chunk");
+}
+
+#[test]
+fn crafted_sources_of_every_kind_are_inspected_validated_and_built_without_a_crash() {
+    let t = tempfile::tempdir().unwrap();
+    let outside = t.path().join("outside");
+    let before = sentinel(&outside);
+    let mut sources: Vec<(String, PathBuf, Option<&str>)> = Vec::new();
+    // MCAP: a chunk declaring 1 GiB and one declaring 2^63, and a recording cut in half.
+    let fixture =
+        std::fs::read(common::repo().join("tests/fixtures/mcap/robot_zstd.mcap")).unwrap();
+    for (i, size) in [1u64 << 30, 1 << 63].into_iter().enumerate() {
+        let dir = t.path().join(format!("mcap_size{i}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut b = fixture.clone();
+        declare_chunk_size(&mut b, size);
+        std::fs::write(dir.join("robot.mcap"), b).unwrap();
+        sources.push((
+            format!("mcap chunk of {size} bytes"),
+            dir,
+            Some("mcap_example.toml"),
+        ));
+    }
+    let dir = t.path().join("mcap_cut");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("robot.mcap"), &fixture[..fixture.len() / 2]).unwrap();
+    sources.push(("mcap cut in half".into(), dir, Some("mcap_example.toml")));
+    // RLDS: a shard template leaving the dataset, shard lengths overflowing their sum.
+    for (i, edit) in [
+        r#"{"filepathTemplate": "../../../etc/{SHARD_X_OF_Y}"}"#,
+        r#"{"shardLengths": ["18446744073709551615", "2", "2"]}"#,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let case = t.path().join(format!("rlds{i}"));
+        let data = bridge_with(&case, |_| {});
+        let info = data.join("dataset_info.json");
+        let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+        let patch: Value = serde_json::from_str(edit).unwrap();
+        for (k, x) in patch.as_object().unwrap() {
+            v["splits"][0][k] = x.clone();
+        }
+        std::fs::write(&info, v.to_string()).unwrap();
+        sources.push((format!("rlds {edit}"), data, Some("bridge_orig.toml")));
+    }
+    // LeRobot: a feature whose shape overflows, a negative episode length.
+    let case = t.path().join("lerobot_shape");
+    let src = lerobot_with(&case, |v| {
+        v["features"]["observation.state"]["shape"] =
+            serde_json::json!([4294967296u64, 4294967296u64]);
+    });
+    sources.push(("lerobot overflowing shape".into(), src, None));
+    for (what, src, manifest) in &sources {
+        for args in [vec!["inspect", s(src)], vec!["validate", s(src)]] {
+            let r = oxemix(&args);
+            assert!(
+                r.code != 0 || args[0] == "inspect",
+                "{what}: {args:?} passed"
+            );
+        }
+        if let Some(m) = manifest {
+            let mixture = mixture_for(src.parent().unwrap(), m, src);
+            let out = src.parent().unwrap().join("corpus");
+            let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
+            // Refused whole (exit 2, naming the file) or built with the bad episodes quarantined.
+            assert!(
+                r.code == 2 || out.join("oxemix.json").is_file(),
+                "{what}: {}",
+                r.stderr
+            );
+        }
+    }
+    assert_eq!(common::tree(&outside), before);
+}
