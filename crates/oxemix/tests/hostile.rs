@@ -17,6 +17,8 @@ use serde_json::Value;
 
 /// What any one hostile case may take.
 const CASE_SECONDS: u64 = 120;
+/// What all the hostile cases of this file may take together.
+const SUITE_SECONDS: u64 = 900;
 /// The address-space limit each command runs under (a safety net: an unbounded allocation fails
 /// there instead of taking the machine).
 const ADDRESS_SPACE: &str = "6000000000";
@@ -33,6 +35,12 @@ struct Run {
 // The child is reaped by wait4 below, which is how its rusage is read.
 #[allow(clippy::zombie_processes)]
 fn oxemix(args: &[&str]) -> Run {
+    static SUITE: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    let suite = *SUITE.get_or_init(Instant::now);
+    assert!(
+        suite.elapsed() < Duration::from_secs(SUITE_SECONDS),
+        "the hostile-input suite ran past {SUITE_SECONDS} s"
+    );
     let mut child = Command::new("prlimit")
         .arg(format!("--as={ADDRESS_SPACE}"))
         .arg(env!("CARGO_BIN_EXE_oxemix"))

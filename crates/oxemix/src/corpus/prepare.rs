@@ -89,6 +89,12 @@ enum Work {
         origin: String,
         reason: String,
     },
+    /// The machine failed reading the source (an I/O error, not a bad byte): the build stops.
+    MachineFailed {
+        source: usize,
+        episode: u64,
+        error: BuildError,
+    },
     /// An episode of a LeRobot source, read by the worker.
     LeRobot { source: usize, episode: u64 },
     /// A recording of an MCAP source, read by the worker.
@@ -102,6 +108,9 @@ impl Work {
                 source, episode, ..
             }
             | Work::Unreadable {
+                source, episode, ..
+            }
+            | Work::MachineFailed {
                 source, episode, ..
             }
             | Work::LeRobot { source, episode }
@@ -182,6 +191,16 @@ impl<'a> FileWork<'a> {
                     w.reader =
                         Some(TfRecordReader::new(BufReader::with_capacity(1 << 20, f)).enumerate())
                 }
+                Err(e) if lerobot::files::is_resource_error(&e) => {
+                    w.rest = Some(
+                        vec![Work::MachineFailed {
+                            source,
+                            episode: lo,
+                            error: files_io(file, e),
+                        }]
+                        .into_iter(),
+                    )
+                }
                 Err(e) => w.give_up(lo, format!("cannot open: {e}")),
             }
         } else {
@@ -259,6 +278,15 @@ impl Iterator for FileWork<'_> {
                     origin: format!("{} (episode {i} of the file)", self.file.display()),
                     reason: err.to_string(),
                 },
+                // A read the OS failed is the machine's fault, not the file's.
+                Err(err @ ingest::rlds::tfrecord::FramingError::Io { .. }) => {
+                    self.rest = Some(Vec::new().into_iter());
+                    Work::MachineFailed {
+                        source: self.source,
+                        episode: e,
+                        error: io_err(self.file, err),
+                    }
+                }
                 Err(err) => {
                     let reason = format!("record {i}: {err}; the rest of the file is unreadable");
                     self.give_up(e, reason);
@@ -558,6 +586,15 @@ pub(super) fn prepare_all(
         items
     });
     let prepare = |item: Work| -> Result<(), BuildError> {
+        let item = match item {
+            Work::MachineFailed { error, .. } => {
+                return Err(BuildError::Resource {
+                    context: String::new(),
+                    error: Box::new(error),
+                })
+            }
+            item => item,
+        };
         let (s, e) = item.place();
         let src = &sources[s];
         let through = match &item {
@@ -598,6 +635,7 @@ pub(super) fn prepare_all(
             };
         let outcome: Outcome = match item {
             Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
+            Work::MachineFailed { .. } => unreachable!("returned above"),
             Work::Mcap { .. } => {
                 let SourceData::Mcap { files } = &src.kind else {
                     unreachable!("MCAP work comes from MCAP sources")
