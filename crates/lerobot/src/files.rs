@@ -140,6 +140,23 @@ pub fn partial_of(target: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Creates `partial` afresh for writing, never through a symlink: whatever is at that path (a
+/// file a killed run left, or a symlink planted there) is removed first, and the new file is
+/// created exclusively (`O_EXCL` does not follow a symlink).
+pub fn create_partial(partial: &Path) -> Result<File, FilesError> {
+    match std::fs::remove_file(partial) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(FilesError::io(partial)(e))
+        }
+        _ => {}
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(partial)
+        .map_err(FilesError::io(partial))
+}
+
 /// Makes a finished `partial` file durable and renames it to `target`: fsync the file, rename,
 /// fsync the directory. After a power loss `target` is either absent or complete.
 pub fn commit(partial: &Path, target: &Path) -> Result<(), FilesError> {
@@ -166,7 +183,7 @@ pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<(), FilesError> {
     let dir = parent_of(target);
     create_dir_durably(dir)?;
     let partial = partial_of(target);
-    let mut f = File::create(&partial).map_err(FilesError::io(&partial))?;
+    let mut f = create_partial(&partial)?;
     f.write_all(bytes)
         .and_then(|_| f.sync_all())
         .map_err(FilesError::io(&partial))?;
@@ -286,15 +303,22 @@ impl WriterLock {
     pub fn acquire(path: &Path, what: &str) -> Result<WriterLock, FilesError> {
         use std::os::unix::fs::MetadataExt;
         let dir = parent_of(path);
-        let made_dir = (!dir.exists()).then(|| dir.to_path_buf());
-        create_dir_durably(dir)?;
+        let mut made_dir = None;
         loop {
-            let file = std::fs::OpenOptions::new()
+            if !dir.exists() {
+                made_dir = Some(dir.to_path_buf());
+                create_dir_durably(dir)?;
+            }
+            let file = match std::fs::OpenOptions::new()
                 .create(true)
                 .truncate(false)
                 .write(true)
                 .open(path)
-                .map_err(FilesError::io(path))?;
+            {
+                // A holder that finished removed the directory between our check and our open.
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                r => r.map_err(FilesError::io(path))?,
+            };
             match file.try_lock() {
                 Ok(()) => {}
                 Err(std::fs::TryLockError::WouldBlock) => {
@@ -308,7 +332,14 @@ impl WriterLock {
                         ),
                     ));
                 }
-                Err(std::fs::TryLockError::Error(e)) => return Err(FilesError::io(path)(e)),
+                Err(std::fs::TryLockError::Error(e)) => {
+                    drop(file);
+                    let _ = std::fs::remove_file(path);
+                    if let Some(d) = &made_dir {
+                        let _ = std::fs::remove_dir(d);
+                    }
+                    return Err(FilesError::io(path)(e));
+                }
             }
             // A holder that finished removed the file between our open and our lock: the lock we
             // hold is on a file nobody else will open. Try again on the one at `path` now.
@@ -321,7 +352,7 @@ impl WriterLock {
                         made_dir,
                     })
                 }
-                _ => create_dir_durably(parent_of(path))?,
+                _ => {}
             }
         }
     }
@@ -339,12 +370,25 @@ impl WriterLock {
         if self.file.is_none() {
             return Ok(());
         }
-        // Removed while still held: a writer that opened the old file sees it is gone.
-        let r = match std::fs::remove_file(&self.path) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                Err(FilesError::io(&self.path)(e))
+        // Removed while still held (a writer that opened the old file sees it is gone), and only
+        // if the path is still our file: another writer may hold a newer one there.
+        use std::os::unix::fs::MetadataExt;
+        let ours = match (
+            self.file.as_ref().map(File::metadata),
+            std::fs::metadata(&self.path),
+        ) {
+            (Some(Ok(held)), Ok(now)) => held.ino() == now.ino() && held.dev() == now.dev(),
+            _ => false,
+        };
+        let r = if ours {
+            match std::fs::remove_file(&self.path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    Err(FilesError::io(&self.path)(e))
+                }
+                _ => Ok(()),
             }
-            _ => Ok(()),
+        } else {
+            Ok(())
         };
         if let Some(d) = &self.made_dir {
             let _ = std::fs::remove_dir(d);
@@ -469,6 +513,41 @@ mod tests {
             .unwrap()
             .release()
             .unwrap();
+    }
+
+    #[test]
+    fn a_partial_path_holding_a_symlink_is_replaced_not_followed() {
+        let t = tempfile::tempdir().unwrap();
+        let victim = t.path().join("victim.txt");
+        std::fs::write(&victim, b"keep").unwrap();
+        let target = t.path().join("corpus/oxemix.json");
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::os::unix::fs::symlink(&victim, partial_of(&target)).unwrap();
+        write_atomic(&target, b"{}").unwrap();
+        assert_eq!(std::fs::read(&victim).unwrap(), b"keep");
+        assert_eq!(std::fs::read(&target).unwrap(), b"{}");
+    }
+
+    #[test]
+    fn a_released_lock_leaves_a_newer_holders_file_alone() {
+        let t = tempfile::tempdir().unwrap();
+        let path = t.path().join(".oxemix").join(LOCK_FILE);
+        let first = WriterLock::acquire(&path, "the corpus").unwrap();
+        // The first holder's file is removed under it (as a finished build removes its work
+        // directory), and a second writer takes a new one.
+        std::fs::remove_dir_all(t.path().join(".oxemix")).unwrap();
+        let second = WriterLock::acquire(&path, "the corpus").unwrap();
+        first.release().unwrap();
+        assert!(
+            path.exists(),
+            "the first holder removed the second's lock file"
+        );
+        let e = WriterLock::acquire(&path, "the corpus")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("another oxemix process"), "{e}");
+        second.release().unwrap();
+        assert!(!path.exists());
     }
 
     #[test]

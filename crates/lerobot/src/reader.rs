@@ -316,9 +316,20 @@ impl LeRobotDataset {
                             },
                         );
                     }
+                    let (Ok(episode_index), Ok(length)) =
+                        (u64::try_from(ep[r]), u64::try_from(len[r]))
+                    else {
+                        return Err(err(
+                            &path,
+                            format!(
+                                "row {r}: episode_index {} and length {} must not be negative",
+                                ep[r], len[r]
+                            ),
+                        ));
+                    };
                     records.push(EpisodeRecord {
-                        episode_index: ep[r] as u64,
-                        length: len[r] as u64,
+                        episode_index,
+                        length,
                         tasks,
                         data_path: self.root.join(data_path),
                         videos: spans,

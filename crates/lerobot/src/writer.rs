@@ -252,6 +252,8 @@ pub fn encode_cameras(
         }
         let path = dir.join(format!("{key}.mp4"));
         let partial = partial_of(&path);
+        // A fresh regular file at the partial path (never a symlink someone left there).
+        drop(crate::files::create_partial(&partial)?);
         let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
         let codec = mp4.codec();
         for i in 0..ep.length {
@@ -548,7 +550,7 @@ impl LeRobotWriter {
         schema: SchemaRef,
     ) -> Result<OpenParquet, WriteError> {
         let (target, partial) = self.staged_path(template, "", chunk, file)?;
-        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
+        let f = crate::files::create_partial(&partial)?;
         let writer = ArrowWriter::try_new(f, schema, Some(Self::parquet_props()))
             .map_err(|e| write_err(&partial, e))?;
         Ok(OpenParquet {
@@ -792,6 +794,7 @@ impl LeRobotWriter {
             let (chunk, file) = self.next_video[v];
             let key = self.video_keys[v].clone();
             let (target, partial) = self.staged_path(VIDEO_PATH_V30, &key, chunk, file)?;
+            drop(crate::files::create_partial(&partial)?);
             let mp4 = Mp4Concat::create(&partial, self.spec.fps)?;
             self.videos[v] = Some(OpenVideo {
                 chunk,
@@ -1156,7 +1159,7 @@ impl LeRobotWriter {
         .map_err(|e| file_err(&self.root, e))?;
         let target = self.root.join("meta/tasks.parquet");
         let partial = partial_of(&target);
-        let f = File::create(&partial).map_err(|e| write_err(&partial, e))?;
+        let f = crate::files::create_partial(&partial)?;
         // pyarrow keeps the pandas metadata both inside ARROW:schema and as its own key; so do we,
         // for readers that look at only one of them.
         let props = WriterProperties::builder()

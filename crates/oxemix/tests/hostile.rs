@@ -890,3 +890,24 @@ fn crafted_sources_of_every_kind_are_inspected_validated_and_built_without_a_cra
     }
     assert_eq!(common::tree(&outside), before);
 }
+
+#[test]
+fn verbalize_refuses_to_rewrite_through_a_symlink_in_a_dataset() {
+    let t = tempfile::tempdir().unwrap();
+    let corpus = t.path().join("corpus");
+    common::copy_dir(&small_corpus(), &corpus);
+    // The data chunk lives elsewhere (as a hand-staged tree might), linked into the dataset.
+    let elsewhere = t.path().join("elsewhere");
+    std::fs::rename(corpus.join("bridge_orig/data/chunk-000"), &elsewhere).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, corpus.join("bridge_orig/data/chunk-000")).unwrap();
+    let before = common::tree(&elsewhere);
+    let r = oxemix(&["verbalize", "--corpus", s(&corpus)]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert!(r.stderr.contains("symlink"), "{}", r.stderr);
+    assert_eq!(
+        common::tree(&elsewhere),
+        before,
+        "the linked files were rewritten"
+    );
+    assert!(!corpus.join(".oxemix").exists(), "the lock stayed");
+}

@@ -235,8 +235,9 @@ fn save_checkpoint(
         .collect();
     all.sort();
     let drop = all.len().saturating_sub(cfg.keep.max(1));
+    // Best effort: an old checkpoint that cannot be removed costs disk, not the run.
     for p in &all[..drop] {
-        lerobot::files::remove_dir_within(run, p).map_err(files_err)?;
+        let _ = lerobot::files::remove_dir_within(run, p);
     }
     Ok(dir)
 }
@@ -323,12 +324,13 @@ pub fn open_run(
                 ),
             ));
         }
-        lerobot::files::create_dir_durably(&run.join("checkpoints")).map_err(files_err)?;
         write_atomic(
             &config_path,
             &serde_json::to_vec_pretty(&config_json(cfg)?)
                 .map_err(|e| TrainError(e.to_string()))?,
         )?;
+        // After config.json: a run killed here can be resumed.
+        lerobot::files::create_dir_durably(&run.join("checkpoints")).map_err(files_err)?;
     }
     Ok((model, opt))
 }

@@ -32,8 +32,14 @@ pub enum FramingError {
     DataCrc { offset: u64, length: u64 },
     #[error("byte {offset}: record length {length} is implausible")]
     TooLong { offset: u64, length: u64 },
+    /// The OS failed the read; `errno` says why (a full disk or a failing device is the
+    /// machine's fault, EISDIR the file's).
     #[error("byte {offset}: {reason}")]
-    Io { offset: u64, reason: String },
+    Io {
+        offset: u64,
+        reason: String,
+        errno: Option<i32>,
+    },
 }
 
 impl FramingError {
@@ -89,6 +95,7 @@ impl<R: Read> TfRecordReader<R> {
                     return Err(FramingError::Io {
                         offset: start,
                         reason: e.to_string(),
+                        errno: e.raw_os_error(),
                     })
                 }
             }
@@ -122,6 +129,7 @@ impl<R: Read> TfRecordReader<R> {
             .map_err(|e| FramingError::Io {
                 offset: start,
                 reason: e.to_string(),
+                errno: e.raw_os_error(),
             })?;
         if (got as u64) < length {
             return Err(FramingError::Truncated {

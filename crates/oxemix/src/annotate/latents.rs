@@ -424,6 +424,7 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
     drop(bytes);
     let enc = Encoder::load(o.config.clone(), &o.weights, o.dtype, &o.device)
         .map_err(|e| BuildError::Plan(e.to_string()))?;
+    let lock = crate::corpus::lock_corpus(&o.corpus, "this corpus (latents)")?;
     let mpath = o.corpus.join(CORPUS_MANIFEST);
     let text = std::fs::read_to_string(&mpath)
         .map_err(|e| io_err(&mpath, format!("not a finished corpus: {e}")))?;
@@ -446,7 +447,6 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
             .expect("static template")
             .progress_chars("=> "),
     );
-    let lock = crate::corpus::lock_corpus(&o.corpus, "this corpus (latents)")?;
     let mut out = Vec::new();
     for (name, root, _) in &datasets {
         out.push(dataset_latents(

@@ -147,7 +147,7 @@ fn rewrite_data_file(
     );
     let schema = Arc::new(Schema::new(fields).with_metadata(metadata));
     let partial = dst.with_extension("parquet.partial");
-    let out = File::create(&partial).map_err(|e| io_err(&partial, e))?;
+    let out = lerobot::files::create_partial(&partial)?;
     let mut writer =
         ArrowWriter::try_new(out, schema.clone(), Some(LeRobotWriter::parquet_props()))
             .map_err(|e| io_err(&partial, e))?;
@@ -227,7 +227,15 @@ fn link_tree(from: &Path, to: &Path, skip: &dyn Fn(&Path) -> bool) -> Result<(),
     for e in std::fs::read_dir(from).map_err(|e| io_err(from, e))? {
         let e = e.map_err(|e| io_err(from, e))?;
         let (src, dst) = (e.path(), to.join(e.file_name()));
-        if e.file_type().map_err(|e| io_err(&src, e))?.is_dir() {
+        let kind = e.file_type().map_err(|e| io_err(&src, e))?;
+        if kind.is_symlink() {
+            // Rewriting through a link would change the files it points at, outside the corpus.
+            return Err(io_err(
+                &src,
+                "is a symlink: verbalize rewrites a dataset in place and refuses to write through links",
+            ));
+        }
+        if kind.is_dir() {
             link_tree(&src, &dst, skip)?;
         } else if !skip(&src) && std::fs::hard_link(&src, &dst).is_err() {
             std::fs::copy(&src, &dst).map_err(|e| io_err(&dst, e))?;
@@ -342,6 +350,8 @@ pub fn verbalize_corpus(
             opts.rot_step
         )));
     }
+    // Locked before anything is read: the manifest written back is the one this run read.
+    let lock = crate::corpus::lock_corpus(corpus, "this corpus (verbalize)")?;
     let manifest_path = corpus.join(CORPUS_MANIFEST);
     let manifest = read_json(&manifest_path)?;
     let stats = &manifest["stats"]["action"];
@@ -373,7 +383,6 @@ pub fn verbalize_corpus(
         .progress_chars("=> "),
     );
     let work = corpus.join(WORK_DIR);
-    let lock = crate::corpus::lock_corpus(corpus, "this corpus (verbalize)")?;
     let results: Vec<DatasetVerbalized> = datasets
         .par_iter()
         .map(|(name, root)| {

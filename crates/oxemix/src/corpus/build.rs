@@ -194,9 +194,12 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
     write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())
         .map_err(|e| BuildError::from(e).blame_resources())?;
-    lerobot::files::remove_dir_within(out, &work)?;
-    lerobot::files::sync_dir(out)?;
+    // The parts and the plan go, then the lock (still ours), then the emptied work directory.
+    lerobot::files::remove_dir_within(out, &parts)?;
+    lerobot::files::remove_file_within(out, &plan_path)?;
     lock.release()?;
+    let _ = std::fs::remove_dir(&work);
+    lerobot::files::sync_dir(out)?;
 
     let seconds = start.elapsed().as_secs_f64();
     let datasets = dataset_summaries(&rows, &assembled);

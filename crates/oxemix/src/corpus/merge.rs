@@ -154,7 +154,8 @@ fn spec_of(ds: &LeRobotDataset) -> DatasetSpec {
         .filter(|f| !is_default_feature(&f.key))
         .map(|f| {
             if f.is_video() {
-                let mut v = video_feature(&f.key, f.shape[0] as u32, f.shape[1] as u32);
+                let side = |d: usize| f.shape.get(d).map_or(0, |&v| u32::try_from(v).unwrap_or(0));
+                let mut v = video_feature(&f.key, side(0), side(1));
                 v.names = f.names.clone();
                 v
             } else {
@@ -380,10 +381,15 @@ pub fn merge(
         )));
     }
     let lock = crate::corpus::lock_corpus(out, "this corpus (a merge)")?;
+    // Empty but for the lock just taken (a killed build's work directory is not empty).
     let busy = std::fs::read_dir(out)
         .map_err(|e| io_err(out, e))?
         .filter_map(|e| e.ok())
-        .any(|e| e.file_name() != ".oxemix");
+        .any(|e| e.file_name() != ".oxemix")
+        || std::fs::read_dir(out.join(".oxemix"))
+            .map_err(|e| io_err(out, e))?
+            .filter_map(|e| e.ok())
+            .any(|e| e.file_name() != lerobot::files::LOCK_FILE);
     if busy {
         return Err(io_err(out, "is not empty"));
     }

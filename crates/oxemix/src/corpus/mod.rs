@@ -507,10 +507,9 @@ pub(crate) fn listed_datasets(
 /// refuse to start while another process holds it. Releasing it leaves the corpus's files as
 /// they were.
 pub(crate) fn lock_corpus(corpus: &Path, what: &str) -> Result<WriterLock, BuildError> {
-    Ok(WriterLock::acquire(
-        &corpus.join(WORK_DIR).join(LOCK_FILE),
-        what,
-    )?)
+    let path = corpus.join(WORK_DIR).join(LOCK_FILE);
+    lerobot::files::check_within(corpus, &path)?;
+    Ok(WriterLock::acquire(&path, what)?)
 }
 
 pub(crate) fn dataset_summaries(

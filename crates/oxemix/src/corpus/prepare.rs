@@ -279,7 +279,11 @@ impl Iterator for FileWork<'_> {
                     reason: err.to_string(),
                 },
                 // A read the OS failed is the machine's fault, not the file's.
-                Err(err @ ingest::rlds::tfrecord::FramingError::Io { .. }) => {
+                Err(
+                    err @ ingest::rlds::tfrecord::FramingError::Io {
+                        errno: Some(errno), ..
+                    },
+                ) if lerobot::files::is_resource_errno(errno) => {
                     self.rest = Some(Vec::new().into_iter());
                     Work::MachineFailed {
                         source: self.source,
@@ -698,9 +702,11 @@ pub(super) fn prepare_all(
                 write_quarantined(out, &dir, (e, through), &origin, &reason)?;
             }
         }
-        prepared_now.fetch_add(1, Ordering::Relaxed);
-        bars[s].inc(1);
-        overall.inc(1);
+        // A run of unreadable episodes is one part but all of its episodes.
+        let n = through.map_or(1, |t| t.saturating_sub(e).max(1));
+        prepared_now.fetch_add(n, Ordering::Relaxed);
+        bars[s].inc(n);
+        overall.inc(n);
         Ok(())
     };
     work_items

@@ -136,10 +136,13 @@ impl Report {
             let _ = writeln!(s, "{q} episode(s) left out.\n");
             for (name, examples) in &self.quarantine {
                 for e in examples {
+                    let which = match (e["episode"].as_u64(), e["through"].as_u64()) {
+                        (Some(a), Some(b)) if b > a + 1 => format!("episodes {a} to {}", b - 1),
+                        _ => format!("episode {}", e["episode"]),
+                    };
                     let _ = writeln!(
                         s,
-                        "- {name} episode {}: {}: {}",
-                        e["episode"],
+                        "- {name} {which}: {}: {}",
                         e["origin"].as_str().unwrap_or_default(),
                         e["reason"].as_str().unwrap_or_default()
                     );
