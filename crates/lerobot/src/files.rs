@@ -424,6 +424,13 @@ pub fn is_resource_errno(errno: i32) -> bool {
     )
 }
 
+/// The OS error number a message carries as `std::io::Error` prints it ("... (os error 24)"),
+/// for errors that libraries pass on only as text.
+pub fn errno_in_message(message: &str) -> Option<i32> {
+    let at = message.rfind("(os error ")? + "(os error ".len();
+    message[at..].split(')').next()?.parse().ok()
+}
+
 /// [`is_resource_errno`] for a `std::io::Error` (an out-of-memory kind counts too).
 pub fn is_resource_error(e: &std::io::Error) -> bool {
     e.kind() == std::io::ErrorKind::OutOfMemory || e.raw_os_error().is_some_and(is_resource_errno)

@@ -20,12 +20,67 @@ use crate::format::{fill_template, Feature, Info, TemplateValue};
 pub struct ReadError {
     pub path: PathBuf,
     pub reason: String,
+    /// The OS error behind it, when the OS failed the read (not the file's contents).
+    pub errno: Option<i32>,
+}
+
+impl ReadError {
+    /// Whether the machine failed (a full disk, no memory, a failing device, too many open
+    /// files: [`crate::files::is_resource_errno`]) rather than the dataset.
+    pub fn is_resource(&self) -> bool {
+        self.errno.is_some_and(crate::files::is_resource_errno)
+    }
 }
 
 fn err(path: &Path, reason: impl Into<String>) -> ReadError {
     ReadError {
         path: path.to_path_buf(),
         reason: reason.into(),
+        errno: None,
+    }
+}
+
+/// A read the OS failed, keeping why.
+fn io_read_err(path: &Path, e: std::io::Error) -> ReadError {
+    let errno = e
+        .raw_os_error()
+        .or((e.kind() == std::io::ErrorKind::OutOfMemory).then_some(12));
+    ReadError {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+        errno,
+    }
+}
+
+/// A parquet file that could not be read: the file's fault, unless an OS error of the machine's
+/// (too many open files, a failing device) is behind it, which is kept.
+fn parquet_read_err(path: &Path, what: &str, e: impl std::error::Error + 'static) -> ReadError {
+    let mut errno = None;
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+    while let Some(c) = cause {
+        if let Some(io) = c.downcast_ref::<std::io::Error>() {
+            errno = io.raw_os_error();
+            break;
+        }
+        cause = c.source();
+    }
+    let reason = format!("{what}: {e}");
+    // Arrow's record batch reader keeps a parquet error only as text ("External: Too many open
+    // files (os error 24)"): the OS error number is read back from it.
+    let errno = errno.or_else(|| crate::files::errno_in_message(&reason));
+    ReadError {
+        path: path.to_path_buf(),
+        reason,
+        errno,
+    }
+}
+
+/// A video the codec could not open or decode, keeping the OS error behind it, if any.
+fn video_read_err(path: &Path, e: video::VideoError, context: &str) -> ReadError {
+    ReadError {
+        path: path.to_path_buf(),
+        reason: format!("{e}{context}"),
+        errno: e.errno(),
     }
 }
 
@@ -73,21 +128,21 @@ pub struct LeRobotDataset {
 /// Reads `meta/info.json` of a dataset.
 pub fn read_info(root: &Path) -> Result<Info, ReadError> {
     let path = root.join("meta/info.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| err(&path, e.to_string()))?;
+    let text = std::fs::read_to_string(&path).map_err(|e| io_read_err(&path, e))?;
     serde_json::from_str(&text).map_err(|e| err(&path, format!("not a LeRobot info.json: {e}")))
 }
 
 /// All parquet files under `dir/*/`, sorted, as LeRobot's `load_nested_dataset` finds them.
 pub fn nested_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, ReadError> {
     let mut files = Vec::new();
-    let entries = std::fs::read_dir(dir).map_err(|e| err(dir, e.to_string()))?;
+    let entries = std::fs::read_dir(dir).map_err(|e| io_read_err(dir, e))?;
     for chunk in entries {
-        let chunk = chunk.map_err(|e| err(dir, e.to_string()))?.path();
+        let chunk = chunk.map_err(|e| io_read_err(dir, e))?.path();
         if !chunk.is_dir() {
             continue;
         }
-        for f in std::fs::read_dir(&chunk).map_err(|e| err(&chunk, e.to_string()))? {
-            let f = f.map_err(|e| err(&chunk, e.to_string()))?.path();
+        for f in std::fs::read_dir(&chunk).map_err(|e| io_read_err(&chunk, e))? {
+            let f = f.map_err(|e| io_read_err(&chunk, e))?.path();
             if f.extension().is_some_and(|e| e == "parquet") {
                 files.push(f);
             }
@@ -99,13 +154,13 @@ pub fn nested_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, ReadError> {
 
 /// Reads every record batch of a parquet file.
 pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, ReadError> {
-    let file = File::open(path).map_err(|e| err(path, e.to_string()))?;
+    let file = File::open(path).map_err(|e| io_read_err(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(64 * 1024).build())
-        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+        .map_err(|e| parquet_read_err(path, "not a readable parquet file", e))?;
     reader
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| err(path, format!("corrupt parquet data: {e}")))
+        .map_err(|e| parquet_read_err(path, "corrupt parquet data", e))
 }
 
 impl LeRobotDataset {
@@ -163,9 +218,9 @@ impl LeRobotDataset {
             return Ok(());
         };
         let path = first.data_path.clone();
-        let file = File::open(&path).map_err(|e| err(&path, e.to_string()))?;
+        let file = File::open(&path).map_err(|e| io_read_err(&path, e))?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| err(&path, format!("not a readable parquet file: {e}")))?;
+            .map_err(|e| parquet_read_err(&path, "not a readable parquet file", e))?;
         let schema = builder.schema().clone();
         for f in self.features.iter_mut() {
             if f.is_visual() || f.is_string() {
@@ -442,9 +497,9 @@ impl LeRobotDataset {
         })?;
         let path = &rec.data_path;
         let want = rec.episode_index as i64;
-        let file = File::open(path).map_err(|e| err(path, e.to_string()))?;
+        let file = File::open(path).map_err(|e| io_read_err(path, e))?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+            .map_err(|e| parquet_read_err(path, "not a readable parquet file", e))?;
         // Read only the row groups whose episode_index range contains this episode.
         let meta = builder.metadata().clone();
         let ep_col = meta
@@ -467,7 +522,7 @@ impl LeRobotDataset {
             .with_row_groups(groups)
             .with_batch_size(64 * 1024)
             .build()
-            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+            .map_err(|e| parquet_read_err(path, "not a readable parquet file", e))?;
         let origin = format!("{} episode {}", self.root.display(), rec.episode_index);
         let mut ep = Episode {
             origin: origin.clone(),
@@ -475,7 +530,7 @@ impl LeRobotDataset {
         };
         let mut task_map: BTreeMap<i64, u32> = BTreeMap::new();
         for batch in reader {
-            let batch = batch.map_err(|e| err(path, format!("corrupt parquet data: {e}")))?;
+            let batch = batch.map_err(|e| parquet_read_err(path, "corrupt parquet data", e))?;
             let eps = column(&batch, "episode_index", path)?
                 .as_primitive_opt::<Int64Type>()
                 .ok_or_else(|| err(path, "episode_index is not int64"))?;
@@ -559,8 +614,8 @@ impl LeRobotDataset {
         let mut cache = self.video_cache.borrow_mut();
         let reopen = cache.get(key).is_none_or(|(p, _)| *p != span.path);
         if reopen {
-            let reader =
-                video::Mp4Reader::open(&span.path).map_err(|e| err(&span.path, e.to_string()))?;
+            let reader = video::Mp4Reader::open(&span.path)
+                .map_err(|e| video_read_err(&span.path, e, ""))?;
             cache.insert(key.to_string(), (span.path.clone(), reader));
         }
         let (_, reader) = cache.get_mut(key).expect("inserted above");
@@ -584,7 +639,13 @@ impl LeRobotDataset {
         }
         let frames = reader
             .decode_range_at_most(span.from_timestamp, span.to_timestamp, length)
-            .map_err(|e| err(&span.path, format!("{e} (the episode has {length} frames)")))?;
+            .map_err(|e| {
+                video_read_err(
+                    &span.path,
+                    e,
+                    &format!(" (the episode has {length} frames)"),
+                )
+            })?;
         if frames.len() != length {
             return Err(err(
                 &span.path,
@@ -659,7 +720,7 @@ fn dense_tasks(by_index: BTreeMap<i64, String>, path: &Path) -> Result<Vec<Strin
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>, ReadError> {
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, e.to_string()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| io_read_err(path, e))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())

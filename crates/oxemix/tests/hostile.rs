@@ -911,3 +911,60 @@ fn verbalize_refuses_to_rewrite_through_a_symlink_in_a_dataset() {
     );
     assert!(!corpus.join(".oxemix").exists(), "the lock stayed");
 }
+
+#[test]
+fn running_out_of_file_descriptors_stops_the_build_and_resume_finishes_it() {
+    for (manifest, data) in [
+        ("robocoin_cobot_magic.toml", "tests/fixtures/robocoin_like"),
+        ("mcap_example.toml", "tests/fixtures/mcap"),
+    ] {
+        out_of_descriptors(manifest, &common::repo().join(data));
+    }
+}
+
+/// A LeRobot or MCAP source built under every descriptor limit from too few to enough.
+fn out_of_descriptors(manifest: &str, data: &Path) {
+    let t = tempfile::tempdir().unwrap();
+    let mixture = mixture_for(t.path(), manifest, data);
+    // From too few descriptors to start at all up to enough for the whole build: every outcome
+    // is a finished corpus with nothing quarantined, or a stop that blames the machine.
+    let mut stopped = None;
+    for n in 6..=24 {
+        let out = t.path().join(format!("corpus{n}"));
+        let run = Command::new("prlimit")
+            .arg(format!("--nofile={n}"))
+            .args([env!("CARGO_BIN_EXE_oxemix"), "build", "--jobs", "1"])
+            .args(["--manifest", s(&mixture), "--out", s(&out)])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&run.stderr).into_owned();
+        assert!(
+            !err.lines().any(|l| l.starts_with("quarantined ")),
+            "{n} descriptors: a good episode was quarantined: {err}"
+        );
+        match run.status.code() {
+            Some(0) => {}
+            Some(2) if err.contains("Too many open files") => {
+                assert!(err.contains("--resume"), "{err}");
+                stopped.get_or_insert(out);
+            }
+            // Too few to get going (reading the manifests): an error, said as such.
+            Some(2) => assert!(err.starts_with("error: "), "{n}: {err}"),
+            other => panic!("{n} descriptors: exit {other:?}: {err}"),
+        }
+    }
+    let out = stopped.expect("no descriptor limit stopped the build part way");
+    let r = oxemix(&[
+        "build",
+        "--manifest",
+        s(&mixture),
+        "--out",
+        s(&out),
+        "--resume",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let corpus: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap()).unwrap();
+    assert_eq!(corpus["datasets"][0]["quarantined"], 0, "{manifest}");
+    assert_eq!(corpus["datasets"][0]["episodes"], 3, "{manifest}");
+}

@@ -80,6 +80,7 @@ pub fn convert(
         return Err(ReadError {
             path: src.to_path_buf(),
             reason: "the dataset has no episodes".into(),
+            errno: None,
         }
         .into());
     }

@@ -67,7 +67,7 @@ pub enum BuildError {
     #[error(transparent)]
     Files(#[from] lerobot::files::FilesError),
     /// The machine failed, not the data: nothing was quarantined for it.
-    #[error("{context}{error}\n  the machine failed, not the data (a full disk, no memory or a failing device): nothing was quarantined; free space or memory, then run the same command with --resume")]
+    #[error("{context}{error}\n  the machine failed, not the data (a full disk, no memory, too many open files, a failing device or a permission): nothing was quarantined; fix that, then run the same command with --resume")]
     Resource {
         context: String,
         error: Box<BuildError>,

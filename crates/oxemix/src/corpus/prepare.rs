@@ -505,20 +505,35 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
 }
 
 /// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
-fn read_lerobot(src: &Source<'_>, s: usize, generation: u64, e: u64) -> Result<Episode, String> {
+/// Episode `e` of a LeRobot source, mapped, or why the data could not be (`Ok(Err)`); an error
+/// of the machine's (a full disk, no memory, too many open files) is `Err`: it stops the build.
+fn read_lerobot(
+    src: &Source<'_>,
+    s: usize,
+    generation: u64,
+    e: u64,
+) -> Result<Result<Episode, String>, BuildError> {
     let read = LEROBOT_HANDLES.with(|cell| {
         let mut handles = cell.borrow_mut();
         handles.retain(|(g, _), _| *g == generation);
         if let std::collections::btree_map::Entry::Vacant(v) = handles.entry((generation, s)) {
-            v.insert(LeRobotDataset::open(&src.entry.data).map_err(|err| err.to_string())?);
+            v.insert(LeRobotDataset::open(&src.entry.data)?);
         }
-        handles[&(generation, s)]
-            .read_episode(e as usize)
-            .map_err(|err| err.to_string())
-    })?;
+        handles[&(generation, s)].read_episode(e as usize)
+    });
+    let read = match read {
+        Ok(ep) => ep,
+        Err(err) if err.is_resource() => {
+            return Err(BuildError::Resource {
+                context: String::new(),
+                error: Box::new(BuildError::Read(err)),
+            })
+        }
+        Err(err) => return Ok(Err(err.to_string())),
+    };
     let (input, decoded) =
         crate::manifest::lerobot_source::mapper_input(read, &src.entry.data, e as usize);
-    map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
+    Ok(map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason))
 }
 
 /// The progress bars of a build: one per dataset and one for all.
@@ -654,6 +669,17 @@ pub(super) fn prepare_all(
                 .and_then(|(input, decoded)| {
                     map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
                 });
+                // The MCAP reader passes OS errors on as text: one of the machine's stops here.
+                if let Err(reason) = &mapped {
+                    if lerobot::files::errno_in_message(reason)
+                        .is_some_and(lerobot::files::is_resource_errno)
+                    {
+                        return Err(BuildError::Resource {
+                            context: format!("{episode}: "),
+                            error: Box::new(BuildError::Plan(reason.clone())),
+                        });
+                    }
+                }
                 finish(mapped, episode.to_string())?
             }
             Work::LeRobot { .. } => {
@@ -661,7 +687,7 @@ pub(super) fn prepare_all(
                     unreachable!("LeRobot work comes from LeRobot sources")
                 };
                 let origin = format!("{} episode {e}", src.entry.data.display());
-                finish(read_lerobot(src, s, *generation, e), origin)?
+                finish(read_lerobot(src, s, *generation, e)?, origin)?
             }
             Work::Record {
                 file,
