@@ -701,7 +701,7 @@ impl LeRobotWriter {
         let scratch = self.root.join(".oxemix-scratch");
         let cameras = encode_cameras(ep, &scratch, self.spec.fps, &self.options.encoder)?;
         let written = self.append_episode(ep, &cameras);
-        let _ = std::fs::remove_dir_all(&scratch);
+        let _ = crate::files::remove_dir_within(&self.root, &scratch);
         written
     }
 
