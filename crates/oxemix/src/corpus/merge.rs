@@ -326,6 +326,20 @@ pub fn merge(
     out: &Path,
     options: &WriterOptions,
 ) -> Result<MergeSummary, BuildError> {
+    let existed = out.exists();
+    let merged = merge_into(inputs, out, options);
+    if merged.is_err() && !existed {
+        // A merge that made `out` and then failed leaves no empty directory behind.
+        let _ = std::fs::remove_dir(out);
+    }
+    merged
+}
+
+fn merge_into(
+    inputs: &[PathBuf],
+    out: &Path,
+    options: &WriterOptions,
+) -> Result<MergeSummary, BuildError> {
     use rayon::prelude::*;
     let start = Instant::now();
     let mut corpora = inputs
