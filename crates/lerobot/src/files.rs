@@ -431,6 +431,20 @@ pub fn errno_in_message(message: &str) -> Option<i32> {
     message[at..].split(')').next()?.parse().ok()
 }
 
+/// The OS error number behind `e`: the first `std::io::Error` of its source chain, else what its
+/// message carries (arrow, for one, passes a parquet error on only as text: "External: Too many
+/// open files (os error 24)").
+pub fn os_errno(e: &(dyn std::error::Error + 'static)) -> Option<i32> {
+    let mut cause = Some(e);
+    while let Some(c) = cause {
+        if let Some(io) = c.downcast_ref::<std::io::Error>() {
+            return io.raw_os_error();
+        }
+        cause = c.source();
+    }
+    errno_in_message(&e.to_string())
+}
+
 /// [`is_resource_errno`] for a `std::io::Error` (an out-of-memory kind counts too).
 pub fn is_resource_error(e: &std::io::Error) -> bool {
     e.kind() == std::io::ErrorKind::OutOfMemory || e.raw_os_error().is_some_and(is_resource_errno)

@@ -55,23 +55,10 @@ fn io_read_err(path: &Path, e: std::io::Error) -> ReadError {
 /// A parquet file that could not be read: the file's fault, unless an OS error of the machine's
 /// (too many open files, a failing device) is behind it, which is kept.
 fn parquet_read_err(path: &Path, what: &str, e: impl std::error::Error + 'static) -> ReadError {
-    let mut errno = None;
-    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
-    while let Some(c) = cause {
-        if let Some(io) = c.downcast_ref::<std::io::Error>() {
-            errno = io.raw_os_error();
-            break;
-        }
-        cause = c.source();
-    }
-    let reason = format!("{what}: {e}");
-    // Arrow's record batch reader keeps a parquet error only as text ("External: Too many open
-    // files (os error 24)"): the OS error number is read back from it.
-    let errno = errno.or_else(|| crate::files::errno_in_message(&reason));
     ReadError {
         path: path.to_path_buf(),
-        reason,
-        errno,
+        reason: format!("{what}: {e}"),
+        errno: crate::files::os_errno(&e),
     }
 }
 

@@ -66,21 +66,13 @@ impl WriteError {
 /// A failed write of `path`: an error whose cause is an I/O error of the machine's (a full disk,
 /// no memory) keeps it, so [`WriteError::is_resource`] can tell; any other says its reason.
 fn write_err(path: &Path, e: impl std::error::Error + 'static) -> WriteError {
-    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
-    while let Some(c) = cause {
-        if let Some(errno) = c
-            .downcast_ref::<std::io::Error>()
-            .and_then(std::io::Error::raw_os_error)
-            .filter(|&n| crate::files::is_resource_errno(n))
-        {
-            return WriteError::Files(crate::files::FilesError::Io {
-                path: path.to_path_buf(),
-                source: std::io::Error::from_raw_os_error(errno),
-            });
-        }
-        cause = c.source();
+    match crate::files::os_errno(&e).filter(|&n| crate::files::is_resource_errno(n)) {
+        Some(errno) => WriteError::Files(crate::files::FilesError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::from_raw_os_error(errno),
+        }),
+        None => file_err(path, e),
     }
-    file_err(path, e)
 }
 
 fn file_err(path: &Path, reason: impl ToString) -> WriteError {

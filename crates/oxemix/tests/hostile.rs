@@ -191,7 +191,7 @@ fn a_corpus_naming_datasets_outside_itself_changes_nothing_outside_it() {
                 "{args:?}: the error names the entry: {}",
                 r.stderr
             );
-            assert_eq!(sentinel_now(&victim), before, "{args:?} changed {name:?}");
+            assert_eq!(common::tree(&victim), before, "{args:?} changed {name:?}");
         }
         // The corpus itself is as it was, but for the edited manifest.
         let mut now = common::tree(&corpus);
@@ -203,35 +203,12 @@ fn a_corpus_naming_datasets_outside_itself_changes_nothing_outside_it() {
     }
 }
 
-fn sentinel_now(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    common::tree(dir)
-}
-
 #[test]
 fn a_new_training_run_never_replaces_a_file_it_did_not_write() {
     let t = tempfile::tempdir().unwrap();
     let corpus = t.path().join("corpus");
     common::copy_dir(&small_corpus(), &corpus);
-    let fixture = common::repo().join("tests/fixtures/latents/two_tubelets");
-    oxemix::annotate::latents::latents_corpus(&oxemix::annotate::latents::LatentsOptions {
-        corpus: corpus.clone(),
-        weights: fixture.join("model.safetensors"),
-        config: serde_json::from_str(
-            &std::fs::read_to_string(fixture.join("config.json")).unwrap(),
-        )
-        .unwrap(),
-        offset: 2,
-        view: "primary".into(),
-        stride: 1,
-        pool: oxemix::annotate::latents::Pool::None,
-        dtype: candle_core::DType::F32,
-        batch: 8,
-        device: candle_core::Device::Cpu,
-        pipeline: latents::preprocess::Pipeline::Robot,
-        shard_rows: 4096,
-        progress: false,
-    })
-    .unwrap();
+    common::small_latents(&corpus);
     let run = t.path().join("someone-elses-dir");
     let before = sentinel(&run);
     let args = |out: &Path| {
@@ -608,10 +585,6 @@ fn claim_jpeg_size(jpeg: &mut [u8], height: u16, width: u16) {
     jpeg[sof + 7..sof + 9].copy_from_slice(&width.to_be_bytes());
 }
 
-fn mixture_for(dir: &Path, manifest: &str, data: &Path) -> PathBuf {
-    common::one_dataset_mixture(dir, manifest, data)
-}
-
 #[test]
 fn one_hostile_rlds_episode_among_good_ones_is_the_only_one_quarantined() {
     type Edit = Box<dyn FnOnce(&mut ingest::rlds::example::Example)>;
@@ -654,7 +627,7 @@ fn one_hostile_rlds_episode_among_good_ones_is_the_only_one_quarantined() {
         let outside = dir.path().join("outside");
         let before = sentinel(&outside);
         let data = bridge_with(dir.path(), edit);
-        let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+        let mixture = common::one_dataset_mixture(dir.path(), "bridge_orig.toml", &data);
         let out = dir.path().join("corpus");
         let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
         assert_eq!(r.code, 0, "{what}: {}", r.stderr);
@@ -689,7 +662,7 @@ fn a_shard_shorter_than_declared_is_one_quarantine_entry() {
         let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
         v["splits"][0]["shardLengths"][1] = Value::String(declared.to_string());
         std::fs::write(&info, v.to_string()).unwrap();
-        let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+        let mixture = common::one_dataset_mixture(dir.path(), "bridge_orig.toml", &data);
         let out = dir.path().join("corpus");
         let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
         assert_eq!(r.code, 0, "{declared}: {}", r.stderr);
@@ -728,7 +701,7 @@ fn a_shard_shorter_than_declared_is_one_quarantine_entry() {
     let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
     v["splits"][0]["shardLengths"][0] = Value::String("1000000000000".into());
     std::fs::write(&info, v.to_string()).unwrap();
-    let mixture = mixture_for(dir.path(), "bridge_orig.toml", &data);
+    let mixture = common::one_dataset_mixture(dir.path(), "bridge_orig.toml", &data);
     let r = oxemix(&[
         "build",
         "--manifest",
@@ -877,7 +850,7 @@ fn crafted_sources_of_every_kind_are_inspected_validated_and_built_without_a_cra
             );
         }
         if let Some(m) = manifest {
-            let mixture = mixture_for(src.parent().unwrap(), m, src);
+            let mixture = common::one_dataset_mixture(src.parent().unwrap(), m, src);
             let out = src.parent().unwrap().join("corpus");
             let r = oxemix(&["build", "--manifest", s(&mixture), "--out", s(&out)]);
             // Refused whole (exit 2, naming the file) or built with the bad episodes quarantined.
@@ -925,7 +898,7 @@ fn running_out_of_file_descriptors_stops_the_build_and_resume_finishes_it() {
 /// A LeRobot or MCAP source built under every descriptor limit from too few to enough.
 fn out_of_descriptors(manifest: &str, data: &Path) {
     let t = tempfile::tempdir().unwrap();
-    let mixture = mixture_for(t.path(), manifest, data);
+    let mixture = common::one_dataset_mixture(t.path(), manifest, data);
     // From too few descriptors to start at all up to enough for the whole build: every outcome
     // is a finished corpus with nothing quarantined, or a stop that blames the machine.
     let mut stopped = None;

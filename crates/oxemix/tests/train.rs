@@ -9,7 +9,6 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use candle_core::DType;
 use lerobot::LeRobotDataset;
 use serde_json::Value;
 use train::data::{Corpus, CorpusOptions, Language};
@@ -18,26 +17,7 @@ use train::data::{Corpus, CorpusOptions, Language};
 fn corpus(dir: &Path) -> PathBuf {
     let corpus = dir.join("corpus");
     common::verbalized_sample(&corpus);
-    let fixture = common::repo().join("tests/fixtures/latents/two_tubelets");
-    let config =
-        serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json")).unwrap())
-            .unwrap();
-    oxemix::annotate::latents::latents_corpus(&oxemix::annotate::latents::LatentsOptions {
-        corpus: corpus.clone(),
-        weights: fixture.join("model.safetensors"),
-        config,
-        offset: 2,
-        view: "primary".into(),
-        stride: 1,
-        pool: oxemix::annotate::latents::Pool::None,
-        dtype: DType::F32,
-        batch: 8,
-        device: candle_core::Device::Cpu,
-        pipeline: latents::preprocess::Pipeline::Robot,
-        shard_rows: 4096,
-        progress: false,
-    })
-    .unwrap();
+    common::small_latents(&corpus);
     corpus
 }
 

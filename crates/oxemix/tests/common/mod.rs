@@ -103,6 +103,31 @@ pub fn verbalized_sample(out: &Path) -> oxemix::corpus::build::BuildSummary {
     summary
 }
 
+/// Writes 4-token, 48-wide V-JEPA 2 latents (offset 2) of the primary camera beside every
+/// dataset of `corpus`, with the small encoder committed as a fixture.
+pub fn small_latents(corpus: &Path) {
+    let fixture = repo().join("tests/fixtures/latents/two_tubelets");
+    let config =
+        serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json")).unwrap())
+            .unwrap();
+    oxemix::annotate::latents::latents_corpus(&oxemix::annotate::latents::LatentsOptions {
+        corpus: corpus.to_path_buf(),
+        weights: fixture.join("model.safetensors"),
+        config,
+        offset: 2,
+        view: "primary".into(),
+        stride: 1,
+        pool: oxemix::annotate::latents::Pool::None,
+        dtype: candle_core::DType::F32,
+        batch: 8,
+        device: candle_core::Device::Cpu,
+        pipeline: latents::preprocess::Pipeline::Robot,
+        shard_rows: 4096,
+        progress: false,
+    })
+    .unwrap();
+}
+
 /// Runs the `oxemix` binary with `args`.
 pub fn run_oxemix(args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_oxemix"))
