@@ -20,6 +20,7 @@
 //!     writer: lerobot::writer::WriterOptions::default(),
 //!     alpha: None,
 //!     global_quantiles: GlobalQuantiles::Merged,
+//!     rotation: oxemix::manifest::RotationDifference::Relative,
 //!     progress: false,
 //! })?;
 //! println!("{} episodes, {} quarantined", summary.episodes, summary.quarantined);

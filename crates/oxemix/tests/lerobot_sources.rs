@@ -920,3 +920,72 @@ fn every_oxe_auge_manifest_fits_its_robots_columns() {
         assert!(m.check_against(&short).is_err(), "{robot}");
     }
 }
+
+/// `--rotation euler-difference`: every rotation a manifest derives from consecutive poses
+/// becomes the per-angle difference of the poses' extrinsic x-y-z Euler angles, wrapped into
+/// (-pi, pi], and the corpus says so. Checked on the AugE-shaped fixture, whose UR5e yaw crosses
+/// +-pi (where a plain subtraction, VLAFlow's, jumps by 2 pi).
+#[test]
+fn the_euler_difference_build_takes_wrapped_angle_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("corpus");
+    oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        mixture: auge_mixture(dir.path(), Some(15), &["ur5e"]),
+        select: None,
+        data_root: None,
+        out: out.clone(),
+        shard: oxemix::corpus::Shard::WHOLE,
+        resume: false,
+        strict: true,
+        writer: lerobot::writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
+        rotation: oxemix::manifest::RotationDifference::EulerDifference,
+        progress: false,
+    })
+    .unwrap();
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap()).unwrap();
+    assert_eq!(manifest["rotation_difference"], "euler_difference");
+    let expected: Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("tests/fixtures/auge_like.expected.json")).unwrap(),
+    )
+    .unwrap();
+    let ds = LeRobotDataset::open(&out.join("toto_auge_ur5e")).unwrap();
+    // Into (-pi, pi], worked out with atan2 rather than the mapper's remainder.
+    let wrapped = |d: f64| d.sin().atan2(d.cos());
+    let mut jumped = false;
+    for (e, rec) in expected["episodes"].as_array().unwrap().iter().enumerate() {
+        let ep = ds.read_episode(e).unwrap();
+        let a = &ep.numeric["action"];
+        let poses: Vec<Vec<f64>> = rec["robots"]["ur5e"]["ee_pose"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect()
+            })
+            .collect();
+        for t in 0..poses.len() - 1 {
+            let euler = |p: &[f64]| rpy_of([p[6], p[3], p[4], p[5]]);
+            let (e0, e1) = (euler(&poses[t]), euler(&poses[t + 1]));
+            for i in 0..3 {
+                let got = a.values.get_f64(t * 14 + 10 + i);
+                let want = wrapped(e1[i] - e0[i]);
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "ep {e} step {t} angle {i}: {got} vs {want}"
+                );
+                jumped |= (e1[i] - e0[i]).abs() > std::f64::consts::PI;
+            }
+        }
+    }
+    assert!(
+        jumped,
+        "some step's plain difference jumps by 2 pi in the fixture"
+    );
+}

@@ -35,10 +35,15 @@ fn manifests_with_recorded_schemas_fit_them() {
         }
         let text = std::fs::read_to_string(&p).unwrap();
         if text.lines().any(|l| l.trim() == "[mixture]") {
-            // A mixture manifest: it and every source manifest it names load.
-            let mix = oxemix::manifest::mixture::Mixture::load(&p, None, Some(Path::new("/data")))
-                .unwrap_or_else(|e| panic!("{e}"));
-            assert!(!mix.datasets.is_empty());
+            // A mixture manifest: every mixture it names selects entries whose manifests load.
+            let file =
+                oxemix::manifest::mixture::MixtureFile::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            let mut names: Vec<Option<&str>> = vec![None];
+            names.extend(file.mixture_names().into_iter().map(Some));
+            for name in names {
+                let sel = file.select(name).unwrap_or_else(|e| panic!("{e}"));
+                assert!(!sel.entries.is_empty(), "{}: {name:?}", p.display());
+            }
             mixtures += 1;
             continue;
         }

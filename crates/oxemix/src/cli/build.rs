@@ -15,15 +15,23 @@ pub(crate) struct BuildArgs {
     /// The mixture manifest (manifests/oxemix.toml, manifests/sample.toml, ...).
     #[arg(long)]
     manifest: PathBuf,
-    /// A named mixture of the file ([mixtures.NAME]), instead of all its datasets.
+    /// A named mixture of the file ([mixtures.NAME]) instead of its default one.
     #[arg(long)]
     mixture: Option<String>,
     /// Replaces {data_root} in the manifest's data paths.
     #[arg(long, env = "OXEMIX_DATA_ROOT")]
     data_root: Option<PathBuf>,
     /// The corpus directory (new or empty, unless --resume).
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "plan")]
+    out: Option<PathBuf>,
+    /// Resolve the mixture against the data root, check every manifest against its dataset's
+    /// features and list the datasets per group (episodes, frames, hours, probabilities)
+    /// without building anything.
+    #[arg(long, conflicts_with_all = ["out", "resume"])]
+    plan: bool,
+    /// With --plan: read every RLDS record for exact frames (RLDS metadata counts only episodes).
+    #[arg(long, requires = "plan")]
+    count: bool,
     /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
@@ -43,11 +51,24 @@ pub(crate) struct BuildArgs {
     /// (VLAFlow's min of q01 / max of q99).
     #[arg(long, default_value = "merged", value_parser = parse_global_quantiles)]
     global_quantiles: oxemix::corpus::GlobalQuantiles,
+    /// Rotations derived from consecutive poses: relative (R_t^T R_{t+1}, physically exact) or
+    /// euler-difference (the wrapped per-angle difference VLAFlow, OpenVLA's Bridge relabelling
+    /// and GR00T compute), applied in every manifest that derives them; recorded in oxemix.json.
+    #[arg(long, default_value = "relative", value_parser = parse_rotation)]
+    rotation: oxemix::manifest::RotationDifference,
     #[command(flatten)]
     encoding: Encoding,
     /// Print the summary as JSON (and no progress bars).
     #[arg(long)]
     json: bool,
+}
+
+fn parse_rotation(s: &str) -> Result<oxemix::manifest::RotationDifference, String> {
+    match s {
+        "relative" => Ok(oxemix::manifest::RotationDifference::Relative),
+        "euler-difference" => Ok(oxemix::manifest::RotationDifference::EulerDifference),
+        _ => Err(format!("'{s}': relative or euler-difference")),
+    }
 }
 
 pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
@@ -56,26 +77,52 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         mixture,
         data_root,
         out,
+        plan,
+        count,
         jobs,
         shard,
         resume,
         strict,
         alpha,
         global_quantiles,
+        rotation,
         encoding,
         json,
     } = args;
+    let shard = shard.unwrap_or(oxemix::corpus::Shard::WHOLE);
+    if plan {
+        let plan = pool(jobs)?.install(|| {
+            oxemix::corpus::plan::plan(
+                &manifest,
+                mixture.as_deref(),
+                data_root.as_deref(),
+                shard,
+                alpha,
+                count,
+            )
+        })?;
+        if json {
+            println!("{}", serde_json::to_string_pretty(&plan)?);
+        } else {
+            print!("{}", oxemix::corpus::plan::render(&plan));
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let Some(out) = out else {
+        anyhow::bail!("--out is required");
+    };
     let opts = oxemix::corpus::build::BuildOptions {
         mixture: manifest,
         select: mixture,
         data_root,
         out,
-        shard: shard.unwrap_or(oxemix::corpus::Shard::WHOLE),
+        shard,
         resume,
         strict,
         writer: encoding.options(),
         alpha,
         global_quantiles,
+        rotation,
         progress: !json,
     };
     let summary = pool(jobs)?.install(|| oxemix::corpus::build::build(&opts))?;

@@ -23,6 +23,7 @@ use super::{
     DatasetSummary, GlobalQuantiles, Shard, CORPUS_MANIFEST, WORK_DIR,
 };
 use crate::manifest::mixture::Mixture;
+use crate::manifest::RotationDifference;
 
 #[derive(Debug, Clone)]
 pub struct BuildOptions {
@@ -40,6 +41,9 @@ pub struct BuildOptions {
     /// Overrides the mixture's alpha.
     pub alpha: Option<f64>,
     pub global_quantiles: GlobalQuantiles,
+    /// How rotations derived from consecutive poses are expressed, in every manifest that
+    /// derives them.
+    pub rotation: RotationDifference,
     /// Draw progress bars (on stderr).
     pub progress: bool,
 }
@@ -85,11 +89,22 @@ fn bar_style() -> ProgressStyle {
 /// Builds (or, with `resume`, finishes building) the corpus a mixture manifest describes.
 pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let start = Instant::now();
-    let mixture = Mixture::load(
+    let mut mixture = Mixture::load(
         &opts.mixture,
         opts.select.as_deref(),
         opts.data_root.as_deref(),
     )?;
+    if opts.rotation != RotationDifference::Relative {
+        for d in &mut mixture.datasets {
+            d.manifest = d.manifest.clone().with_rotation_difference(opts.rotation);
+        }
+        // Shards (and resumes) of the two conventions never mix: it is part of the hash.
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        h.update(mixture.hash.as_bytes());
+        h.update(b"rotation=euler_difference");
+        mixture.hash = format!("sha256:{:x}", h.finalize());
+    }
     let alpha = opts.alpha.unwrap_or(mixture.alpha);
     let out = &opts.out;
     let work = out.join(WORK_DIR);
@@ -188,6 +203,7 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         manifest_hash: mixture.hash.clone(),
         alpha,
         method: opts.global_quantiles,
+        rotation: opts.rotation,
     };
     let shard = (opts.shard.count > 1).then_some(opts.shard);
     let manifest = corpus_manifest(&head, &rows, &assembled, shard);

@@ -430,6 +430,9 @@ fn merge_into(
         manifest_hash: hash.as_str().unwrap_or_default().to_string(),
         alpha: head_json["sampling"]["alpha"].as_f64().unwrap_or(1.0),
         method,
+        // The shards agree on it: it is part of their manifest hash.
+        rotation: serde_json::from_value(head_json["rotation_difference"].clone())
+            .unwrap_or_default(),
     };
     let assembled: Vec<Assembled> = rows
         .par_iter()

@@ -29,6 +29,7 @@ mod assemble;
 pub mod build;
 pub mod convert;
 pub mod merge;
+pub mod plan;
 mod prepare;
 pub mod report;
 
@@ -368,6 +369,9 @@ pub(crate) struct DatasetRow {
     pub manifest: String,
     pub units: String,
     pub robot_type: Option<String>,
+    /// The embodiment tag (the mixture entry's, else the manifest's robot type).
+    #[serde(default)]
+    pub embodiment: Option<String>,
     pub weight: f64,
     pub fps: FrameRate,
 }
@@ -386,6 +390,7 @@ impl DatasetRow {
             }
             .into(),
             robot_type: m.manifest.robot_type.clone(),
+            embodiment: Some(m.embodiment.clone()),
             weight: m.weight,
             fps: m.manifest.fps,
         }
@@ -400,6 +405,7 @@ pub(crate) struct CorpusHead {
     pub manifest_hash: String,
     pub alpha: f64,
     pub method: GlobalQuantiles,
+    pub rotation: crate::manifest::RotationDifference,
 }
 
 /// The corpus manifest (`oxemix.json`).
@@ -432,6 +438,7 @@ pub(crate) fn corpus_manifest(
                 "manifest": r.manifest,
                 "units": r.units,
                 "robot_type": r.robot_type,
+                "embodiment": r.embodiment,
                 "weight": r.weight,
                 "episodes": a.episodes,
                 "frames": a.frames,
@@ -448,6 +455,7 @@ pub(crate) fn corpus_manifest(
         "mixture": head.mixture,
         "manifest": head.manifest,
         "manifest_hash": head.manifest_hash,
+        "rotation_difference": head.rotation,
         "sampling": {"alpha": head.alpha, "rule": "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length"},
         "datasets": list,
         "totals": {"episodes": total_episodes, "frames": total_frames, "hours": total_hours},

@@ -51,6 +51,8 @@ pub(super) enum SourceData {
         name: String,
         /// Where info.json disagreed with the data (the data was believed).
         notes: Vec<String>,
+        /// Frames per episode, as the episode metadata gives them.
+        lengths: Vec<u64>,
     },
     Mcap {
         /// The episodes in file-name order: a recording, and with episode markers the log-time
@@ -390,7 +392,10 @@ pub(super) fn open_sources<'a>(
                 let leaves =
                     crate::manifest::mcap_source::leaves_for(&recordings[0], &entry.manifest)
                         .map_err(BuildError::Plan)?;
-                entry.manifest.check_against(&leaves)?;
+                entry
+                    .manifest
+                    .check_against(&leaves)
+                    .map_err(|e| in_dataset(e, entry))?;
                 let files = crate::manifest::mcap_source::episodes_for(recordings, &entry.manifest)
                     .map_err(BuildError::Plan)?;
                 let total = files.len() as u64;
@@ -400,7 +405,8 @@ pub(super) fn open_sources<'a>(
                 let ds = LeRobotDataset::open(&entry.data)?;
                 entry
                     .manifest
-                    .check_against(&crate::manifest::lerobot_source::leaves(&ds))?;
+                    .check_against(&crate::manifest::lerobot_source::leaves(&ds))
+                    .map_err(|e| in_dataset(e, entry))?;
                 if ds.fps() != entry.manifest.fps {
                     return Err(BuildError::Plan(format!(
                         "{}: the dataset runs at {} fps but {} says {} (give its mixture entry `fps = {}`)",
@@ -422,6 +428,7 @@ pub(super) fn open_sources<'a>(
                 let kind = SourceData::LeRobot {
                     generation,
                     notes: ds.shape_notes.clone(),
+                    lengths: ds.episodes.iter().map(|e| e.length).collect(),
                     version: ds.info.codebase_version.clone(),
                     name: entry
                         .data
@@ -442,9 +449,25 @@ pub(super) fn open_sources<'a>(
     Ok(sources)
 }
 
+/// A manifest that does not fit a dataset's features: the error names the dataset as well.
+fn in_dataset(e: crate::manifest::ManifestError, entry: &MixtureDataset) -> BuildError {
+    BuildError::Manifest(crate::manifest::ManifestError {
+        reason: format!(
+            "{} (dataset '{}', {})",
+            e.reason,
+            entry.name,
+            entry.data.display()
+        ),
+        ..e
+    })
+}
+
 fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
     let rlds = RldsDataset::open(&entry.data)?;
-    entry.manifest.check_against(&rlds.leaves)?;
+    entry
+        .manifest
+        .check_against(&rlds.leaves)
+        .map_err(|e| in_dataset(e, entry))?;
     let split = rlds
         .info
         .splits

@@ -161,6 +161,24 @@ pub fn relative_rpy_of_quaternions(a: &[f64], b: &[f64], w_first: bool) -> [f64;
     matrix_to_rpy(&m)
 }
 
+/// Extrinsic x-y-z Euler angles (roll, pitch, yaw; scipy's `as_euler("xyz")`) of a quaternion;
+/// `w_first` when stored w, x, y, z.
+pub fn euler_of_quaternion(q: &[f64], w_first: bool) -> [f64; 3] {
+    let q = if w_first {
+        [q[1], q[2], q[3], q[0]]
+    } else {
+        [q[0], q[1], q[2], q[3]]
+    };
+    matrix_to_rpy(&quaternion_to_matrix(q))
+}
+
+/// The per-angle difference `b - a` of two Euler triples, each wrapped into (-pi, pi]: the
+/// angle-wise step VLAFlow, OpenVLA's Bridge relabelling and GR00T's delta mode take, without
+/// the 2 pi jumps of a plain subtraction. It is not a rotation (see [`relative_rpy`]).
+pub fn euler_difference(a: &[f64], b: &[f64]) -> [f64; 3] {
+    [wrap(b[0] - a[0]), wrap(b[1] - a[1]), wrap(b[2] - a[2])]
+}
+
 /// OpenVLA's `binarize_gripper_actions`: > 0.95 open (1), < 0.05 closed (0); values in between
 /// take the next definite state; a trailing run of them keeps its values.
 pub fn binarize(g: &mut [f64]) {
@@ -244,6 +262,25 @@ fn slot_values(ep: &RldsEpisode, s: &Slots) -> Result<(Vec<Vec<f64>>, Vec<bool>)
                 })
                 .collect();
             Ok((out, vec![true; n]))
+        }
+        Slots::EulerDifferenceOf(k) | Slots::EulerDifferenceOfQuaternion(k, _) => {
+            let r = rows(ep, k)?;
+            let euler: Vec<[f64; 3]> = r
+                .iter()
+                .map(|v| match s {
+                    Slots::EulerDifferenceOfQuaternion(_, w_first) => {
+                        euler_of_quaternion(v, *w_first)
+                    }
+                    _ => [v[0], v[1], v[2]],
+                })
+                .collect();
+            let mut out = vec![vec![0.0; 3]; n];
+            let mut valid = vec![false; n];
+            for t in 0..n.saturating_sub(1) {
+                out[t] = euler_difference(&euler[t], &euler[t + 1]).to_vec();
+                valid[t] = true;
+            }
+            Ok((out, valid))
         }
         Slots::RelativeRotationOf(k) | Slots::RelativeRotationOfQuaternion(k, _) => {
             let r = rows(ep, k)?;
@@ -517,6 +554,27 @@ mod tests {
             want[0].abs() < 0.2,
             "a small roll step across +-pi: {want:?}"
         );
+    }
+
+    #[test]
+    fn euler_difference_wraps_each_angle() {
+        let pi = std::f64::consts::PI;
+        // +3.1 to -3.1 rad is a step of 2 pi - 6.2 rad forward, not -6.2.
+        let d = euler_difference(&[3.1, 0.5, -1.0], &[-3.1, 0.25, -1.5]);
+        assert!((d[0] - (2.0 * pi - 6.2)).abs() < 1e-12, "{d:?}");
+        assert!(
+            (d[1] + 0.25).abs() < 1e-12 && (d[2] + 0.5).abs() < 1e-12,
+            "{d:?}"
+        );
+        // A quarter turn about z, stored x, y, z, w and w, x, y, z.
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        for (q, w_first) in [([0.0, 0.0, s, s], false), ([s, 0.0, 0.0, s], true)] {
+            let e = euler_of_quaternion(&q, w_first);
+            assert!(
+                e[0].abs() < 1e-12 && e[1].abs() < 1e-12 && (e[2] - pi / 2.0).abs() < 1e-12,
+                "{e:?}"
+            );
+        }
     }
 
     #[test]

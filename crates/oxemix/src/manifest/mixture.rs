@@ -1,20 +1,42 @@
 //! Mixture manifests: which source datasets a corpus is built from, where their data lies, which
-//! source manifest maps each one, and each one's sampling weight. The format is documented in
+//! source manifest maps each one, its group, embodiment tag and sampling weight, and the named
+//! mixtures (subsets with their own weights) a file offers. The format is documented in
 //! `docs/MANIFESTS.md`; every error names the file and the line.
 //!
 //! ```toml
 //! [mixture]
 //! name = "sample"
 //! alpha = 1.0                                  # p_i ~ (w_i * n_i)^alpha
+//! groups = ["OXE", "RoboCOIN"]                 # the default mixture (or datasets = [ids])
 //!
 //! [[dataset]]
 //! manifest = "bridge_orig.toml"                # relative to this file
 //! data = "{data_root}/bridge_orig/1.0.0"       # relative to this file, or under --data-root
-//! weight = 1.0
+//! group = "OXE"
 //!
-//! [mixtures.bridge_only]                       # a named subset, chosen with --mixture
+//! [[dataset]]                                  # one dataset per matching directory
+//! id = "robocoin_cobot_magic"
+//! manifest = "robocoin_cobot_magic.toml"
+//! data = "{data_root}/RoboCOIN_SUB/Agilex_Cobot_Magic*"
+//! exclude = ["*storage_towel*"]
+//! group = "RoboCOIN"
+//!
+//! [[dataset]]                                  # one dataset per (directory, robot)
+//! id = "oxe_auge"
+//! manifest = "oxe_auge_{robot}.toml"
+//! data = "{data_root}/OXE_AugE/*_augmented"
+//! robots = ["widowx", "ur5e"]
+//! group = "OXE-AugE"
+//!
+//! [mixtures.bridge_only]                       # a named mixture, chosen with --mixture
 //! datasets = ["bridge_orig"]
+//! weights = { bridge_orig = 2.0 }
 //! ```
+//!
+//! Parsing ([`MixtureFile::parse`]) reads the mixture file only; choosing a mixture
+//! ([`MixtureFile::select`]) loads the source manifests of the entries it selects; resolving
+//! ([`Selection::resolve`]) lists the directories of those entries' patterns, and no others, so a
+//! mixture works for someone who has only its data.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,7 +45,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use toml::Spanned;
 
-use crate::manifest::{line_of, ManifestError, SourceManifest};
+use crate::manifest::{line_of, ManifestError, SourceKind, SourceManifest};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -33,26 +55,48 @@ struct MixtureSection {
     alpha: Option<Spanned<f64>>,
     #[serde(default)]
     description: Option<String>,
+    /// The default mixture's entries (ids), with `groups`; a file with named mixtures must
+    /// declare its default here or as `[mixtures.default]`.
+    #[serde(default)]
+    datasets: Option<Spanned<Vec<String>>>,
+    #[serde(default)]
+    groups: Option<Spanned<Vec<String>>>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct DatasetEntry {
+    /// What mixtures call the entry: the `name`, else the manifest's file stem; required for an
+    /// entry that expands into several datasets.
+    #[serde(default)]
+    id: Option<Spanned<String>>,
     manifest: Spanned<String>,
     data: Spanned<String>,
+    /// Directory-name patterns (`*`, `?`) a `data` pattern's matches must not match.
+    #[serde(default)]
+    exclude: Vec<String>,
+    /// Expands the entry over robots: `{robot}` in `manifest` (and `embodiment`) takes each in
+    /// turn, and each match of `data` becomes one dataset per robot, `<directory>__<robot>`.
+    #[serde(default)]
+    robots: Option<Spanned<Vec<String>>>,
     #[serde(default)]
     weight: Option<Spanned<f64>>,
-    /// The output dataset's directory name; the source manifest's dataset name by default.
+    /// The output dataset's directory name; the source manifest's dataset name by default
+    /// (the matched directory's name for a pattern).
     #[serde(default)]
     name: Option<Spanned<String>>,
     #[serde(default)]
     split: Option<String>,
-    /// The group `oxemix report` counts it under: DROID, OXE, OXE-AugE, RoboCOIN or any name;
-    /// by default DROID for a manifest named droid and OXE otherwise.
+    /// The group `oxemix report` counts it under and mixtures select by: DROID, OXE, OXE-AugE,
+    /// RoboCOIN or any name; by default DROID for a manifest named droid and OXE otherwise.
     #[serde(default)]
     group: Option<String>,
-    /// The frame rate, for a manifest shared by datasets recorded at different rates (one
-    /// OXE-AugE manifest per robot for every augmented dataset); the manifest's by default.
+    /// The embodiment tag, which datasets share normalisation statistics by (VLAFlow's
+    /// per-embodiment merge); the manifest's `robot_type` by default.
+    #[serde(default)]
+    embodiment: Option<String>,
+    /// The frame rate, for a manifest shared by datasets recorded at different rates; the
+    /// manifest's by default, and for a LeRobot pattern each match's own `info.json`.
     #[serde(default)]
     fps: Option<Spanned<f64>>,
 }
@@ -60,14 +104,22 @@ struct DatasetEntry {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct NamedMixture {
-    datasets: Spanned<Vec<String>>,
+    #[serde(default)]
+    datasets: Option<Spanned<Vec<String>>>,
+    #[serde(default)]
+    groups: Option<Spanned<Vec<String>>>,
+    /// Weights by entry id for this mixture, in place of the entries' own.
+    #[serde(default)]
+    weights: Option<Spanned<BTreeMap<String, f64>>>,
+    #[serde(default)]
+    alpha: Option<Spanned<f64>>,
     #[serde(default)]
     description: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct MixtureFile {
+struct FileToml {
     mixture: MixtureSection,
     #[serde(default)]
     dataset: Vec<DatasetEntry>,
@@ -75,15 +127,106 @@ struct MixtureFile {
     mixtures: BTreeMap<String, NamedMixture>,
 }
 
+/// One `[[dataset]]` entry of a mixture file, as written.
+#[derive(Debug, Clone)]
+pub struct Entry {
+    pub id: String,
+    /// The line of its `manifest` key (where errors about the entry point).
+    pub line: usize,
+    /// The manifest path as written, `{robot}` unexpanded.
+    pub manifest: String,
+    /// The data path as written, `{data_root}` unexpanded.
+    pub data: String,
+    pub data_line: usize,
+    pub exclude: Vec<String>,
+    /// Empty unless the entry expands over robots.
+    pub robots: Vec<String>,
+    pub weight: f64,
+    pub name: Option<String>,
+    pub split: String,
+    pub group: Option<String>,
+    pub embodiment: Option<String>,
+    pub fps: Option<(f64, usize)>,
+}
+
+impl Entry {
+    /// Whether `data`'s last component is a pattern (one dataset per matching directory).
+    pub fn is_pattern(&self) -> bool {
+        is_pattern(&self.data)
+    }
+}
+
+fn is_pattern(s: &str) -> bool {
+    s.contains(['*', '?'])
+}
+
+/// A mixture file, parsed: its entries and the mixtures it names, nothing read but the file.
+#[derive(Debug, Clone)]
+pub struct MixtureFile {
+    pub path: PathBuf,
+    text: String,
+    pub name: String,
+    pub description: Option<String>,
+    pub alpha: f64,
+    pub entries: Vec<Entry>,
+    default: Option<Choice>,
+    named: BTreeMap<String, Choice>,
+}
+
+#[derive(Debug, Clone)]
+struct Choice {
+    line: usize,
+    datasets: Vec<String>,
+    groups: Vec<String>,
+    weights: BTreeMap<String, f64>,
+    alpha: Option<f64>,
+    description: Option<String>,
+}
+
+/// The entries a mixture selects, with their manifests loaded and the mixture's weights.
+#[derive(Debug, Clone)]
+pub struct Selection {
+    pub path: PathBuf,
+    pub name: String,
+    pub description: Option<String>,
+    pub alpha: f64,
+    /// The selected entries, in file order.
+    pub entries: Vec<SelectedEntry>,
+    hasher: Sha256,
+}
+
+/// An entry a mixture selects.
+#[derive(Debug, Clone)]
+pub struct SelectedEntry {
+    pub entry: Entry,
+    /// Its weight in this mixture.
+    pub weight: f64,
+    /// Its manifest, or one per robot.
+    pub manifests: Vec<EntryManifest>,
+}
+
+/// A source manifest an entry uses, loaded.
+#[derive(Debug, Clone)]
+pub struct EntryManifest {
+    /// The robot it is for, in an entry with `robots`.
+    pub robot: Option<String>,
+    pub path: PathBuf,
+    pub manifest: SourceManifest,
+}
+
 /// One source dataset of a mixture, resolved.
 #[derive(Debug, Clone)]
 pub struct MixtureDataset {
     /// The output dataset's directory name inside the corpus.
     pub name: String,
+    /// The id of the `[[dataset]]` entry it comes from.
+    pub entry: String,
     pub weight: f64,
     pub data: PathBuf,
     pub split: String,
     pub group: String,
+    /// The embodiment tag (see [`Entry::embodiment`]).
+    pub embodiment: String,
     pub manifest_path: PathBuf,
     pub manifest: SourceManifest,
 }
@@ -92,12 +235,13 @@ pub struct MixtureDataset {
 #[derive(Debug, Clone)]
 pub struct Mixture {
     pub path: PathBuf,
-    /// The mixture's name, or the named sub-mixture's when one was chosen.
+    /// The mixture's name, or the named mixture's when one was chosen.
     pub name: String,
     pub description: Option<String>,
     pub alpha: f64,
     pub datasets: Vec<MixtureDataset>,
-    /// SHA-256 over the mixture file and every source manifest it uses, in order.
+    /// SHA-256 over the mixture file, the chosen mixture, every source manifest it uses and
+    /// every dataset it resolved to (name and path), in order.
     pub hash: String,
 }
 
@@ -120,20 +264,596 @@ fn lexical(p: &Path) -> PathBuf {
     out
 }
 
-impl Mixture {
-    /// Loads `path`; `select` picks a named sub-mixture from its `[mixtures.*]` tables;
-    /// `data_root` replaces `{data_root}` in data paths.
-    pub fn load(
-        path: &Path,
-        select: Option<&str>,
-        data_root: Option<&Path>,
-    ) -> Result<Mixture, ManifestError> {
+/// Whether `name` matches `pattern`, where `*` is any run of characters and `?` any one.
+pub fn wildcard_match(pattern: &str, name: &str) -> bool {
+    let p: Vec<char> = pattern.chars().collect();
+    let n: Vec<char> = name.chars().collect();
+    // Greedy with one backtrack point: the last `*` seen.
+    let (mut i, mut j) = (0, 0);
+    let mut star: Option<(usize, usize)> = None;
+    while j < n.len() {
+        if i < p.len() && (p[i] == '?' || p[i] == n[j]) {
+            i += 1;
+            j += 1;
+        } else if i < p.len() && p[i] == '*' {
+            star = Some((i, j));
+            i += 1;
+        } else if let Some((si, sj)) = star {
+            i = si + 1;
+            j = sj + 1;
+            star = Some((si, sj + 1));
+        } else {
+            return false;
+        }
+    }
+    p[i..].iter().all(|&c| c == '*')
+}
+
+fn number(v: &Option<Spanned<f64>>, what: &str) -> Result<Option<(f64, usize)>, (usize, String)> {
+    match v {
+        Some(x) if !(x.get_ref().is_finite() && *x.get_ref() >= 0.0) => {
+            Err((x.span().start, format!("{what} must be a number >= 0")))
+        }
+        Some(x) => Ok(Some((*x.get_ref(), x.span().start))),
+        None => Ok(None),
+    }
+}
+
+impl MixtureFile {
+    pub fn load(path: &Path) -> Result<MixtureFile, ManifestError> {
         let text = std::fs::read_to_string(path).map_err(|e| ManifestError {
             path: path.to_path_buf(),
             line: 0,
             reason: e.to_string(),
         })?;
-        Self::parse(path, &text, select, data_root)
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> Result<MixtureFile, ManifestError> {
+        let fail = |offset: usize, reason: String| ManifestError {
+            path: path.to_path_buf(),
+            line: line_of(text, offset),
+            reason,
+        };
+        let file: FileToml = toml::from_str(text).map_err(|e| {
+            fail(
+                e.span().map(|s| s.start).unwrap_or(0),
+                e.message().to_string(),
+            )
+        })?;
+        let alpha = number(&file.mixture.alpha, "alpha")
+            .map_err(|(at, r)| fail(at, r))?
+            .map_or(1.0, |a| a.0);
+        let mut entries: Vec<Entry> = Vec::new();
+        for e in &file.dataset {
+            let at = e.manifest.span().start;
+            let robots = e.robots.as_ref().map(|r| r.get_ref().clone());
+            let expands = is_pattern(e.data.get_ref()) || robots.is_some();
+            let stem = Path::new(e.manifest.get_ref())
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let id = match (&e.id, &e.name) {
+                (Some(id), _) => id.get_ref().clone(),
+                (None, _) if expands => {
+                    return Err(fail(
+                        at,
+                        "an entry with a `data` pattern or `robots` needs an `id` (what mixtures call it)".into(),
+                    ))
+                }
+                (None, Some(n)) => n.get_ref().clone(),
+                (None, None) => stem,
+            };
+            if expands && e.name.is_some() {
+                return Err(fail(
+                    e.name.as_ref().map_or(at, |n| n.span().start),
+                    "an entry that expands into several datasets names each after its directory; drop `name`".into(),
+                ));
+            }
+            if let Some(r) = &e.robots {
+                if r.get_ref().is_empty() {
+                    return Err(fail(r.span().start, "`robots` is empty".into()));
+                }
+                for robot in r.get_ref() {
+                    if let Err(why) = lerobot::files::EntryName::new(robot) {
+                        return Err(fail(r.span().start, format!("robot '{robot}': {why}")));
+                    }
+                }
+                if !e.manifest.get_ref().contains("{robot}") {
+                    return Err(fail(
+                        at,
+                        "an entry with `robots` takes one manifest per robot: put `{robot}` in its path".into(),
+                    ));
+                }
+            } else if e.manifest.get_ref().contains("{robot}") {
+                return Err(fail(
+                    at,
+                    "`{robot}` in a manifest path needs `robots`".into(),
+                ));
+            }
+            let data = e.data.get_ref();
+            if let Some(parent) = Path::new(data).parent() {
+                if is_pattern(&parent.to_string_lossy()) {
+                    return Err(fail(
+                        e.data.span().start,
+                        format!("'{data}': only the last component may be a pattern"),
+                    ));
+                }
+            }
+            if !e.exclude.is_empty() && !is_pattern(data) {
+                return Err(fail(
+                    e.data.span().start,
+                    "`exclude` needs a `data` pattern to exclude from".into(),
+                ));
+            }
+            if entries.iter().any(|x| x.id == id) {
+                return Err(fail(
+                    at,
+                    format!("entry '{id}' appears twice; give one an `id` (or `name`) of its own"),
+                ));
+            }
+            entries.push(Entry {
+                id,
+                line: line_of(text, at),
+                manifest: e.manifest.get_ref().clone(),
+                data: data.clone(),
+                data_line: line_of(text, e.data.span().start),
+                exclude: e.exclude.clone(),
+                robots: robots.unwrap_or_default(),
+                weight: number(&e.weight, "weight")
+                    .map_err(|(at, r)| fail(at, r))?
+                    .map_or(1.0, |w| w.0),
+                name: e.name.as_ref().map(|n| n.get_ref().clone()),
+                split: e.split.clone().unwrap_or_else(|| "train".into()),
+                group: e.group.clone(),
+                embodiment: e.embodiment.clone(),
+                fps: number(&e.fps, "fps")
+                    .map_err(|(at, r)| fail(at, r))?
+                    .map(|(f, at)| (f, line_of(text, at))),
+            });
+        }
+        let choice = |line: usize,
+                      datasets: &Option<Spanned<Vec<String>>>,
+                      groups: &Option<Spanned<Vec<String>>>,
+                      weights: Option<&Spanned<BTreeMap<String, f64>>>,
+                      alpha: &Option<Spanned<f64>>,
+                      description: &Option<String>|
+         -> Result<Choice, ManifestError> {
+            let ids = datasets
+                .as_ref()
+                .map(|d| d.get_ref().clone())
+                .unwrap_or_default();
+            for id in &ids {
+                if !entries.iter().any(|e| &e.id == id) {
+                    let at = datasets.as_ref().map_or(0, |d| d.span().start);
+                    return Err(fail(at, format!("'{id}' is no [[dataset]] entry's id")));
+                }
+            }
+            let gs = groups
+                .as_ref()
+                .map(|g| g.get_ref().clone())
+                .unwrap_or_default();
+            for g in &gs {
+                if !entries.iter().any(|e| entry_group(e) == *g) {
+                    let at = groups.as_ref().map_or(0, |d| d.span().start);
+                    return Err(fail(at, format!("no [[dataset]] entry is in group '{g}'")));
+                }
+            }
+            let mut w = BTreeMap::new();
+            if let Some(ws) = weights {
+                for (id, &v) in ws.get_ref() {
+                    if !(v.is_finite() && v >= 0.0) {
+                        return Err(fail(
+                            ws.span().start,
+                            format!("weight of '{id}' must be a number >= 0"),
+                        ));
+                    }
+                    w.insert(id.clone(), v);
+                }
+            }
+            Ok(Choice {
+                line,
+                datasets: ids,
+                groups: gs,
+                weights: w,
+                alpha: number(alpha, "alpha")
+                    .map_err(|(at, r)| fail(at, r))?
+                    .map(|a| a.0),
+                description: description.clone(),
+            })
+        };
+        let m = &file.mixture;
+        let declared = m.datasets.is_some() || m.groups.is_some();
+        let mut default = if declared {
+            let at = m
+                .datasets
+                .as_ref()
+                .or(m.groups.as_ref())
+                .map_or(0, |d| d.span().start);
+            Some(choice(
+                line_of(text, at),
+                &m.datasets,
+                &m.groups,
+                None,
+                &None,
+                &m.description,
+            )?)
+        } else {
+            None
+        };
+        let mut named = BTreeMap::new();
+        for (name, n) in &file.mixtures {
+            let at = n
+                .datasets
+                .as_ref()
+                .or(n.groups.as_ref())
+                .map(|d| d.span().start)
+                .ok_or_else(|| {
+                    fail(
+                        0,
+                        format!("mixture '{name}' selects nothing: give it `datasets` or `groups`"),
+                    )
+                })?;
+            let c = choice(
+                line_of(text, at),
+                &n.datasets,
+                &n.groups,
+                n.weights.as_ref(),
+                &n.alpha,
+                &n.description,
+            )?;
+            if name == "default" {
+                if declared {
+                    return Err(fail(
+                        at,
+                        "the default mixture is declared twice ([mixture] and [mixtures.default])"
+                            .into(),
+                    ));
+                }
+                default = Some(c.clone());
+            }
+            named.insert(name.clone(), c);
+        }
+        if default.is_none() && !named.is_empty() {
+            return Err(fail(
+                0,
+                "a file with named mixtures declares its default: `datasets` or `groups` under [mixture], or [mixtures.default]".into(),
+            ));
+        }
+        if entries.is_empty() {
+            return Err(fail(0, "the mixture has no datasets".into()));
+        }
+        Ok(MixtureFile {
+            path: path.to_path_buf(),
+            text: text.to_string(),
+            name: m.name.clone(),
+            description: m.description.clone(),
+            alpha,
+            entries,
+            default,
+            named,
+        })
+    }
+
+    /// The named mixtures, in name order.
+    pub fn mixture_names(&self) -> Vec<&str> {
+        self.named.keys().map(String::as_str).collect()
+    }
+
+    /// The entries mixture `select` (the default one with `None`) uses, with its weights, and
+    /// their source manifests loaded. Nothing under the data root is read.
+    pub fn select(&self, select: Option<&str>) -> Result<Selection, ManifestError> {
+        let fail = |line: usize, reason: String| ManifestError {
+            path: self.path.clone(),
+            line,
+            reason,
+        };
+        let (name, choice) = match select {
+            Some(s) => match self.named.get(s) {
+                Some(c) => (s.to_string(), Some(c)),
+                None if s == self.name && self.default.is_some() => {
+                    (s.to_string(), self.default.as_ref())
+                }
+                None => {
+                    return Err(fail(
+                        0,
+                        format!(
+                            "no mixture '{s}' (this file names: {})",
+                            self.mixture_names().join(", ")
+                        ),
+                    ))
+                }
+            },
+            None => (self.name.clone(), self.default.as_ref()),
+        };
+        let picked: Vec<&Entry> = match choice {
+            None => self.entries.iter().collect(),
+            Some(c) => self
+                .entries
+                .iter()
+                .filter(|e| c.datasets.contains(&e.id) || c.groups.contains(&entry_group(e)))
+                .collect(),
+        };
+        if let Some(c) = choice {
+            for id in c.weights.keys() {
+                if !picked.iter().any(|e| &e.id == id) {
+                    return Err(fail(
+                        c.line,
+                        format!("mixture '{name}' weights '{id}', which it does not select"),
+                    ));
+                }
+            }
+        }
+        let mut hasher = Sha256::new();
+        hasher.update(self.text.as_bytes());
+        hasher.update(name.as_bytes());
+        let base = self.path.parent().unwrap_or(Path::new("."));
+        let mut entries = Vec::new();
+        for e in picked {
+            let robots: Vec<Option<String>> = if e.robots.is_empty() {
+                vec![None]
+            } else {
+                e.robots.iter().cloned().map(Some).collect()
+            };
+            let mut manifests = Vec::new();
+            for robot in robots {
+                let rel = match &robot {
+                    Some(r) => e.manifest.replace("{robot}", r),
+                    None => e.manifest.clone(),
+                };
+                let mpath = lexical(&base.join(&rel));
+                let manifest = SourceManifest::load(&mpath).map_err(|err| {
+                    if err.line == 0 {
+                        fail(e.line, err.to_string())
+                    } else {
+                        err
+                    }
+                })?;
+                hasher.update(std::fs::read(&mpath).map_err(|err| fail(e.line, err.to_string()))?);
+                manifests.push(EntryManifest {
+                    robot,
+                    path: mpath,
+                    manifest,
+                });
+            }
+            let weight = choice
+                .and_then(|c| c.weights.get(&e.id).copied())
+                .unwrap_or(e.weight);
+            entries.push(SelectedEntry {
+                entry: e.clone(),
+                weight,
+                manifests,
+            });
+        }
+        Ok(Selection {
+            path: self.path.clone(),
+            description: choice.and_then(|c| c.description.clone()).or_else(|| {
+                if select.is_none() {
+                    self.description.clone()
+                } else {
+                    None
+                }
+            }),
+            alpha: choice.and_then(|c| c.alpha).unwrap_or(self.alpha),
+            name,
+            entries,
+            hasher,
+        })
+    }
+}
+
+fn entry_group(e: &Entry) -> String {
+    e.group.clone().unwrap_or_else(|| {
+        let stem = Path::new(&e.manifest)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned());
+        if stem.as_deref() == Some("droid") {
+            "DROID"
+        } else {
+            "OXE"
+        }
+        .to_string()
+    })
+}
+
+/// What a directory must hold to be a dataset of `kind`, if it does not.
+fn not_a_dataset(dir: &Path, kind: SourceKind) -> Option<&'static str> {
+    match kind {
+        SourceKind::LeRobot => (!dir.join("meta/info.json").is_file())
+            .then_some("a LeRobot dataset has meta/info.json"),
+        SourceKind::Rlds => (!dir.join("dataset_info.json").is_file())
+            .then_some("a TFDS dataset has dataset_info.json"),
+        SourceKind::Mcap => None,
+    }
+}
+
+impl Selection {
+    /// The datasets of the selected entries: `{data_root}` replaced and each pattern listed.
+    /// A pattern that matches nothing, or matches a directory that is not a dataset, is an error
+    /// naming the entry's line.
+    pub fn resolve(mut self, data_root: Option<&Path>) -> Result<Mixture, ManifestError> {
+        let fail = |line: usize, reason: String| ManifestError {
+            path: self.path.clone(),
+            line,
+            reason,
+        };
+        let base = self.path.parent().unwrap_or(Path::new(".")).to_path_buf();
+        let mut datasets: Vec<MixtureDataset> = Vec::new();
+        for SelectedEntry {
+            entry: e,
+            weight,
+            manifests,
+        } in &self.entries
+        {
+            let data = if e.data.contains("{data_root}") {
+                let Some(root) = data_root else {
+                    return Err(fail(
+                        e.data_line,
+                        format!("'{}' needs --data-root (or OXEMIX_DATA_ROOT)", e.data),
+                    ));
+                };
+                PathBuf::from(e.data.replace("{data_root}", &root.to_string_lossy()))
+            } else {
+                lexical(&base.join(&e.data))
+            };
+            let kind = manifests[0].manifest.source;
+            // (directory, its name) per dataset directory the entry stands for.
+            let dirs: Vec<(PathBuf, Option<String>)> = if e.is_pattern() {
+                let parent = data.parent().unwrap_or(Path::new(".")).to_path_buf();
+                let pattern = data
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                let listing = std::fs::read_dir(&parent).map_err(|err| {
+                    fail(
+                        e.data_line,
+                        format!("entry '{}': cannot list {}: {err}", e.id, parent.display()),
+                    )
+                })?;
+                let mut names = Vec::new();
+                for d in listing {
+                    let d = d.map_err(|err| {
+                        fail(
+                            e.data_line,
+                            format!("entry '{}': listing {}: {err}", e.id, parent.display()),
+                        )
+                    })?;
+                    let Ok(n) = d.file_name().into_string() else {
+                        continue;
+                    };
+                    if wildcard_match(&pattern, &n)
+                        && !e.exclude.iter().any(|x| wildcard_match(x, &n))
+                        && d.path().is_dir()
+                    {
+                        names.push(n);
+                    }
+                }
+                names.sort();
+                if names.is_empty() {
+                    return Err(fail(
+                        e.data_line,
+                        format!(
+                            "entry '{}': '{}' matches no directory in {}",
+                            e.id,
+                            pattern,
+                            parent.display()
+                        ),
+                    ));
+                }
+                let mut dirs = Vec::new();
+                for n in names {
+                    let dir = parent.join(&n);
+                    if let Some(why) = not_a_dataset(&dir, kind) {
+                        return Err(fail(
+                            e.data_line,
+                            format!(
+                                "entry '{}': {} matches '{pattern}' but is not a dataset ({why})",
+                                e.id,
+                                dir.display()
+                            ),
+                        ));
+                    }
+                    dirs.push((dir, Some(n)));
+                }
+                dirs
+            } else {
+                vec![(data, None)]
+            };
+            for (dir, dir_name) in dirs {
+                // A LeRobot pattern's matches run at the rate their info.json says.
+                let own_fps = match (&dir_name, kind, e.fps) {
+                    (Some(_), SourceKind::LeRobot, None) => {
+                        let info = lerobot::read_info(&dir)
+                            .map_err(|err| fail(e.data_line, format!("entry '{}': {err}", e.id)))?;
+                        Some((
+                            info.fps,
+                            e.data_line,
+                            dir.join("meta/info.json").display().to_string(),
+                        ))
+                    }
+                    _ => e.fps.map(|(f, line)| (f, line, "the entry".to_string())),
+                };
+                for EntryManifest {
+                    robot,
+                    path: mpath,
+                    manifest,
+                } in manifests
+                {
+                    let mut manifest = manifest.clone();
+                    if let Some((f, line, from)) = &own_fps {
+                        manifest.fps = video::FrameRate::from_f64(*f).ok_or_else(|| {
+                            fail(
+                                *line,
+                                format!("fps {f} (from {from}) is not {}", video::NOT_A_RATE),
+                            )
+                        })?;
+                    }
+                    let name = match (&dir_name, robot, &e.name) {
+                        (Some(d), Some(r), _) => format!("{d}__{r}"),
+                        (Some(d), None, _) => d.clone(),
+                        (None, Some(r), _) => format!("{}__{r}", e.id),
+                        (None, None, Some(n)) => n.clone(),
+                        (None, None, None) => manifest.name.clone(),
+                    };
+                    if let Err(why) = lerobot::files::EntryName::new(&name) {
+                        return Err(fail(
+                            e.line,
+                            format!("'{name}' cannot name a dataset directory: {why}"),
+                        ));
+                    }
+                    if datasets.iter().any(|d| d.name == name) {
+                        return Err(fail(
+                            e.line,
+                            format!("dataset '{name}' appears twice; give one a different `name`"),
+                        ));
+                    }
+                    let embodiment = match (&e.embodiment, robot) {
+                        (Some(t), Some(r)) => t.replace("{robot}", r),
+                        (Some(t), None) => t.clone(),
+                        (None, _) => manifest
+                            .robot_type
+                            .clone()
+                            .unwrap_or_else(|| manifest.name.clone()),
+                    };
+                    self.hasher.update(name.as_bytes());
+                    self.hasher.update(dir.to_string_lossy().as_bytes());
+                    datasets.push(MixtureDataset {
+                        name,
+                        entry: e.id.clone(),
+                        weight: *weight,
+                        data: dir.clone(),
+                        split: e.split.clone(),
+                        group: entry_group(e),
+                        embodiment,
+                        manifest_path: mpath.clone(),
+                        manifest,
+                    });
+                }
+            }
+        }
+        if datasets.is_empty() {
+            return Err(fail(0, format!("mixture '{}' has no datasets", self.name)));
+        }
+        Ok(Mixture {
+            path: self.path,
+            name: self.name,
+            description: self.description,
+            alpha: self.alpha,
+            datasets,
+            hash: format!("sha256:{:x}", self.hasher.finalize()),
+        })
+    }
+}
+
+impl Mixture {
+    /// Loads `path`, chooses mixture `select` (the file's default with `None`) and resolves it
+    /// against `data_root`, which replaces `{data_root}` in data paths.
+    pub fn load(
+        path: &Path,
+        select: Option<&str>,
+        data_root: Option<&Path>,
+    ) -> Result<Mixture, ManifestError> {
+        MixtureFile::load(path)?.select(select)?.resolve(data_root)
     }
 
     pub fn parse(
@@ -142,139 +862,9 @@ impl Mixture {
         select: Option<&str>,
         data_root: Option<&Path>,
     ) -> Result<Mixture, ManifestError> {
-        let fail = |offset: usize, reason: String| ManifestError {
-            path: path.to_path_buf(),
-            line: line_of(text, offset),
-            reason,
-        };
-        let file: MixtureFile = toml::from_str(text).map_err(|e| {
-            fail(
-                e.span().map(|s| s.start).unwrap_or(0),
-                e.message().to_string(),
-            )
-        })?;
-        let base = path.parent().unwrap_or(Path::new("."));
-        let alpha = match &file.mixture.alpha {
-            Some(a) if !(a.get_ref().is_finite() && *a.get_ref() >= 0.0) => {
-                return Err(fail(a.span().start, "alpha must be a number >= 0".into()))
-            }
-            Some(a) => *a.get_ref(),
-            None => 1.0,
-        };
-        let mut datasets = Vec::new();
-        let mut hasher = Sha256::new();
-        hasher.update(text.as_bytes());
-        for entry in &file.dataset {
-            let mpath = lexical(&base.join(entry.manifest.get_ref()));
-            let mut manifest = SourceManifest::load(&mpath).map_err(|e| {
-                if e.line == 0 {
-                    fail(entry.manifest.span().start, e.to_string())
-                } else {
-                    e
-                }
-            })?;
-            hasher.update(
-                std::fs::read(&mpath)
-                    .map_err(|e| fail(entry.manifest.span().start, e.to_string()))?,
-            );
-            let raw = entry.data.get_ref();
-            let data = if raw.contains("{data_root}") {
-                let Some(root) = data_root else {
-                    return Err(fail(
-                        entry.data.span().start,
-                        format!("'{raw}' needs --data-root (or OXEMIX_DATA_ROOT)"),
-                    ));
-                };
-                PathBuf::from(raw.replace("{data_root}", &root.to_string_lossy()))
-            } else {
-                lexical(&base.join(raw))
-            };
-            if let Some(f) = &entry.fps {
-                manifest.fps = video::FrameRate::from_f64(*f.get_ref()).ok_or_else(|| {
-                    fail(
-                        f.span().start,
-                        format!("fps {} is not {}", f.get_ref(), video::NOT_A_RATE),
-                    )
-                })?;
-            }
-            let weight = match &entry.weight {
-                Some(w) if !(w.get_ref().is_finite() && *w.get_ref() >= 0.0) => {
-                    return Err(fail(w.span().start, "weight must be a number >= 0".into()))
-                }
-                Some(w) => *w.get_ref(),
-                None => 1.0,
-            };
-            let name = match &entry.name {
-                Some(n) => n.get_ref().clone(),
-                None => manifest.name.clone(),
-            };
-            if let Err(why) = lerobot::files::EntryName::new(&name) {
-                let at = entry.name.as_ref().map(|n| n.span().start);
-                return Err(fail(
-                    at.unwrap_or(entry.manifest.span().start),
-                    format!("'{name}' cannot name a dataset directory: {why}"),
-                ));
-            }
-            if datasets.iter().any(|d: &MixtureDataset| d.name == name) {
-                return Err(fail(
-                    entry.manifest.span().start,
-                    format!("dataset '{name}' appears twice; give one a different `name`"),
-                ));
-            }
-            datasets.push(MixtureDataset {
-                name,
-                weight,
-                data,
-                split: entry.split.clone().unwrap_or_else(|| "train".into()),
-                group: entry.group.clone().unwrap_or_else(|| {
-                    if manifest.name == "droid" {
-                        "DROID"
-                    } else {
-                        "OXE"
-                    }
-                    .to_string()
-                }),
-                manifest_path: mpath,
-                manifest,
-            });
-        }
-        let mut name = file.mixture.name.clone();
-        let mut description = file.mixture.description.clone();
-        if let Some(sel) = select {
-            let Some(sub) = file.mixtures.get(sel) else {
-                let known: Vec<&str> = file.mixtures.keys().map(String::as_str).collect();
-                return Err(fail(
-                    0,
-                    format!("no mixture '{sel}' (this file names: {})", known.join(", ")),
-                ));
-            };
-            let mut chosen = Vec::new();
-            for d in sub.datasets.get_ref() {
-                let found = datasets.iter().find(|x| &x.name == d).ok_or_else(|| {
-                    fail(
-                        sub.datasets.span().start,
-                        format!("mixture '{sel}' names '{d}', which no [[dataset]] defines"),
-                    )
-                })?;
-                chosen.push(found.clone());
-            }
-            datasets = chosen;
-            name = sel.to_string();
-            description = sub.description.clone();
-            hasher.update(sel.as_bytes());
-        }
-        if datasets.is_empty() {
-            return Err(fail(0, "the mixture has no datasets".into()));
-        }
-        let hash = format!("sha256:{:x}", hasher.finalize());
-        Ok(Mixture {
-            path: path.to_path_buf(),
-            name,
-            description,
-            alpha,
-            datasets,
-            hash,
-        })
+        MixtureFile::parse(path, text)?
+            .select(select)?
+            .resolve(data_root)
     }
 }
 
@@ -371,18 +961,76 @@ mod tests {
             .to_string();
         assert!(err.contains("nope.toml"), "{err}");
 
-        let sub = format!("{good}\n[mixtures.x]\ndatasets = [\"bridge_orig\", \"fractal\"]\n");
+        let declared = good.replace(
+            "name = \"t\"\n",
+            "name = \"t\"\ndatasets = [\"bridge_orig\"]\n",
+        );
+        let sub = format!("{declared}\n[mixtures.x]\ndatasets = [\"bridge_orig\", \"fractal\"]\n");
         let p = write(dir.path(), "sub.toml", &sub);
         let err = Mixture::load(&p, Some("x"), Some(Path::new("/d")))
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("sub.toml:10:") && err.contains("'fractal'"),
+            err.contains("sub.toml:11:") && err.contains("'fractal'"),
             "{err}"
         );
+        let sub = format!("{declared}\n[mixtures.x]\ndatasets = [\"bridge_orig\"]\n");
+        let p = write(dir.path(), "sub.toml", &sub);
         let err = Mixture::load(&p, Some("y"), Some(Path::new("/d")))
             .unwrap_err()
             .to_string();
         assert!(err.contains("no mixture 'y'"), "{err}");
+
+        // Named mixtures need a declared default.
+        let p = write(
+            dir.path(),
+            "undeclared.toml",
+            &format!("{good}\n[mixtures.x]\ndatasets = [\"bridge_orig\"]\n"),
+        );
+        let err = Mixture::load(&p, None, Some(Path::new("/d")))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("declares its default"), "{err}");
+    }
+
+    #[test]
+    fn wildcards_match_whole_names() {
+        for (p, n, want) in [
+            ("*_augmented", "toto_augmented", true),
+            ("*_augmented", "toto_augmented_x", false),
+            ("Agilex_Cobot_Magic*", "Agilex_Cobot_Magic", true),
+            ("Agilex_Cobot_Magic*", "Agilex_Split_Aloha_a", false),
+            (
+                "*storage_towel*",
+                "Agilex_Cobot_Magic_storage_towel_2",
+                true,
+            ),
+            ("a?c", "abc", true),
+            ("a?c", "ac", false),
+            ("*a*b*", "xxaxxbxx", true),
+            ("*a*b", "xxaxxbxxc", false),
+            ("", "", true),
+            ("*", "", true),
+        ] {
+            assert_eq!(wildcard_match(p, n), want, "{p} {n}");
+        }
+    }
+
+    #[test]
+    fn entries_that_expand_are_checked_as_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
+        let head = "[mixture]\nname = \"t\"\n\n[[dataset]]\n";
+        for (body, want) in [
+            (format!("manifest = \"{}/oxe_auge_{{robot}}.toml\"\ndata = \"/d/*_augmented\"\nrobots = [\"ur5e\"]\n", m.display()), "needs an `id`"),
+            (format!("id = \"a\"\nmanifest = \"{}/oxe_auge_ur5e.toml\"\ndata = \"/d/*_augmented\"\nrobots = [\"ur5e\"]\n", m.display()), "put `{robot}`"),
+            (format!("manifest = \"{}/bridge_orig.toml\"\ndata = \"/d/*/1.0.0\"\nid = \"b\"\n", m.display()), "only the last component"),
+            (format!("manifest = \"{}/bridge_orig.toml\"\ndata = \"/d/b\"\nexclude = [\"x*\"]\n", m.display()), "`exclude` needs"),
+            (format!("id = \"a\"\nmanifest = \"{}/oxe_auge_{{robot}}.toml\"\ndata = \"/d/*\"\nrobots = [\"../x\"]\n", m.display()), "robot '../x'"),
+        ] {
+            let p = write(dir.path(), "e.toml", &format!("{head}{body}"));
+            let err = Mixture::load(&p, None, Some(Path::new("/d"))).unwrap_err().to_string();
+            assert!(err.contains("e.toml:") && err.contains(want), "{want}: {err}");
+        }
     }
 }

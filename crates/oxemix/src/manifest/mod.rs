@@ -101,6 +101,13 @@ pub struct Derived {
     pub relative_rotation_of: Option<String>,
     /// The same of consecutive unit quaternions (4 values, in `quaternion_order`).
     pub relative_rotation_of_quaternion: Option<String>,
+    /// The wrapped difference of consecutive Euler angles, `wrap(e[t+1] - e[t])` per angle into
+    /// (-pi, pi] (what VLAFlow, OpenVLA's Bridge relabelling and GR00T's delta mode compute, VLAFlow
+    /// without the wrap; the last step is masked).
+    pub euler_difference_of: Option<String>,
+    /// The same of consecutive quaternions (in `quaternion_order`), each first turned into
+    /// extrinsic x-y-z Euler angles (scipy's `as_euler("xyz")`).
+    pub euler_difference_of_quaternion: Option<String>,
     /// A quaternion per step (4 values) as its own roll/pitch/yaw (OpenVLA's
     /// `tft.euler.from_quaternion` of an absolute orientation target); every step is valid.
     pub rpy_of_quaternion: Option<String>,
@@ -172,6 +179,21 @@ pub enum Slots {
     RelativeRotationOfQuaternion(KeyRef, bool),
     /// Each step's quaternion as roll/pitch/yaw; `true` when stored w first.
     RpyOfQuaternion(KeyRef, bool),
+    /// The wrapped difference of consecutive Euler angles.
+    EulerDifferenceOf(KeyRef),
+    /// The wrapped difference of consecutive quaternions' Euler angles; `true` when w first.
+    EulerDifferenceOfQuaternion(KeyRef, bool),
+}
+
+/// How rotations derived from consecutive poses are expressed (`oxemix build --rotation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RotationDifference {
+    /// As each manifest says; `relative_rotation_of*` is the relative rotation R_t^T R_{t+1}.
+    #[default]
+    Relative,
+    /// Every `relative_rotation_of*` becomes the matching `euler_difference_of*`.
+    EulerDifference,
 }
 
 impl Slots {
@@ -181,8 +203,20 @@ impl Slots {
             | Slots::DeltaOf(k)
             | Slots::RelativeRotationOf(k)
             | Slots::RelativeRotationOfQuaternion(k, _)
-            | Slots::RpyOfQuaternion(k, _) => k,
+            | Slots::RpyOfQuaternion(k, _)
+            | Slots::EulerDifferenceOf(k)
+            | Slots::EulerDifferenceOfQuaternion(k, _) => k,
         }
+    }
+
+    /// Whether it reads 4 values (a quaternion) per step.
+    pub fn reads_quaternion(&self) -> bool {
+        matches!(
+            self,
+            Slots::RelativeRotationOfQuaternion(..)
+                | Slots::RpyOfQuaternion(..)
+                | Slots::EulerDifferenceOfQuaternion(..)
+        )
     }
 }
 
@@ -351,21 +385,31 @@ impl SourceManifest {
                         }
                     };
                     let plain = d.quaternion_order.is_none();
-                    match (
+                    let given = [
                         &d.delta_of,
                         &d.relative_rotation_of,
                         &d.relative_rotation_of_quaternion,
                         &d.rpy_of_quaternion,
-                    ) {
-                        (Some(k), None, None, None) if plain => Slots::DeltaOf(key(k)?),
-                        (None, Some(k), None, None) if plain => Slots::RelativeRotationOf(key(k)?),
-                        (None, None, Some(k), None) => {
+                        &d.euler_difference_of,
+                        &d.euler_difference_of_quaternion,
+                    ];
+                    let one = given.iter().filter(|g| g.is_some()).count() == 1;
+                    match given {
+                        _ if !one => return Err(err(
+                            l,
+                            "a derived slot needs exactly one of delta_of, relative_rotation_of, relative_rotation_of_quaternion, rpy_of_quaternion, euler_difference_of, euler_difference_of_quaternion (quaternion_order only with the quaternion ones)".into(),
+                        )),
+                        [Some(k), ..] if plain => Slots::DeltaOf(key(k)?),
+                        [_, Some(k), ..] if plain => Slots::RelativeRotationOf(key(k)?),
+                        [_, _, Some(k), ..] => {
                             Slots::RelativeRotationOfQuaternion(key(k)?, order_w_first)
                         }
-                        (None, None, None, Some(k)) => Slots::RpyOfQuaternion(key(k)?, order_w_first),
+                        [_, _, _, Some(k), ..] => Slots::RpyOfQuaternion(key(k)?, order_w_first),
+                        [_, _, _, _, Some(k), _] if plain => Slots::EulerDifferenceOf(key(k)?),
+                        [.., Some(k)] => Slots::EulerDifferenceOfQuaternion(key(k)?, order_w_first),
                         _ => return Err(err(
                             l,
-                            "a derived slot needs exactly one of delta_of, relative_rotation_of, relative_rotation_of_quaternion, rpy_of_quaternion (quaternion_order only with the last two)".into(),
+                            "quaternion_order goes only with the quaternion operations".into(),
                         )),
                     }
                 }
@@ -428,6 +472,22 @@ impl SourceManifest {
     /// Checks every key against a dataset's feature tree: it exists, is per step, has the width
     /// its use needs (3 for translation and rotation, 1 for a gripper), cameras are images, the
     /// state names match the state's width.
+    /// This manifest with every rotation derived from consecutive poses expressed as `how` says.
+    pub fn with_rotation_difference(mut self, how: RotationDifference) -> SourceManifest {
+        if how == RotationDifference::EulerDifference {
+            for arm in self.arms.iter_mut().flatten() {
+                arm.rotation = match arm.rotation.take() {
+                    Some(Slots::RelativeRotationOf(k)) => Some(Slots::EulerDifferenceOf(k)),
+                    Some(Slots::RelativeRotationOfQuaternion(k, w)) => {
+                        Some(Slots::EulerDifferenceOfQuaternion(k, w))
+                    }
+                    other => other,
+                };
+            }
+        }
+        self
+    }
+
     pub fn check_against(&self, leaves: &[Leaf]) -> Result<(), ManifestError> {
         let err = |line: usize, reason: String| ManifestError {
             path: self.path.clone(),
@@ -526,14 +586,7 @@ impl SourceManifest {
                     ));
                 }
                 let w = width_of(k, leaf)?;
-                let need = if matches!(
-                    s,
-                    Slots::RelativeRotationOfQuaternion(..) | Slots::RpyOfQuaternion(..)
-                ) {
-                    4
-                } else {
-                    need
-                };
+                let need = if s.reads_quaternion() { 4 } else { need };
                 // A planar translation (x, y; language_table) leaves z masked.
                 let planar = what == "translation" && w == 2;
                 if w != need && !planar {

@@ -85,6 +85,7 @@ pub fn build(
         writer: lerobot::writer::WriterOptions::default(),
         alpha: None,
         global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
+        rotation: oxemix::manifest::RotationDifference::Relative,
         progress: false,
     })
     .unwrap()

@@ -1,0 +1,284 @@
+//! `oxemix build --plan`: what a mixture resolves to on disk, before any work. The mixture is
+//! resolved against the data root, every source opened and its manifest checked against the
+//! dataset's features (exactly as a build starts), and the datasets listed per group with their
+//! episodes, frames, hours and sampling probabilities, beside VLAFlow's own figures.
+//!
+//! LeRobot sources give exact frames from their episode metadata. RLDS metadata counts episodes
+//! per shard but not steps, so an RLDS source's frames are unknown unless `count` reads its
+//! records (decoding one per-step feature of each, for the step count, and nothing else).
+//! Episode filters are counted by the build, not here.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::prepare::{open_sources, SourceData};
+use super::{io_err, BuildError, Shard};
+use crate::manifest::mixture::{sampling_probabilities, Mixture};
+
+/// VLAFlow's README figures per source group ("OXEMix Pre-training Corpus"): (group, hours,
+/// episodes). Its OpenX-Augmented row does not say whether an episode rendered onto 8 robots
+/// counts once or 8 times; a plan counts every (dataset, robot) rendering as its own dataset,
+/// which is what VLAFlow's sampler draws from.
+pub const VLAFLOW_FIGURES: [(&str, f64, u64); 3] = [
+    ("OpenX", 1365.1, 509_203),
+    ("OpenX-Augmented", 3512.0, 1_010_536),
+    ("RoboCOIN", 140.9, 16_870),
+];
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannedDataset {
+    pub name: String,
+    /// The mixture entry it comes from.
+    pub entry: String,
+    pub group: String,
+    pub embodiment: String,
+    pub format: &'static str,
+    pub data: String,
+    pub manifest: String,
+    pub fps: f64,
+    /// Episodes in the build's range (the whole dataset without `--shard`).
+    pub episodes: u64,
+    /// Frames of those episodes, where known.
+    pub frames: Option<u64>,
+    pub hours: Option<f64>,
+    pub weight: f64,
+    /// p_i ~ (w_i n_i)^alpha, where every dataset's frames are known.
+    pub probability: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannedGroup {
+    pub group: String,
+    pub datasets: usize,
+    pub episodes: u64,
+    /// The sum over the group's datasets, where every one is known.
+    pub frames: Option<u64>,
+    pub hours: Option<f64>,
+    pub probability: Option<f64>,
+    /// VLAFlow's README figures for a group of that name: hours and episodes.
+    pub vlaflow_hours: Option<f64>,
+    pub vlaflow_episodes: Option<u64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Plan {
+    pub mixture: String,
+    pub manifest: String,
+    pub manifest_hash: String,
+    pub alpha: f64,
+    pub shard: Shard,
+    /// Whether RLDS frames were counted from the records (`--count`).
+    pub counted: bool,
+    pub datasets: Vec<PlannedDataset>,
+    pub groups: Vec<PlannedGroup>,
+    pub episodes: u64,
+    pub frames: Option<u64>,
+    pub hours: Option<f64>,
+}
+
+/// The steps of records `skip..end` of RLDS shard `file`, decoding only feature `key` of each
+/// (the records before `skip` are read past, not decoded).
+fn count_steps(
+    rlds: &ingest::rlds::RldsDataset,
+    file: &Path,
+    key: &str,
+    skip: u64,
+    end: u64,
+) -> Result<u64, BuildError> {
+    let f = std::fs::File::open(file).map_err(|e| io_err(file, e))?;
+    let reader =
+        ingest::rlds::tfrecord::TfRecordReader::new(std::io::BufReader::with_capacity(1 << 20, f));
+    let mut frames = 0u64;
+    for (i, rec) in reader.enumerate().take(end as usize) {
+        let rec = rec.map_err(|e| io_err(file, format!("record {i}: {e}")))?;
+        if (i as u64) < skip {
+            continue;
+        }
+        let ep = rlds
+            .decode_record_only(file, rec.offset, i, &rec.data, &|k| k == key)
+            .map_err(|e| BuildError::Plan(e.to_string()))?;
+        frames += ep.steps as u64;
+    }
+    Ok(frames)
+}
+
+/// Resolves and checks mixture `select` of `manifest` and lists what a build of `shard` would
+/// read; with `count`, reads every RLDS record in range for its step count.
+pub fn plan(
+    manifest: &Path,
+    select: Option<&str>,
+    data_root: Option<&Path>,
+    shard: Shard,
+    alpha: Option<f64>,
+    count: bool,
+) -> Result<Plan, BuildError> {
+    let mixture = Mixture::load(manifest, select, data_root)?;
+    let alpha = alpha.unwrap_or(mixture.alpha);
+    let sources = open_sources(&mixture, shard)?;
+    let mut datasets = Vec::new();
+    for src in &sources {
+        let e = src.entry;
+        let (from, to) = src.range;
+        let (format, frames) = match &src.kind {
+            SourceData::LeRobot { lengths, .. } => (
+                "lerobot",
+                Some(lengths[from as usize..to as usize].iter().sum()),
+            ),
+            SourceData::Rlds { rlds, files, keys } if count => {
+                // Any per-step feature the manifest reads gives the step count.
+                let key = rlds
+                    .leaves
+                    .iter()
+                    .find(|l| l.per_step && keys.contains(&l.key))
+                    .map(|l| l.key.clone())
+                    .ok_or_else(|| {
+                        BuildError::Plan(format!(
+                            "{}: the manifest reads no per-step feature to count steps by",
+                            e.data.display()
+                        ))
+                    })?;
+                let mut n = 0;
+                for (file, first, len) in files {
+                    let (lo, hi) = (from.max(*first), to.min(first + len));
+                    if lo >= hi {
+                        continue;
+                    }
+                    n += count_steps(rlds, file, &key, lo - first, hi - first)?;
+                }
+                ("rlds", Some(n))
+            }
+            SourceData::Rlds { .. } => ("rlds", None),
+            SourceData::Mcap { .. } => ("mcap", None),
+        };
+        let fps = e.manifest.fps.as_f64();
+        datasets.push(PlannedDataset {
+            name: e.name.clone(),
+            entry: e.entry.clone(),
+            group: e.group.clone(),
+            embodiment: e.embodiment.clone(),
+            format,
+            data: e.data.display().to_string(),
+            manifest: e.manifest_path.display().to_string(),
+            fps,
+            episodes: to - from,
+            frames,
+            hours: frames.map(|f| f as f64 / fps / 3600.0),
+            weight: e.weight,
+            probability: None,
+        });
+    }
+    let all_known: Option<Vec<u64>> = datasets.iter().map(|d| d.frames).collect();
+    if let Some(frames) = &all_known {
+        let weights: Vec<f64> = datasets.iter().map(|d| d.weight).collect();
+        for (d, p) in datasets
+            .iter_mut()
+            .zip(sampling_probabilities(&weights, frames, alpha))
+        {
+            d.probability = Some(p);
+        }
+    }
+    let mut groups: Vec<PlannedGroup> = Vec::new();
+    for d in &datasets {
+        let i = match groups.iter().position(|g| g.group == d.group) {
+            Some(i) => i,
+            None => {
+                let vf = VLAFLOW_FIGURES.iter().find(|(g, ..)| *g == d.group);
+                groups.push(PlannedGroup {
+                    group: d.group.clone(),
+                    datasets: 0,
+                    episodes: 0,
+                    frames: Some(0),
+                    hours: Some(0.0),
+                    probability: Some(0.0),
+                    vlaflow_hours: vf.map(|v| v.1),
+                    vlaflow_episodes: vf.map(|v| v.2),
+                });
+                groups.len() - 1
+            }
+        };
+        let g = &mut groups[i];
+        g.datasets += 1;
+        g.episodes += d.episodes;
+        g.frames = g.frames.zip(d.frames).map(|(a, b)| a + b);
+        g.hours = g.hours.zip(d.hours).map(|(a, b)| a + b);
+        g.probability = g.probability.zip(d.probability).map(|(a, b)| a + b);
+    }
+    Ok(Plan {
+        mixture: mixture.name.clone(),
+        manifest: mixture.path.display().to_string(),
+        manifest_hash: mixture.hash.clone(),
+        alpha,
+        shard,
+        counted: count,
+        episodes: datasets.iter().map(|d| d.episodes).sum(),
+        frames: all_known.as_ref().map(|f| f.iter().sum()),
+        hours: datasets.iter().map(|d| d.hours).sum(),
+        datasets,
+        groups,
+    })
+}
+
+/// The plan as a table, one row per dataset and one per group.
+pub fn render(plan: &Plan) -> String {
+    use std::fmt::Write;
+    let opt_u = |v: Option<u64>| v.map_or("?".to_string(), |v| v.to_string());
+    let opt_h = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{v:.2}"));
+    let opt_p = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{:.4}", v));
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "mixture {} ({}), alpha {}, shard {}/{}",
+        plan.mixture, plan.manifest, plan.alpha, plan.shard.index, plan.shard.count
+    );
+    for g in &plan.groups {
+        let _ = writeln!(s, "\n{} ({} datasets)", g.group, g.datasets);
+        let _ = writeln!(
+            s,
+            "  {:<52} {:>9} {:>11} {:>9} {:>7} {:>8}  embodiment",
+            "dataset", "episodes", "frames", "hours", "weight", "p"
+        );
+        for d in plan.datasets.iter().filter(|d| d.group == g.group) {
+            let _ = writeln!(
+                s,
+                "  {:<52} {:>9} {:>11} {:>9} {:>7} {:>8}  {}",
+                d.name,
+                d.episodes,
+                opt_u(d.frames),
+                opt_h(d.hours),
+                d.weight,
+                opt_p(d.probability),
+                d.embodiment
+            );
+        }
+        let _ = write!(
+            s,
+            "  {:<52} {:>9} {:>11} {:>9} {:>7} {:>8}",
+            "total",
+            g.episodes,
+            opt_u(g.frames),
+            opt_h(g.hours),
+            "",
+            opt_p(g.probability)
+        );
+        if let (Some(h), Some(e)) = (g.vlaflow_hours, g.vlaflow_episodes) {
+            let _ = write!(s, "  (VLAFlow: {h} h, {e} episodes)");
+        }
+        let _ = writeln!(s);
+    }
+    let _ = writeln!(
+        s,
+        "\nall: {} datasets, {} episodes, {} frames, {} h",
+        plan.datasets.len(),
+        plan.episodes,
+        opt_u(plan.frames),
+        opt_h(plan.hours)
+    );
+    if plan.datasets.iter().any(|d| d.frames.is_none()) {
+        let _ = writeln!(
+            s,
+            "?: RLDS metadata counts episodes, not steps; `--plan --count` reads the records for exact frames"
+        );
+    }
+    s
+}

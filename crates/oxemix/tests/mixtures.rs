@@ -1,0 +1,624 @@
+//! `manifests/oxemix.toml` is VLAFlow's `oxe_mix_full` with its sub-mixtures, and a mixture
+//! resolves against a data root to exactly the datasets VLAFlow's registry would take from it.
+//!
+//! The expected lists are written here from VLAFlow's registry rules as
+//! `../shared/reference/vlaflow_code.md` section 1 records them (`oxe_no_lang`, the AugE
+//! `*_augmented` listing without `language_table_*` times 8 robots, RoboCOIN's three prefixes
+//! with the storage_towel exclusion), not from the code under test. The data root is laid out
+//! with copies of the fixtures the real writers made (tensorflow-datasets for RLDS, lerobot
+//! 0.6.1 for the AugE-shaped v3.0 dataset, RoboCOIN's lerobot-0.3.x layout for v2.1).
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use common::{copy_dir, repo};
+use oxemix::manifest::mixture::{Mixture, MixtureFile};
+
+/// VLAFlow's `oxe_no_lang`, in its order, with the RLDS (TFDS) name oxemix reads for each of
+/// VLAFlow's directory names and VLAFlow's embodiment tag.
+const OXE_NO_LANG: [(&str, &str, &str); 24] = [
+    ("bc_z", "bc_z", "oxe_bridge"),
+    ("cmu_stretch", "cmu_stretch", "oxe_bridge"),
+    (
+        "dlr_edan_shared_control_converted_externally_to_rlds",
+        "dlr_edan_shared_control_converted_externally_to_rlds",
+        "oxe_bridge",
+    ),
+    ("dobbe", "dobbe", "oxe_bridge"),
+    (
+        "stanford_hydra_dataset_converted_externally_to_rlds",
+        "stanford_hydra_dataset_converted_externally_to_rlds",
+        "oxe_bridge",
+    ),
+    ("taco_play", "taco_play", "oxe_bridge"),
+    ("jaco_play", "jaco_play", "oxe_bridge"),
+    (
+        "nyu_franka_play_dataset_converted_externally_to_rlds",
+        "nyu_franka_play_dataset_converted_externally_to_rlds",
+        "oxe_bridge",
+    ),
+    ("ipec_bridge_all", "bridge_orig", "oxe_bridge"),
+    ("droid", "droid", "oxe_droid"),
+    ("fmb", "fmb", "oxe_bridge"),
+    ("fractal20220817_data", "fractal20220817_data", "oxe_rt1"),
+    ("kuka", "kuka", "oxe_rt1"),
+    (
+        "austin_sailor_dataset_converted_externally_to_rlds",
+        "austin_sailor_dataset_converted_externally_to_rlds",
+        "oxe_rt1",
+    ),
+    (
+        "austin_sirius_dataset_converted_externally_to_rlds",
+        "austin_sirius_dataset_converted_externally_to_rlds",
+        "oxe_rt1",
+    ),
+    ("berkeley_autolab_ur5", "berkeley_autolab_ur5", "oxe_rt1"),
+    ("toto", "toto", "new_embodiment"),
+    (
+        "ucsd_kitchen_dataset_converted_externally_to_rlds",
+        "ucsd_kitchen_dataset_converted_externally_to_rlds",
+        "new_embodiment",
+    ),
+    (
+        "berkeley_cable_routing",
+        "berkeley_cable_routing",
+        "new_embodiment",
+    ),
+    (
+        "austin_buds_dataset_converted_externally_to_rlds",
+        "austin_buds_dataset_converted_externally_to_rlds",
+        "new_embodiment",
+    ),
+    ("utaustin_mutex", "utaustin_mutex", "new_embodiment"),
+    ("viola", "viola", "new_embodiment"),
+    (
+        "berkeley_fanuc_manipulation",
+        "berkeley_fanuc_manipulation",
+        "new_embodiment",
+    ),
+    ("roboturk", "roboturk", "new_embodiment"),
+];
+
+/// VLAFlow's OXE-AugE robots (`OXE_AUGE_ROBOTS`), in its order, as oxemix's manifest names them.
+const AUGE_ROBOTS: [&str; 8] = [
+    "widowx",
+    "sawyer",
+    "ur5e",
+    "google_robot",
+    "jaco",
+    "kinova3",
+    "kuka_iiwa",
+    "xarm7",
+];
+
+/// OpenVLA's `oxe_magic_soup_plus` (prismatic/vla/datasets/rlds/oxe/mixtures.py), by the names
+/// oxemix's manifests use (OpenVLA's `fmb_dataset` is `fmb`).
+const MAGIC_SOUP_PLUS: [(&str, f64); 27] = [
+    ("fractal20220817_data", 0.54087122203),
+    ("kuka", 0.8341046294),
+    ("bridge_orig", 1.0),
+    ("taco_play", 2.0),
+    ("jaco_play", 1.0),
+    ("berkeley_cable_routing", 1.0),
+    ("roboturk", 2.0),
+    ("viola", 2.0),
+    ("berkeley_autolab_ur5", 2.0),
+    ("toto", 1.0),
+    ("language_table", 0.1),
+    ("stanford_hydra_dataset_converted_externally_to_rlds", 2.0),
+    ("austin_buds_dataset_converted_externally_to_rlds", 1.0),
+    ("nyu_franka_play_dataset_converted_externally_to_rlds", 3.0),
+    ("furniture_bench_dataset_converted_externally_to_rlds", 0.1),
+    ("ucsd_kitchen_dataset_converted_externally_to_rlds", 2.0),
+    ("austin_sailor_dataset_converted_externally_to_rlds", 1.0),
+    ("austin_sirius_dataset_converted_externally_to_rlds", 1.0),
+    ("dlr_edan_shared_control_converted_externally_to_rlds", 1.0),
+    ("iamlab_cmu_pickup_insert_converted_externally_to_rlds", 1.0),
+    ("utaustin_mutex", 1.0),
+    ("berkeley_fanuc_manipulation", 2.0),
+    ("cmu_stretch", 1.0),
+    ("bc_z", 0.2),
+    ("fmb", 1.0),
+    ("dobbe", 0.2),
+    ("droid", 0.06),
+];
+
+fn oxemix_toml() -> PathBuf {
+    repo().join("manifests/oxemix.toml")
+}
+
+/// (entry id, weight) of a mixture of oxemix.toml, in file order.
+fn selected(file: &MixtureFile, name: Option<&str>) -> Vec<(String, f64)> {
+    file.select(name)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .entries
+        .iter()
+        .map(|s| (s.entry.id.clone(), s.weight))
+        .collect()
+}
+
+#[test]
+fn oxemix_toml_is_vlaflows_oxe_mix_full_and_its_sub_mixtures() {
+    let file = MixtureFile::load(&oxemix_toml()).unwrap();
+    let oxe: Vec<String> = OXE_NO_LANG.iter().map(|(_, n, _)| n.to_string()).collect();
+    let ids = |v: &[(String, f64)]| v.iter().map(|(i, _)| i.clone()).collect::<Vec<_>>();
+
+    // The default mixture: the 24, AugE and the three RoboCOIN prefixes, every weight 1, alpha 1.
+    let full = file.select(None).unwrap();
+    assert_eq!(full.name, "oxe_mix_full");
+    assert_eq!(full.alpha, 1.0);
+    let mut want = oxe.clone();
+    want.extend(
+        [
+            "oxe_auge",
+            "robocoin_cobot_magic",
+            "robocoin_galaxea_r1_lite",
+            "robocoin_split_aloha",
+        ]
+        .map(String::from),
+    );
+    let got = selected(&file, None);
+    assert_eq!(ids(&got), want);
+    assert!(got.iter().all(|(_, w)| *w == 1.0), "{got:?}");
+    for (vlaflow, name, tag) in OXE_NO_LANG {
+        let s = full.entries.iter().find(|s| s.entry.id == name).unwrap();
+        let e = &s.entry;
+        assert_eq!(e.embodiment.as_deref(), Some(tag), "{vlaflow}");
+        assert_eq!(e.group.as_deref(), Some("OpenX"), "{vlaflow}");
+        assert_eq!(
+            s.manifests[0].manifest.name, name,
+            "{vlaflow}: its manifest"
+        );
+    }
+    for left_out in [
+        "language_table",
+        "furniture_bench_dataset_converted_externally_to_rlds",
+        "iamlab_cmu_pickup_insert_converted_externally_to_rlds",
+    ] {
+        assert!(!ids(&got).contains(&left_out.to_string()), "{left_out}");
+    }
+
+    // OXE-AugE: every *_augmented directory but language_table_*, times VLAFlow's 8 robots.
+    let auge_sel = full
+        .entries
+        .iter()
+        .find(|s| s.entry.id == "oxe_auge")
+        .unwrap();
+    let (auge, manifests) = (&auge_sel.entry, &auge_sel.manifests);
+    assert!(
+        auge.data.ends_with("/OXE_AugE/*_augmented"),
+        "{}",
+        auge.data
+    );
+    assert_eq!(auge.exclude, ["language_table_*"]);
+    assert_eq!(auge.robots, AUGE_ROBOTS);
+    let tags: Vec<String> = manifests.iter().map(|m| m.robot.clone().unwrap()).collect();
+    assert_eq!(tags, AUGE_ROBOTS);
+    assert_eq!(auge.embodiment.as_deref(), Some("oxe_auge_{robot}"));
+
+    // RoboCOIN: VLAFlow's three prefixes, Cobot Magic without storage_towel.
+    let pattern = |id: &str| {
+        let e = &full
+            .entries
+            .iter()
+            .find(|s| s.entry.id == id)
+            .unwrap()
+            .entry;
+        (
+            e.data.rsplit('/').next().unwrap().to_string(),
+            e.exclude.clone(),
+            e.embodiment.clone().unwrap(),
+        )
+    };
+    assert_eq!(
+        pattern("robocoin_cobot_magic"),
+        (
+            "Agilex_Cobot_Magic*".into(),
+            vec!["*Agilex_Cobot_Magic_storage_towel*".into()],
+            "agilex_cobot_magic".into()
+        )
+    );
+    assert_eq!(
+        pattern("robocoin_galaxea_r1_lite"),
+        ("Galaxea_R1_Lite*".into(), vec![], "galaxea_r1_lite".into())
+    );
+    assert_eq!(
+        pattern("robocoin_split_aloha"),
+        (
+            "Agilex_Split_Aloha*".into(),
+            vec![],
+            "agilex_split_aloha".into()
+        )
+    );
+
+    // The data-ablation sub-mixtures.
+    assert_eq!(ids(&selected(&file, Some("oxe_original"))), oxe);
+    assert_eq!(ids(&selected(&file, Some("droid_only"))), ["droid"]);
+    assert_eq!(ids(&selected(&file, Some("oxe_auge"))), ["oxe_auge"]);
+    assert_eq!(
+        ids(&selected(&file, Some("robocoin"))),
+        [
+            "robocoin_cobot_magic",
+            "robocoin_galaxea_r1_lite",
+            "robocoin_split_aloha"
+        ]
+    );
+    // The world-model variants add language_table (VLAFlow's oxe_all_wm: 25).
+    let wm = ids(&selected(&file, Some("oxe_original_wm")));
+    assert_eq!(wm.len(), 25);
+    assert!(wm.contains(&"language_table".to_string()));
+    assert!(oxe.iter().all(|d| wm.contains(d)));
+    let full_wm = ids(&selected(&file, Some("oxe_mix_full_wm")));
+    assert_eq!(full_wm.len(), 25 + 4);
+    assert!(
+        full_wm.contains(&"language_table".to_string()) && full_wm.contains(&"oxe_auge".into())
+    );
+
+    // OpenVLA's weights, as a mixture of their own.
+    let soup: BTreeMap<String, f64> = selected(&file, Some("openvla_magic_soup_plus"))
+        .into_iter()
+        .collect();
+    let want: BTreeMap<String, f64> = MAGIC_SOUP_PLUS
+        .iter()
+        .map(|(n, w)| (n.to_string(), *w))
+        .collect();
+    assert_eq!(soup, want);
+}
+
+/// A data root with oxemix's paths, made of copies of the real writers' fixtures.
+struct DataRoot {
+    dir: tempfile::TempDir,
+}
+
+impl DataRoot {
+    fn new() -> DataRoot {
+        let dir = tempfile::tempdir().unwrap();
+        let fx = repo().join("tests/fixtures");
+        let root = dir.path();
+        for (fixture, at) in [
+            ("rlds/bridge_like", "bridge_orig/1.0.0"),
+            ("rlds/fractal_like", "fractal20220817_data/0.1.0"),
+            ("rlds/droid_like", "droid/1.0.1"),
+        ] {
+            copy_dir(&fx.join(fixture), &root.join(at));
+        }
+        for d in [
+            "toto_augmented",
+            "bridge_augmented",
+            "language_table_blocktoblock_augmented",
+        ] {
+            copy_dir(&fx.join("auge_like"), &root.join("OXE_AugE").join(d));
+        }
+        // Beside them: a directory that does not match and a file that would.
+        std::fs::create_dir_all(root.join("OXE_AugE/toto_original")).unwrap();
+        std::fs::write(root.join("OXE_AugE/notes_augmented"), "not a dataset").unwrap();
+        for d in [
+            "Agilex_Cobot_Magic_pour_water_a",
+            "Agilex_Cobot_Magic_storage_towel_fold",
+            "Agilex_Cobot_Magic_fold_towel_b",
+            "Galaxea_R1_Lite_wipe_table",
+            "Agilex_Split_Aloha_make_tea",
+            "Leju_Kuavo_pick",
+        ] {
+            copy_dir(
+                &fx.join("robocoin_like"),
+                &root.join("RoboCOIN_SUB").join(d),
+            );
+        }
+        DataRoot { dir }
+    }
+
+    fn path(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// Directory names under `sub`, sorted, kept by `keep`: VLAFlow's `sorted(os.listdir(...))`.
+    fn listing(&self, sub: &str, keep: impl Fn(&str) -> bool) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(self.path().join(sub))
+            .unwrap()
+            .map(|e| e.unwrap())
+            .filter(|e| e.path().is_dir())
+            .map(|e| e.file_name().into_string().unwrap())
+            .filter(|n| keep(n))
+            .collect();
+        v.sort();
+        v
+    }
+}
+
+fn names(m: &Mixture) -> Vec<String> {
+    m.datasets.iter().map(|d| d.name.clone()).collect()
+}
+
+#[test]
+fn the_mixtures_resolve_to_the_datasets_vlaflows_registry_would_list() {
+    let root = DataRoot::new();
+
+    // RoboCOIN: all Agilex Cobot Magic but storage_towel, then Galaxea, then Split ALOHA.
+    let m = Mixture::load(&oxemix_toml(), Some("robocoin"), Some(root.path())).unwrap();
+    let mut want = root.listing("RoboCOIN_SUB", |n| {
+        n.starts_with("Agilex_Cobot_Magic") && !n.contains("Agilex_Cobot_Magic_storage_towel")
+    });
+    want.extend(root.listing("RoboCOIN_SUB", |n| n.starts_with("Galaxea_R1_Lite")));
+    want.extend(root.listing("RoboCOIN_SUB", |n| n.starts_with("Agilex_Split_Aloha")));
+    assert_eq!(names(&m), want);
+    assert_eq!(want.len(), 4);
+    let tags: Vec<&str> = m.datasets.iter().map(|d| d.embodiment.as_str()).collect();
+    assert_eq!(
+        tags,
+        [
+            "agilex_cobot_magic",
+            "agilex_cobot_magic",
+            "galaxea_r1_lite",
+            "agilex_split_aloha"
+        ]
+    );
+    assert!(m
+        .datasets
+        .iter()
+        .all(|d| d.group == "RoboCOIN" && d.weight == 1.0));
+
+    // OXE-AugE: dataset-major, robots in VLAFlow's order, at the rate each info.json gives.
+    let m = Mixture::load(&oxemix_toml(), Some("oxe_auge"), Some(root.path())).unwrap();
+    let mut want = Vec::new();
+    for d in root.listing("OXE_AugE", |n| {
+        n.ends_with("_augmented") && !n.starts_with("language_table_")
+    }) {
+        for r in AUGE_ROBOTS {
+            want.push(format!("{d}__{r}"));
+        }
+    }
+    assert_eq!(names(&m), want);
+    assert_eq!(want.len(), 2 * 8);
+    assert!(m.datasets.iter().all(|d| d.manifest.fps.as_f64() == 15.0));
+    assert_eq!(m.datasets[0].embodiment, "oxe_auge_widowx");
+    assert_eq!(m.datasets[0].manifest.name, "oxe_auge_widowx");
+
+    // The default mixture resolves too (its RLDS entries are checked when opened, not here).
+    let m = Mixture::load(&oxemix_toml(), None, Some(root.path())).unwrap();
+    assert_eq!(m.datasets.len(), 24 + 16 + 4);
+
+    // Only the selected entries' patterns are listed: no AugE or RoboCOIN needed for these.
+    let bare = tempfile::tempdir().unwrap();
+    for sub in ["oxe_original", "droid_only", "openvla_magic_soup_plus"] {
+        Mixture::load(&oxemix_toml(), Some(sub), Some(bare.path()))
+            .unwrap_or_else(|e| panic!("{sub}: {e}"));
+    }
+}
+
+/// The line of `oxemix.toml` holding `needle`.
+fn line_of(needle: &str) -> usize {
+    let text = std::fs::read_to_string(oxemix_toml()).unwrap();
+    text.lines().position(|l| l.contains(needle)).unwrap() + 1
+}
+
+#[test]
+fn a_pattern_that_matches_nothing_or_a_non_dataset_stops_before_any_work() {
+    let root = DataRoot::new();
+    std::fs::remove_dir_all(root.path().join("RoboCOIN_SUB/Galaxea_R1_Lite_wipe_table")).unwrap();
+    let err = Mixture::load(&oxemix_toml(), Some("robocoin"), Some(root.path()))
+        .unwrap_err()
+        .to_string();
+    let line = line_of("RoboCOIN_SUB/Galaxea_R1_Lite*");
+    assert!(
+        err.contains(&format!("oxemix.toml:{line}:"))
+            && err.contains("robocoin_galaxea_r1_lite")
+            && err.contains("matches no directory"),
+        "{err}"
+    );
+
+    let root = DataRoot::new();
+    std::fs::create_dir_all(root.path().join("RoboCOIN_SUB/Agilex_Cobot_Magic_empty")).unwrap();
+    let err = Mixture::load(&oxemix_toml(), Some("robocoin"), Some(root.path()))
+        .unwrap_err()
+        .to_string();
+    let line = line_of("RoboCOIN_SUB/Agilex_Cobot_Magic*");
+    assert!(
+        err.contains(&format!("oxemix.toml:{line}:"))
+            && err.contains("Agilex_Cobot_Magic_empty")
+            && err.contains("not a dataset"),
+        "{err}"
+    );
+
+    // A matched dataset lacking a robot's columns: the plan stops naming the manifest's line and
+    // the dataset (the fixture renders UR5e and xArm7 only, so WidowX, the first robot, fails).
+    let root = DataRoot::new();
+    let err = oxemix::corpus::plan::plan(
+        &oxemix_toml(),
+        Some("oxe_auge"),
+        Some(root.path()),
+        oxemix::corpus::Shard::WHOLE,
+        None,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("oxe_auge_widowx.toml:")
+            && err.contains("observation.images.widowX")
+            && err.contains("bridge_augmented__widowx"),
+        "{err}"
+    );
+}
+
+/// A mixture of this file's shape over the fixtures' robots: RLDS entries, an AugE expansion over
+/// the two robots the fixture renders, and the RoboCOIN prefixes whose manifests fit it.
+fn fixture_mixture(dir: &Path) -> PathBuf {
+    let m = repo().join("manifests");
+    let text = format!(
+        r#"[mixture]
+name = "fixtures"
+groups = ["OpenX", "OpenX-Augmented", "RoboCOIN"]
+
+[[dataset]]
+manifest = "{m}/bridge_orig.toml"
+data = "{{data_root}}/bridge_orig/1.0.0"
+group = "OpenX"
+embodiment = "oxe_bridge"
+
+[[dataset]]
+manifest = "{m}/fractal20220817_data.toml"
+data = "{{data_root}}/fractal20220817_data/0.1.0"
+group = "OpenX"
+embodiment = "oxe_rt1"
+
+[[dataset]]
+manifest = "{m}/droid.toml"
+data = "{{data_root}}/droid/1.0.1"
+group = "OpenX"
+embodiment = "oxe_droid"
+
+[[dataset]]
+id = "oxe_auge"
+manifest = "{m}/oxe_auge_{{robot}}.toml"
+data = "{{data_root}}/OXE_AugE/*_augmented"
+exclude = ["language_table_*"]
+robots = ["ur5e", "xarm7"]
+group = "OpenX-Augmented"
+embodiment = "oxe_auge_{{robot}}"
+
+[[dataset]]
+id = "cobot_magic"
+manifest = "{m}/robocoin_cobot_magic.toml"
+data = "{{data_root}}/RoboCOIN_SUB/Agilex_Cobot_Magic*"
+exclude = ["*Agilex_Cobot_Magic_storage_towel*"]
+group = "RoboCOIN"
+
+[[dataset]]
+id = "split_aloha"
+manifest = "{m}/robocoin_split_aloha.toml"
+data = "{{data_root}}/RoboCOIN_SUB/Agilex_Split_Aloha*"
+group = "RoboCOIN"
+
+[mixtures.no_rlds]
+groups = ["OpenX-Augmented", "RoboCOIN"]
+"#,
+        m = m.display()
+    );
+    let p = dir.join("fixtures.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn the_plan_counts_what_the_build_then_builds() {
+    let root = DataRoot::new();
+    let work = tempfile::tempdir().unwrap();
+    let mix = fixture_mixture(work.path());
+    let plan = |count: bool, select: Option<&str>| {
+        oxemix::corpus::plan::plan(
+            &mix,
+            select,
+            Some(root.path()),
+            oxemix::corpus::Shard::WHOLE,
+            None,
+            count,
+        )
+        .unwrap_or_else(|e| panic!("{e}"))
+    };
+    let quick = plan(false, None);
+    let counted = plan(true, None);
+    let listed: Vec<&str> = counted.datasets.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(
+        listed,
+        [
+            "bridge_orig",
+            "fractal20220817_data",
+            "droid",
+            "bridge_augmented__ur5e",
+            "bridge_augmented__xarm7",
+            "toto_augmented__ur5e",
+            "toto_augmented__xarm7",
+            "Agilex_Cobot_Magic_fold_towel_b",
+            "Agilex_Cobot_Magic_pour_water_a",
+            "Agilex_Split_Aloha_make_tea",
+        ]
+    );
+    // Without --count an RLDS dataset's frames are unknown; LeRobot frames are always exact.
+    for (q, c) in quick.datasets.iter().zip(&counted.datasets) {
+        assert_eq!(q.episodes, c.episodes);
+        if q.format == "rlds" {
+            assert!(q.frames.is_none() && q.probability.is_none());
+        } else {
+            assert_eq!(q.frames, c.frames);
+        }
+    }
+    assert!(quick.frames.is_none() && counted.frames.is_some());
+    let p: f64 = counted
+        .datasets
+        .iter()
+        .map(|d| d.probability.unwrap())
+        .sum();
+    assert!((p - 1.0).abs() < 1e-9);
+    let groups: Vec<&str> = counted.groups.iter().map(|g| g.group.as_str()).collect();
+    assert_eq!(groups, ["OpenX", "OpenX-Augmented", "RoboCOIN"]);
+    assert_eq!(counted.groups[1].vlaflow_hours, Some(3512.0));
+    let text = oxemix::corpus::plan::render(&quick);
+    assert!(
+        text.contains("bridge_augmented__ur5e") && text.contains("--count"),
+        "{text}"
+    );
+
+    // The build makes what the plan counted, dataset by dataset, and records the tags.
+    let out = work.path().join("corpus");
+    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        mixture: mix.clone(),
+        select: None,
+        data_root: Some(root.path().to_path_buf()),
+        out: out.clone(),
+        shard: oxemix::corpus::Shard::WHOLE,
+        resume: false,
+        strict: true,
+        writer: lerobot::writer::WriterOptions::default(),
+        alpha: None,
+        global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
+        rotation: oxemix::manifest::RotationDifference::Relative,
+        progress: false,
+    })
+    .unwrap();
+    let built: Vec<(String, u64, u64)> = summary
+        .datasets
+        .iter()
+        .map(|d| (d.name.clone(), d.episodes, d.frames))
+        .collect();
+    let planned: Vec<(String, u64, u64)> = counted
+        .datasets
+        .iter()
+        .map(|d| (d.name.clone(), d.episodes, d.frames.unwrap()))
+        .collect();
+    assert_eq!(built, planned);
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap()).unwrap();
+    let tags: Vec<&str> = manifest["datasets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["embodiment"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        tags,
+        [
+            "oxe_bridge",
+            "oxe_rt1",
+            "oxe_droid",
+            "oxe_auge_ur5e",
+            "oxe_auge_xarm7",
+            "oxe_auge_ur5e",
+            "oxe_auge_xarm7",
+            "cobot_magic",
+            "cobot_magic",
+            "split_aloha"
+        ]
+    );
+
+    // A sub-mixture selects by group, and resolves without the RLDS directories.
+    for d in ["bridge_orig", "fractal20220817_data", "droid"] {
+        std::fs::remove_dir_all(root.path().join(d)).unwrap();
+    }
+    let sub = plan(false, Some("no_rlds"));
+    assert_eq!(sub.datasets.len(), 7);
+}
