@@ -92,8 +92,9 @@ fn manifests_with_recorded_schemas_fit_them() {
             "robocoin_split_aloha"
         ]
     );
-    // DROID, the OXE datasets of SPEC section 4, furniture_bench and iamlab_cmu_pickup_insert.
-    assert_eq!(rlds.len(), 27, "RLDS manifests: {rlds:?}");
+    // DROID (physical and unitless), the OXE datasets of SPEC section 4, furniture_bench and
+    // iamlab_cmu_pickup_insert.
+    assert_eq!(rlds.len(), 28, "RLDS manifests: {rlds:?}");
     assert_eq!(
         checked.len(),
         rlds.len() - NOT_RECORDED.len(),

@@ -265,8 +265,12 @@ fn rt1_actions_are_world_vector_rotation_delta_and_absolute_gripper() {
     }
 }
 
+/// DROID in physical units: each of the linear and angular parts of the normalised
+/// cartesian_velocity scaled down to norm 1 where longer, times 0.075 m or 0.15 rad (DROID's IK
+/// controller), the gripper 1 - gripper_position; an episode with an empty first instruction
+/// takes language_instruction_2. The unitless manifest keeps the command as stored.
 #[test]
-fn droid_actions_are_cartesian_velocity_and_inverted_gripper_position() {
+fn droid_actions_are_the_ik_controllers_steps_and_inverted_gripper_position() {
     let dir = tempfile::tempdir().unwrap();
     let eps = convert("droid_like", "droid.toml", dir.path());
     let exp = expected("droid_like");
@@ -277,8 +281,17 @@ fn droid_actions_are_cartesian_velocity_and_inverted_gripper_position() {
         let g = x["steps/action_dict/gripper_position"].as_array().unwrap();
         for t in 0..ep.length {
             let a = row(ep, "action", t);
-            for j in 0..6 {
-                assert_eq!(a[7 + j], f(&v[t][j]) as f32, "episode {e} step {t}");
+            for (part, max_step) in [(0..3, 0.075), (3..6, 0.15)] {
+                let raw: Vec<f64> = part.clone().map(|j| f(&v[t][j])).collect();
+                let norm = (raw[0] * raw[0] + raw[1] * raw[1] + raw[2] * raw[2]).sqrt();
+                for (i, j) in part.enumerate() {
+                    let want = raw[i] / norm.max(1.0) * max_step;
+                    assert!(
+                        (a[7 + j] as f64 - want).abs() < 1e-6,
+                        "episode {e} step {t} slot {j}: {} vs {want}",
+                        a[7 + j]
+                    );
+                }
             }
             // OpenVLA computes 1 - gripper_position in float32 on the stored float32 value.
             assert_eq!(
@@ -288,11 +301,38 @@ fn droid_actions_are_cartesian_velocity_and_inverted_gripper_position() {
             );
         }
         assert_eq!(ep.images.len(), 3, "primary, secondary and wrist");
-        let info = LeRobotDataset::open(&dir.path().join("droid_like")).unwrap();
-        assert!(info
-            .features
-            .iter()
-            .any(|f| f.key == "observation.images.wrist"));
+        let first = x["steps/language_instruction"][0].as_str().unwrap();
+        let want = if first.is_empty() {
+            x["steps/language_instruction_2"][0].as_str().unwrap()
+        } else {
+            first
+        };
+        assert!(!want.is_empty());
+        assert_eq!(ep.task(0), want, "episode {e}");
+    }
+    assert!(
+        exp.iter().any(|x| x["steps/language_instruction"][0] == ""),
+        "the fixture has an episode without a first instruction"
+    );
+    let info = LeRobotDataset::open(&dir.path().join("droid_like")).unwrap();
+    assert!(info
+        .features
+        .iter()
+        .any(|f| f.key == "observation.images.wrist"));
+
+    let dir = tempfile::tempdir().unwrap();
+    let eps = convert("droid_like", "droid_unitless.toml", dir.path());
+    for (e, (ep, x)) in eps.iter().zip(&exp).enumerate() {
+        let v = x["steps/action_dict/cartesian_velocity"]
+            .as_array()
+            .unwrap();
+        assert_eq!(v.len(), ep.length);
+        for (t, vt) in v.iter().enumerate() {
+            let a = row(ep, "action", t);
+            for j in 0..6 {
+                assert_eq!(a[7 + j], f(&vt[j]) as f32, "episode {e} step {t}");
+            }
+        }
     }
 }
 

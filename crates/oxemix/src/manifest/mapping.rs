@@ -179,6 +179,15 @@ pub fn euler_difference(a: &[f64], b: &[f64]) -> [f64; 3] {
     [wrap(b[0] - a[0]), wrap(b[1] - a[1]), wrap(b[2] - a[2])]
 }
 
+/// DROID's `RobotIKSolver.cartesian_velocity_to_delta` for one 3-vector: a normalised velocity
+/// command longer than 1 is scaled down to norm 1, then multiplied by the step a unit command
+/// takes (`max_lin_delta` 0.075 m, `max_rot_delta` 0.15 rad per 15 Hz step).
+pub fn unit_velocity_step(v: &[f64], max_step: f64) -> Vec<f64> {
+    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let scale = if norm > 1.0 { 1.0 / norm } else { 1.0 };
+    v.iter().map(|x| x * scale * max_step).collect()
+}
+
 /// OpenVLA's `binarize_gripper_actions`: > 0.95 open (1), < 0.05 closed (0); values in between
 /// take the next definite state; a trailing run of them keeps its values.
 pub fn binarize(g: &mut [f64]) {
@@ -263,6 +272,13 @@ fn slot_values(ep: &RldsEpisode, s: &Slots) -> Result<(Vec<Vec<f64>>, Vec<bool>)
                 .collect();
             Ok((out, vec![true; n]))
         }
+        Slots::UnitVelocityOf(k, max_step) => {
+            let out = rows(ep, k)?
+                .into_iter()
+                .map(|v| unit_velocity_step(&v, *max_step))
+                .collect();
+            Ok((out, vec![true; n]))
+        }
         Slots::EulerDifferenceOf(k) | Slots::EulerDifferenceOfQuaternion(k, _) => {
             let r = rows(ep, k)?;
             let euler: Vec<[f64; 3]> = r
@@ -297,6 +313,58 @@ fn slot_values(ep: &RldsEpisode, s: &Slots) -> Result<(Vec<Vec<f64>>, Vec<bool>)
             }
             Ok((out, valid))
         }
+    }
+}
+
+/// The instruction at every step from key `k` (one stored for the episode is repeated).
+fn instructions(
+    ep: &RldsEpisode,
+    k: &KeyRef,
+    codepoints: bool,
+    n: usize,
+) -> Result<Vec<String>, String> {
+    let t = ep
+        .values
+        .get(&k.key)
+        .ok_or_else(|| format!("no feature '{}'", k.key))?;
+    let strings: Vec<String> = match (&t.data, codepoints) {
+        // Parquet strings are UTF-8: an instruction that is not is refused, never mended.
+        (TfData::Bytes(b), false) => b
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                String::from_utf8(s.clone()).map_err(|e| {
+                    let at = e.utf8_error().valid_up_to();
+                    let bad = &s[at..s.len().min(at + 4)];
+                    format!(
+                        "'{}' step {i}: the instruction is not UTF-8 (bytes {bad:02x?} at byte {at})",
+                        k.key
+                    )
+                })
+            })
+            .collect::<Result<_, _>>()?,
+        (TfData::I64(cp), true) => {
+            let per: usize = t
+                .shape
+                .iter()
+                .skip(usize::from(t.shape.first() == Some(&n)))
+                .product::<usize>()
+                .max(1);
+            cp.chunks(per)
+                .map(|c| {
+                    c.iter()
+                        .take_while(|&&x| x != 0)
+                        .filter_map(|&x| char::from_u32(x as u32))
+                        .collect()
+                })
+                .collect()
+        }
+        _ => return Err(format!("language key '{}' has the wrong type", k.key)),
+    };
+    match strings.len() {
+        1 => Ok(vec![strings[0].clone(); n]),
+        l if l == n => Ok(strings),
+        l => Err(format!("{l} instructions for {n} steps in '{}'", k.key)),
     }
 }
 
@@ -372,49 +440,19 @@ pub fn map_episode(
     let tasks_per_step: Vec<String> = match &m.language {
         None => vec![String::new(); n],
         Some((k, codepoints)) => {
-            let t = ep
-                .values
-                .get(&k.key)
-                .ok_or_else(|| fail(format!("no feature '{}'", k.key)))?;
-            let strings: Vec<String> = match (&t.data, codepoints) {
-                // Parquet strings are UTF-8: an instruction that is not is refused, never mended.
-                (TfData::Bytes(b), false) => b
-                    .iter()
-                    .enumerate()
-                    .map(|(i, s)| {
-                        String::from_utf8(s.clone()).map_err(|e| {
-                            let at = e.utf8_error().valid_up_to();
-                            let bad = &s[at..s.len().min(at + 4)];
-                            fail(format!(
-                                "'{}' step {i}: the instruction is not UTF-8 (bytes {bad:02x?} at byte {at})",
-                                k.key
-                            ))
-                        })
-                    })
-                    .collect::<Result<_, _>>()?,
-                (TfData::I64(cp), true) => {
-                    let per: usize = t
-                        .shape
-                        .iter()
-                        .skip(usize::from(t.shape.first() == Some(&n)))
-                        .product::<usize>()
-                        .max(1);
-                    cp.chunks(per)
-                        .map(|c| {
-                            c.iter()
-                                .take_while(|&&x| x != 0)
-                                .filter_map(|&x| char::from_u32(x as u32))
-                                .collect()
-                        })
-                        .collect()
+            let mut tasks = instructions(ep, k, *codepoints, n).map_err(&fail)?;
+            for fb in &m.language_fallback {
+                if tasks.iter().all(|t| !t.is_empty()) {
+                    break;
                 }
-                _ => return Err(fail(format!("language key '{}' has the wrong type", k.key))),
-            };
-            match strings.len() {
-                1 => vec![strings[0].clone(); n],
-                l if l == n => strings,
-                l => return Err(fail(format!("{l} instructions for {n} steps"))),
+                let more = instructions(ep, fb, false, n).map_err(&fail)?;
+                for (t, alt) in tasks.iter_mut().zip(more) {
+                    if t.is_empty() {
+                        *t = alt;
+                    }
+                }
             }
+            tasks
         }
     };
     let mut out = Episode {
@@ -553,6 +591,20 @@ mod tests {
         assert!(
             want[0].abs() < 0.2,
             "a small roll step across +-pi: {want:?}"
+        );
+    }
+
+    #[test]
+    fn a_unit_velocity_longer_than_one_is_scaled_to_norm_one_first() {
+        // |(3, 4, 0)| = 5: (0.6, 0.8, 0) times 0.075 m; a shorter command is only scaled.
+        let v = unit_velocity_step(&[3.0, 4.0, 0.0], 0.075);
+        assert!(
+            (v[0] - 0.045).abs() < 1e-12 && (v[1] - 0.06).abs() < 1e-12 && v[2] == 0.0,
+            "{v:?}"
+        );
+        assert_eq!(
+            unit_velocity_step(&[0.5, 0.0, -0.5], 0.15),
+            vec![0.075, 0.0, -0.075]
         );
     }
 

@@ -88,7 +88,8 @@ struct DatasetEntry {
     #[serde(default)]
     split: Option<String>,
     /// The group `oxemix report` counts it under and mixtures select by: DROID, OXE, OXE-AugE,
-    /// RoboCOIN or any name; by default DROID for a manifest named droid and OXE otherwise.
+    /// RoboCOIN or any name; by default DROID for a DROID manifest (`droid.toml`, `droid_*.toml`)
+    /// and OXE otherwise.
     #[serde(default)]
     group: Option<String>,
     /// The embodiment tag, which datasets share normalisation statistics by (VLAFlow's
@@ -647,7 +648,7 @@ fn entry_group(e: &Entry) -> String {
         let stem = Path::new(&e.manifest)
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned());
-        if stem.as_deref() == Some("droid") {
+        if stem.is_some_and(|s| s == "droid" || s.starts_with("droid_")) {
             "DROID"
         } else {
             "OXE"

@@ -56,6 +56,10 @@ pub struct LanguageSection {
     /// The key holds Unicode code points (int32, NUL-padded), as language_table's does.
     #[serde(default)]
     pub codepoints: bool,
+    /// Text keys tried in order where `key` is empty at a step (DROID's language_instruction_2,
+    /// _3); a step empty in all of them has no instruction.
+    #[serde(default)]
+    pub fallback: Vec<Spanned<String>>,
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]
@@ -108,6 +112,12 @@ pub struct Derived {
     /// The same of consecutive quaternions (in `quaternion_order`), each first turned into
     /// extrinsic x-y-z Euler angles (scipy's `as_euler("xyz")`).
     pub euler_difference_of_quaternion: Option<String>,
+    /// A normalised velocity command (3 values) as the step a controller takes for it: scaled
+    /// down to norm 1 where longer, times `max_step` (DROID's IK controller,
+    /// `cartesian_velocity_to_delta`: 0.075 m and 0.15 rad per step).
+    pub unit_velocity_of: Option<String>,
+    /// With `unit_velocity_of`: the step of a command of norm 1.
+    pub max_step: Option<f64>,
     /// A quaternion per step (4 values) as its own roll/pitch/yaw (OpenVLA's
     /// `tft.euler.from_quaternion` of an absolute orientation target); every step is valid.
     pub rpy_of_quaternion: Option<String>,
@@ -183,6 +193,8 @@ pub enum Slots {
     EulerDifferenceOf(KeyRef),
     /// The wrapped difference of consecutive quaternions' Euler angles; `true` when w first.
     EulerDifferenceOfQuaternion(KeyRef, bool),
+    /// A velocity command clipped to norm 1 and scaled by the step of a unit command.
+    UnitVelocityOf(KeyRef, f64),
 }
 
 /// How rotations derived from consecutive poses are expressed (`oxemix build --rotation`).
@@ -205,7 +217,8 @@ impl Slots {
             | Slots::RelativeRotationOfQuaternion(k, _)
             | Slots::RpyOfQuaternion(k, _)
             | Slots::EulerDifferenceOf(k)
-            | Slots::EulerDifferenceOfQuaternion(k, _) => k,
+            | Slots::EulerDifferenceOfQuaternion(k, _)
+            | Slots::UnitVelocityOf(k, _) => k,
         }
     }
 
@@ -250,6 +263,8 @@ pub struct SourceManifest {
     pub physical_units: bool,
     pub reproduces: String,
     pub language: Option<(KeyRef, bool)>,
+    /// Text keys tried in order where the language key is empty.
+    pub language_fallback: Vec<KeyRef>,
     /// (role, key) in role order.
     pub cameras: Vec<(String, KeyRef)>,
     pub state: Vec<KeyRef>,
@@ -277,6 +292,7 @@ impl SourceManifest {
     pub fn key_refs(&self) -> Vec<&KeyRef> {
         let mut out: Vec<&KeyRef> = self.cameras.iter().map(|(_, k)| k).collect();
         out.extend(self.language.iter().map(|(k, _)| k));
+        out.extend(self.language_fallback.iter());
         out.extend(&self.state);
         for arm in self.arms.iter().flatten() {
             for s in [&arm.translation, &arm.rotation, &arm.gripper]
@@ -384,6 +400,27 @@ impl SourceManifest {
                             ))
                         }
                     };
+                    if let Some(k) = &d.unit_velocity_of {
+                        let others = d.delta_of.is_some()
+                            || d.relative_rotation_of.is_some()
+                            || d.relative_rotation_of_quaternion.is_some()
+                            || d.rpy_of_quaternion.is_some()
+                            || d.euler_difference_of.is_some()
+                            || d.euler_difference_of_quaternion.is_some()
+                            || d.quaternion_order.is_some();
+                        return match d.max_step {
+                            Some(m) if m.is_finite() && m > 0.0 && !others => {
+                                Ok(Some(Slots::UnitVelocityOf(key(k)?, m)))
+                            }
+                            _ => Err(err(
+                                l,
+                                "unit_velocity_of takes max_step (a number > 0) and no other operation".into(),
+                            )),
+                        };
+                    }
+                    if d.max_step.is_some() {
+                        return Err(err(l, "max_step goes only with unit_velocity_of".into()));
+                    }
                     let plain = d.quaternion_order.is_none();
                     let given = [
                         &d.delta_of,
@@ -453,6 +490,16 @@ impl SourceManifest {
             language: match &file.language {
                 Some(l) => Some((keyref(&l.key)?, l.codepoints)),
                 None => None,
+            },
+            language_fallback: match &file.language {
+                Some(l) if l.codepoints && !l.fallback.is_empty() => {
+                    return Err(err(
+                        line(&l.fallback[0].span()),
+                        "fallback keys go with text instructions, not code points".into(),
+                    ))
+                }
+                Some(l) => l.fallback.iter().map(keyref).collect::<Result<_, _>>()?,
+                None => Vec::new(),
             },
             cameras,
             state: file
@@ -545,6 +592,15 @@ impl SourceManifest {
                 return Err(err(
                     k.line,
                     format!("language key '{}' is {}", k.key, leaf.describe()),
+                ));
+            }
+        }
+        for k in &self.language_fallback {
+            let leaf = find(k)?;
+            if !matches!(leaf.feature, TfdsFeature::Text) {
+                return Err(err(
+                    k.line,
+                    format!("language fallback '{}' is {}", k.key, leaf.describe()),
                 ));
             }
         }
