@@ -732,7 +732,7 @@ fn auge_mixture(dir: &Path, fps: Option<u32>, robots: &[&str]) -> PathBuf {
 
 /// An OXE-AugE-shaped dataset written by lerobot's own writer, built once per rendered robot
 /// with that robot's manifest: its camera, its joints as state, translation and the relative
-/// rotation of consecutive quaternion poses (the UR5e's yaw crosses +-pi), its gripper state; the
+/// rotation of consecutive quaternion poses (the UR5e's yaw crosses +-pi), the gripper masked; the
 /// mixture entry sets the rate. A dataset at another rate than its entry says, and a robot the
 /// dataset has no rendering of, stop the build naming the file.
 #[test]
@@ -786,9 +786,10 @@ fn oxe_auge_renderings_map_from_each_robots_own_poses() {
                         "{robot} ep {e} state {t}.{i}"
                     );
                 }
+                // No gripper: its direction is not known, and VLAFlow reads none either.
                 assert_eq!(
-                    a.values.get_f64(t * 14 + 13),
-                    j[joints].clamp(0.0, 1.0),
+                    (a.values.get_f64(t * 14 + 13), m.values.get_f64(t * 14 + 13)),
+                    (0.0, 0.0),
                     "{robot} gripper {t}"
                 );
                 if t + 1 == n {
