@@ -241,8 +241,9 @@ pub struct Mixture {
     pub description: Option<String>,
     pub alpha: f64,
     pub datasets: Vec<MixtureDataset>,
-    /// SHA-256 over the mixture file, the chosen mixture, every source manifest it uses and
-    /// every dataset it resolved to (name and path), in order.
+    /// SHA-256 over the mixture file, the chosen mixture, every source manifest it uses and the
+    /// name of every dataset it resolved to, in order (not their paths, which differ between
+    /// machines that mount the data elsewhere).
     pub hash: String,
 }
 
@@ -552,9 +553,7 @@ impl MixtureFile {
         let (name, choice) = match select {
             Some(s) => match self.named.get(s) {
                 Some(c) => (s.to_string(), Some(c)),
-                None if s == self.name && self.default.is_some() => {
-                    (s.to_string(), self.default.as_ref())
-                }
+                None if s == self.name => (s.to_string(), self.default.as_ref()),
                 None => {
                     return Err(fail(
                         0,
@@ -816,8 +815,10 @@ impl Selection {
                             .clone()
                             .unwrap_or_else(|| manifest.name.clone()),
                     };
+                    // The names, not the paths: machines that mount the data root elsewhere
+                    // build shards of one corpus.
                     self.hasher.update(name.as_bytes());
-                    self.hasher.update(dir.to_string_lossy().as_bytes());
+                    self.hasher.update([0]);
                     datasets.push(MixtureDataset {
                         name,
                         entry: e.id.clone(),
