@@ -931,18 +931,9 @@ fn the_euler_difference_build_takes_wrapped_angle_steps() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("corpus");
     oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        mixture: auge_mixture(dir.path(), Some(15), &["ur5e"]),
-        select: None,
-        data_root: None,
-        out: out.clone(),
-        shard: oxemix::corpus::Shard::WHOLE,
-        resume: false,
         strict: true,
-        writer: lerobot::writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
         rotation: oxemix::manifest::RotationDifference::EulerDifference,
-        progress: false,
+        ..common::build_options(&auge_mixture(dir.path(), Some(15), &["ur5e"]), &out)
     })
     .unwrap();
     let manifest: Value =

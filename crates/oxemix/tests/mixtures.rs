@@ -566,18 +566,9 @@ fn the_plan_counts_what_the_build_then_builds() {
     // The build makes what the plan counted, dataset by dataset, and records the tags.
     let out = work.path().join("corpus");
     let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        mixture: mix.clone(),
-        select: None,
         data_root: Some(root.path().to_path_buf()),
-        out: out.clone(),
-        shard: oxemix::corpus::Shard::WHOLE,
-        resume: false,
         strict: true,
-        writer: lerobot::writer::WriterOptions::default(),
-        alpha: None,
-        global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
-        rotation: oxemix::manifest::RotationDifference::Relative,
-        progress: false,
+        ..common::build_options(&mix, &out)
     })
     .unwrap();
     let built: Vec<(String, u64, u64)> = summary

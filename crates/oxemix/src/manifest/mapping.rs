@@ -144,14 +144,10 @@ pub fn quaternion_to_matrix(q: [f64; 4]) -> [[f64; 3]; 3] {
 /// The rotation from quaternion `a` to quaternion `b` in `a`'s frame, `R_a^T R_b`, as roll,
 /// pitch, yaw; `w_first` when stored w, x, y, z.
 pub fn relative_rpy_of_quaternions(a: &[f64], b: &[f64], w_first: bool) -> [f64; 3] {
-    let xyzw = |q: &[f64]| {
-        if w_first {
-            [q[1], q[2], q[3], q[0]]
-        } else {
-            [q[0], q[1], q[2], q[3]]
-        }
-    };
-    let (ra, rb) = (quaternion_to_matrix(xyzw(a)), quaternion_to_matrix(xyzw(b)));
+    let (ra, rb) = (
+        quaternion_to_matrix(xyzw(a, w_first)),
+        quaternion_to_matrix(xyzw(b, w_first)),
+    );
     let mut m = [[0.0; 3]; 3];
     for (i, row) in m.iter_mut().enumerate() {
         for (j, v) in row.iter_mut().enumerate() {
@@ -164,12 +160,16 @@ pub fn relative_rpy_of_quaternions(a: &[f64], b: &[f64], w_first: bool) -> [f64;
 /// Extrinsic x-y-z Euler angles (roll, pitch, yaw; scipy's `as_euler("xyz")`) of a quaternion;
 /// `w_first` when stored w, x, y, z.
 pub fn euler_of_quaternion(q: &[f64], w_first: bool) -> [f64; 3] {
-    let q = if w_first {
+    matrix_to_rpy(&quaternion_to_matrix(xyzw(q, w_first)))
+}
+
+/// A stored quaternion in x, y, z, w order; `w_first` when stored w, x, y, z.
+fn xyzw(q: &[f64], w_first: bool) -> [f64; 4] {
+    if w_first {
         [q[1], q[2], q[3], q[0]]
     } else {
         [q[0], q[1], q[2], q[3]]
-    };
-    matrix_to_rpy(&quaternion_to_matrix(q))
+    }
 }
 
 /// The per-angle difference `b - a` of two Euler triples, each wrapped into (-pi, pi]: the
@@ -261,14 +261,7 @@ fn slot_values(ep: &RldsEpisode, s: &Slots) -> Result<(Vec<Vec<f64>>, Vec<bool>)
             let r = rows(ep, k)?;
             let out = r
                 .iter()
-                .map(|q| {
-                    let q = if *w_first {
-                        [q[1], q[2], q[3], q[0]]
-                    } else {
-                        [q[0], q[1], q[2], q[3]]
-                    };
-                    matrix_to_rpy(&quaternion_to_matrix(q)).to_vec()
-                })
+                .map(|q| euler_of_quaternion(q, *w_first).to_vec())
                 .collect();
             Ok((out, vec![true; n]))
         }

@@ -75,20 +75,30 @@ pub fn build(
     strict: bool,
 ) -> oxemix::corpus::build::BuildSummary {
     oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        mixture: mixture.to_path_buf(),
         select: select.map(String::from),
+        strict,
+        ..build_options(mixture, out)
+    })
+    .unwrap()
+}
+
+/// The options of a whole, fresh, quarantining build of `mixture` into `out`, with lerobot's
+/// writer settings and no progress bars; change fields with struct update syntax.
+pub fn build_options(mixture: &Path, out: &Path) -> oxemix::corpus::build::BuildOptions {
+    oxemix::corpus::build::BuildOptions {
+        mixture: mixture.to_path_buf(),
+        select: None,
         data_root: None,
         out: out.to_path_buf(),
         shard: oxemix::corpus::Shard::WHOLE,
         resume: false,
-        strict,
+        strict: false,
         writer: lerobot::writer::WriterOptions::default(),
         alpha: None,
         global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
         rotation: oxemix::manifest::RotationDifference::Relative,
         progress: false,
-    })
-    .unwrap()
+    }
 }
 
 /// The bundled sample corpus (manifests/sample.toml) built into `out` and verbalized, as
