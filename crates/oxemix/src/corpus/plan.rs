@@ -274,10 +274,21 @@ pub fn render(plan: &Plan) -> String {
         opt_u(plan.frames),
         opt_h(plan.hours)
     );
-    if plan.datasets.iter().any(|d| d.frames.is_none()) {
+    let unknown = |format: &str| {
+        plan.datasets
+            .iter()
+            .any(|d| d.format == format && d.frames.is_none())
+    };
+    if unknown("rlds") {
         let _ = writeln!(
             s,
             "?: RLDS metadata counts episodes, not steps; `--plan --count` reads the records for exact frames"
+        );
+    }
+    if unknown("mcap") {
+        let _ = writeln!(
+            s,
+            "?: an MCAP recording's frames are known once its clock topic is replayed, which the build does"
         );
     }
     s
