@@ -10,13 +10,13 @@
 //! renamed last, so a directory without it is an unfinished dataset and nothing in it that looks
 //! complete is wrong.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::episode::{Dtype, Episode, Values};
+use crate::episode::{Dtype, Episode, ImageStream, Values};
 use crate::format::{
     fill_template, is_default_feature, Feature, Info, TemplateValue, CODEBASE_VERSION,
     DATA_PATH_V30, DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_FEATURES,
@@ -32,7 +32,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::{json, Map, Value};
-use video::{Codec, EncoderConfig, FrameRate, Mp4Concat, Mp4Writer, Piece};
+use video::{Codec, EncoderConfig, FrameRate, Mp4Concat, Mp4Reader, Mp4Writer, Piece};
 
 use crate::stats::{self, ChannelCounts, FeatureStats, NumericAccumulator};
 
@@ -232,39 +232,142 @@ pub fn encode_cameras(
     crate::files::create_dir_durably(dir)?;
     let mut out = Vec::new();
     for (key, cam) in &ep.images {
-        if cam.frames() != ep.length {
-            return Err(WriteError::Episode {
-                origin: ep.origin.clone(),
-                reason: format!(
-                    "camera '{key}' has {} frames, the episode {}",
-                    cam.frames(),
-                    ep.length
-                ),
-            });
-        }
-        let path = dir.join(format!("{key}.mp4"));
-        let partial = partial_of(&path);
-        // A fresh regular file at the partial path (never a symlink someone left there).
-        drop(crate::files::create_partial(&partial)?);
-        let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
-        let codec = mp4.codec();
-        for i in 0..ep.length {
-            mp4.push_rgb(cam.frame(i))?;
-        }
-        let frames = mp4.finish()?;
-        commit(&partial, &path)?;
-        out.push(EncodedCamera {
-            key: key.clone(),
-            piece: Piece {
-                path,
-                from_frame: 0,
-                frames,
-            },
-            codec,
-            height: cam.height,
-            width: cam.width,
-            stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
+        out.push(encode_camera(ep, key, cam, dir, fps, encoder)?);
+    }
+    Ok(out)
+}
+
+fn check_frames(ep: &Episode, key: &str, cam: &ImageStream) -> Result<(), WriteError> {
+    if cam.frames() != ep.length {
+        return Err(WriteError::Episode {
+            origin: ep.origin.clone(),
+            reason: format!(
+                "camera '{key}' has {} frames, the episode {}",
+                cam.frames(),
+                ep.length
+            ),
         });
+    }
+    Ok(())
+}
+
+fn encode_camera(
+    ep: &Episode,
+    key: &str,
+    cam: &ImageStream,
+    dir: &Path,
+    fps: FrameRate,
+    encoder: &EncoderConfig,
+) -> Result<EncodedCamera, WriteError> {
+    check_frames(ep, key, cam)?;
+    let path = dir.join(format!("{key}.mp4"));
+    let partial = partial_of(&path);
+    // A fresh regular file at the partial path (never a symlink someone left there).
+    drop(crate::files::create_partial(&partial)?);
+    let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
+    let codec = mp4.codec();
+    for i in 0..ep.length {
+        mp4.push_rgb(cam.frame(i))?;
+    }
+    let frames = mp4.finish()?;
+    commit(&partial, &path)?;
+    Ok(EncodedCamera {
+        key: key.to_string(),
+        piece: Piece {
+            path,
+            from_frame: 0,
+            frames,
+        },
+        codec,
+        height: cam.height,
+        width: cam.width,
+        stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
+    })
+}
+
+/// Where a camera's frames of an episode already are, encoded: the first of them in a source
+/// video file.
+#[derive(Debug, Clone)]
+pub struct SourceVideo {
+    pub path: PathBuf,
+    pub from_frame: u64,
+}
+
+/// A camera's episode as [`copy_or_encode_cameras`] made it.
+#[derive(Debug, Clone)]
+pub struct PreparedCamera {
+    pub camera: EncodedCamera,
+    /// `None`: its packets are the source's, copied; else why it was re-encoded.
+    pub reencoded: Option<String>,
+}
+
+/// [`encode_cameras`] for an episode whose cameras are already encoded in `sources` (by key):
+/// a camera whose source frames can be copied as they are (AV1 or H.264 in yuv420p at `fps`,
+/// starting on a keyframe: [`video::Mp4Reader::copy_check`]) becomes a piece of the source file,
+/// its packets copied when the dataset is assembled and never re-encoded, its statistics counted
+/// from the decoded frames `ep` holds. The others are encoded into `dir`, in the source's codec
+/// where it is AV1 or H.264 (so one dataset's episodes share a codec), else as `encoder` says.
+pub fn copy_or_encode_cameras(
+    ep: &Episode,
+    dir: &Path,
+    fps: FrameRate,
+    encoder: &EncoderConfig,
+    sources: &BTreeMap<String, SourceVideo>,
+) -> Result<Vec<PreparedCamera>, WriteError> {
+    crate::files::create_dir_durably(dir)?;
+    let mut out = Vec::new();
+    for (key, cam) in &ep.images {
+        check_frames(ep, key, cam)?;
+        let Some(src) = sources.get(key) else {
+            let camera = encode_camera(ep, key, cam, dir, fps, encoder)?;
+            out.push(PreparedCamera {
+                camera,
+                reencoded: Some("no source video".into()),
+            });
+            continue;
+        };
+        let mut reader = Mp4Reader::open(&src.path)?;
+        let info = reader.info().clone();
+        let frames = ep.length as u64;
+        let why = match reader.copy_check(src.from_frame, frames, fps)? {
+            None if (info.width, info.height) != (cam.width, cam.height) => Some(format!(
+                "the source is {}x{}, the frames {}x{}",
+                info.width, info.height, cam.width, cam.height
+            )),
+            other => other,
+        };
+        let codec = info.codec.parse::<video::Codec>().ok();
+        match (why, codec) {
+            (None, Some(codec)) => out.push(PreparedCamera {
+                camera: EncodedCamera {
+                    key: key.clone(),
+                    piece: Piece {
+                        path: src.path.clone(),
+                        from_frame: src.from_frame,
+                        frames,
+                    },
+                    codec,
+                    height: cam.height,
+                    width: cam.width,
+                    stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
+                },
+                reencoded: None,
+            }),
+            (why, codec) => {
+                let config = match codec {
+                    Some(codec) => EncoderConfig {
+                        codec,
+                        ..encoder.clone()
+                    },
+                    None => encoder.clone(),
+                };
+                let camera = encode_camera(ep, key, cam, dir, fps, &config)?;
+                out.push(PreparedCamera {
+                    camera,
+                    reencoded: Some(why.unwrap_or_else(|| format!("the source is {}", info.codec))),
+                });
+            }
+        }
     }
     Ok(out)
 }
@@ -300,6 +403,8 @@ pub struct LeRobotWriter {
     video_keys: Vec<String>,
     /// Codec actually used per camera (small frames fall back to H.264).
     video_codecs: Vec<Option<video::Codec>>,
+    /// Per camera, the encoder settings of copied frames ([`LeRobotWriter::set_video_encoding`]).
+    video_encoding: HashMap<String, Map<String, Value>>,
     tasks: Vec<String>,
     task_index: HashMap<String, u64>,
     data: Option<OpenParquet>,
@@ -466,6 +571,7 @@ impl LeRobotWriter {
             stats_keys,
             accumulators,
             video_codecs: vec![None; n_video],
+            video_encoding: HashMap::new(),
             video_keys,
             tasks: Vec::new(),
             task_index: HashMap::new(),
@@ -489,6 +595,30 @@ impl LeRobotWriter {
     /// `meta/info.json`, so a complete dataset always has it).
     pub fn set_provenance(&mut self, provenance: Value) {
         self.provenance = Some(provenance);
+    }
+
+    /// Declares how camera `key`'s frames were encoded where this writer's encoder did not
+    /// encode them (packets copied from a source dataset, whose `info.json` entry `info` is):
+    /// its encoder settings (`video.g`, `video.crf`, ...) replace this writer's in `info.json`;
+    /// the codec, size, pixel format and rate are always the stream's.
+    pub fn set_video_encoding(&mut self, key: &str, info: &Value) {
+        const STREAM: [&str; 7] = [
+            "video.height",
+            "video.width",
+            "video.codec",
+            "video.pix_fmt",
+            "video.fps",
+            "video.channels",
+            "has_audio",
+        ];
+        if let Some(map) = info.as_object() {
+            let kept: Map<String, Value> = map
+                .iter()
+                .filter(|(k, _)| !STREAM.contains(&k.as_str()))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            self.video_encoding.insert(key.to_string(), kept);
+        }
     }
 
     /// Keeps another accumulator (a statistic the caller gathers itself, like the action values
@@ -593,6 +723,17 @@ impl LeRobotWriter {
                             "camera '{}' is {}x{}, the dataset declares {:?}",
                             f.key, cam.height, cam.width, f.shape
                         )));
+                    }
+                    let v = self.video_keys.iter().position(|k| *k == f.key);
+                    if let Some(c) = v.and_then(|v| self.video_codecs[v]) {
+                        if c != cam.codec {
+                            return Err(fail(format!(
+                                "camera '{}' is {}, the dataset's earlier episodes {}",
+                                f.key,
+                                cam.codec.stream_name(),
+                                c.stream_name()
+                            )));
+                        }
                     }
                 }
                 "string" => {
@@ -782,6 +923,16 @@ impl LeRobotWriter {
         v: usize,
         cam: &EncodedCamera,
     ) -> Result<(u64, u64, f64, f64), WriteError> {
+        // A piece whose stream differs from the open file's (another encoder's parameters:
+        // episodes copied from a source beside re-encoded ones) starts the camera's next file.
+        if let Some(open) = &self.videos[v] {
+            if open.mp4.frames() > 0 && !open.mp4.accepts(&cam.piece)? {
+                let open = self.videos[v].take().expect("checked");
+                self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
+                open.mp4.finish()?;
+                commit(&open.partial, &open.target)?;
+            }
+        }
         if self.videos[v].is_none() {
             let (chunk, file) = self.next_video[v];
             let key = self.video_keys[v].clone();
@@ -1181,15 +1332,25 @@ impl LeRobotWriter {
                     "video.height": f.shape[0], "video.width": f.shape[1],
                     "video.codec": codec.stream_name(), "video.pix_fmt": "yuv420p",
                     "video.fps": self.spec.fps, "video.channels": 3, "has_audio": false,
-                    "video.g": enc.gop, "video.crf": enc.crf,
                 });
-                if codec == video::Codec::Av1 {
-                    info["video.preset"] = json!(enc.preset);
-                    info["video.fast_decode"] = json!(0);
+                match self.video_encoding.get(&f.key) {
+                    Some(given) => {
+                        for (k, v) in given {
+                            info[k.as_str()] = v.clone();
+                        }
+                    }
+                    None => {
+                        info["video.g"] = json!(enc.gop);
+                        info["video.crf"] = json!(enc.crf);
+                        if codec == video::Codec::Av1 {
+                            info["video.preset"] = json!(enc.preset);
+                            info["video.fast_decode"] = json!(0);
+                        }
+                        info["video.video_backend"] = json!("pyav");
+                        info["video.extra_options"] = json!({});
+                        info["is_depth_map"] = json!(false);
+                    }
                 }
-                info["video.video_backend"] = json!("pyav");
-                info["video.extra_options"] = json!({});
-                info["is_depth_map"] = json!(false);
                 f.info = Some(info);
             }
             features.insert(f.key.clone(), f.to_json());

@@ -21,6 +21,7 @@
 //!     alpha: None,
 //!     global_quantiles: GlobalQuantiles::Merged,
 //!     rotation: oxemix::manifest::RotationDifference::Relative,
+//!     reencode: false,
 //!     progress: false,
 //! })?;
 //! println!("{} episodes, {} quarantined", summary.episodes, summary.quarantined);

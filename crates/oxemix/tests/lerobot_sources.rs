@@ -100,28 +100,33 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
         let n = want["length"].as_u64().unwrap() as usize;
         assert_eq!(ep.length, n);
         assert_eq!(ep.tasks, vec![want["task"].as_str().unwrap().to_string()]);
-        let pose: Vec<Vec<f64>> =
-            serde_json::from_value(want["eef_sim_pose_action"].clone()).unwrap();
-        let grip: Vec<Vec<f64>> =
-            serde_json::from_value(want["gripper_open_scale_action"].clone()).unwrap();
+        // The commanded pose and gripper are slices of the 26-wide action, as VLAFlow reads
+        // them: left position [7:10], rotation [10:13], gripper [6]; right [20:23], [23:26], [19].
+        let action: Vec<Vec<f64>> = serde_json::from_value(want["action"].clone()).unwrap();
         let state: Vec<Vec<f64>> = serde_json::from_value(want["state"].clone()).unwrap();
         let (a, m) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
         let s = &ep.numeric["observation.state"];
         let at = |t: usize, slot: usize| a.values.get_f64(t * 14 + slot);
         let valid = |t: usize, slot: usize| m.values.get_f64(t * 14 + slot) == 1.0;
+        let mut clipped = false;
         for t in 0..n {
-            for j in 0..14 {
+            for j in 0..26 {
                 assert_eq!(
-                    s.values.get_f64(t * 14 + j),
+                    s.values.get_f64(t * 26 + j),
                     state[t][j],
                     "state ep {i} t {t}"
                 );
             }
-            for (arm, base, pose_at) in [("left", 0, 0), ("right", 7, 6)] {
-                // The gripper opening as commanded, 1 = open, on every frame.
+            for (arm, base, pose_at, grip_at) in [("left", 0, 7, 6), ("right", 7, 20, 19)] {
+                // The gripper opening as commanded, 1 = open, clipped to [0, 1], on every frame.
                 assert!(valid(t, base + 6));
-                let g = grip[t][usize::from(arm == "right")];
-                assert_eq!(at(t, base + 6), g, "{arm} gripper ep {i} t {t}");
+                let g = action[t][grip_at];
+                clipped |= !(0.0..=1.0).contains(&g);
+                assert_eq!(
+                    at(t, base + 6),
+                    g.clamp(0.0, 1.0),
+                    "{arm} gripper ep {i} t {t}"
+                );
                 if t + 1 == n {
                     for k in 0..6 {
                         assert!(!valid(t, base + k), "the last frame has no next pose");
@@ -131,15 +136,15 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
                 }
                 for k in 0..3 {
                     assert!(valid(t, base + k));
-                    let d = pose[t + 1][pose_at + k] - pose[t][pose_at + k];
+                    let d = action[t + 1][pose_at + k] - action[t][pose_at + k];
                     assert!(
                         (at(t, base + k) - d).abs() < 1e-6,
                         "{arm} translation {k} ep {i} t {t}"
                     );
                 }
                 let r = relative(
-                    &pose[t][pose_at + 3..pose_at + 6],
-                    &pose[t + 1][pose_at + 3..pose_at + 6],
+                    &action[t][pose_at + 3..pose_at + 6],
+                    &action[t + 1][pose_at + 3..pose_at + 6],
                 );
                 for k in 0..3 {
                     assert!(valid(t, base + 3 + k));
@@ -151,7 +156,7 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
                     );
                 }
                 // Where the left yaw wraps from +pi to -pi the delta is small, not -2 pi.
-                if arm == "left" && pose[t][5] > 3.0 && pose[t + 1][5] < -3.0 {
+                if arm == "left" && action[t][12] > 3.0 && action[t + 1][12] < -3.0 {
                     crossed = true;
                     assert!(
                         at(t, 5).abs() < 0.1,
@@ -161,6 +166,10 @@ fn robocoin_shaped_bimanual_data_maps_both_arms_from_consecutive_poses() {
                 }
             }
         }
+        assert!(
+            clipped,
+            "the fixture's gripper commands leave [0, 1] somewhere"
+        );
     }
     assert!(crossed, "the fixture's left yaw crosses pi somewhere");
     let prov: Value =
@@ -980,4 +989,274 @@ fn the_euler_difference_build_takes_wrapped_angle_steps() {
         jumped,
         "some step's plain difference jumps by 2 pi in the fixture"
     );
+}
+
+/// VLAFlow's RoboCOIN part of OXEMix: `manifests/oxemix.toml`'s `robocoin` mixture built over a
+/// RoboCOIN_SUB laid out as VLAFlow's scripts/gen_robocoin_modality.py expects it (lerobot 0.3.3
+/// wrote it: tests/fixtures/generate_robocoin_fixture.py). The Cobot Magic and Split ALOHA
+/// actions come from the 26-wide `action` slices, Galaxea's poses from eef_sim_pose_action and
+/// its grippers from the 14-wide `action` [12], [13]; storage_towel stays out; the cameras are
+/// the RoboCOIN_SUB names (`cam_head_*`). Each value is worked out here from the values the
+/// generator handed lerobot, rotations through quaternions.
+#[test]
+fn robocoin_sub_builds_as_vlaflows_registry_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("data");
+    let fixtures = repo().join("tests/fixtures/robocoin_sub");
+    copy_dir(&fixtures, &root.join("RoboCOIN_SUB"));
+    let out = dir.path().join("corpus");
+    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        select: Some("robocoin".into()),
+        data_root: Some(root.clone()),
+        strict: true,
+        ..common::build_options(&repo().join("manifests/oxemix.toml"), &out)
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
+    let names: Vec<&str> = summary.datasets.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "Agilex_Cobot_Magic_pour_water",
+            "Galaxea_R1_Lite_wipe_table",
+            "Agilex_Split_Aloha_make_tea"
+        ]
+    );
+    // (pose column, its left and right offsets, the action column's gripper indices, cameras).
+    type Layout = (
+        &'static str,
+        [usize; 2],
+        [usize; 2],
+        &'static [&'static str],
+    );
+    let agilex: Layout = (
+        "action",
+        [7, 20],
+        [6, 19],
+        &["primary", "wrist_left", "wrist_right"],
+    );
+    let galaxea: Layout = (
+        "eef_sim_pose_action",
+        [0, 6],
+        [12, 13],
+        &["primary", "secondary", "wrist_left", "wrist_right"],
+    );
+    for (name, (pose_key, pose_at, grip_at, cameras)) in [
+        ("Agilex_Cobot_Magic_pour_water", agilex),
+        ("Galaxea_R1_Lite_wipe_table", galaxea),
+        ("Agilex_Split_Aloha_make_tea", agilex),
+    ] {
+        let want: Value = serde_json::from_str(
+            &std::fs::read_to_string(fixtures.join(format!("{name}.expected.json"))).unwrap(),
+        )
+        .unwrap();
+        let want = &want["episodes"][0];
+        let action: Vec<Vec<f64>> = serde_json::from_value(want["action"].clone()).unwrap();
+        let pose: Vec<Vec<f64>> = serde_json::from_value(want[pose_key].clone()).unwrap();
+        let ds = LeRobotDataset::open(&out.join(name)).unwrap();
+        let prov: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(name).join("meta/oxemix.json")).unwrap(),
+        )
+        .unwrap();
+        for cam in cameras {
+            let key = format!("observation.images.{cam}");
+            assert!(ds.info.features.contains_key(&key), "{name}: {cam}");
+            let from = prov["cameras"][&key].as_str().unwrap();
+            assert!(
+                from.contains(if cam.ends_with("ary") {
+                    "cam_head_"
+                } else {
+                    "_wrist_rgb"
+                }),
+                "{name}: {cam} from {}",
+                prov["cameras"][&key]
+            );
+        }
+        let ep = ds.read_episode(0).unwrap();
+        let n = want["length"].as_u64().unwrap() as usize;
+        assert_eq!(ep.length, n);
+        let (a, m) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+        let at = |t: usize, slot: usize| a.values.get_f64(t * 14 + slot);
+        let valid = |t: usize, slot: usize| m.values.get_f64(t * 14 + slot) == 1.0;
+        for t in 0..n {
+            for arm in 0..2 {
+                let base = 7 * arm;
+                assert!(valid(t, base + 6));
+                let g = action[t][grip_at[arm]].clamp(0.0, 1.0);
+                assert_eq!(at(t, base + 6), g, "{name} gripper {arm} t {t}");
+                if t + 1 == n {
+                    assert!((0..6).all(|k| !valid(t, base + k) && at(t, base + k) == 0.0));
+                    continue;
+                }
+                let p = pose_at[arm];
+                for k in 0..3 {
+                    let d = pose[t + 1][p + k] - pose[t][p + k];
+                    assert!(valid(t, base + k) && (at(t, base + k) - d).abs() < 1e-6);
+                }
+                let r = relative(&pose[t][p + 3..p + 6], &pose[t + 1][p + 3..p + 6]);
+                for k in 0..3 {
+                    assert!(
+                        valid(t, base + 3 + k) && (at(t, base + 3 + k) - r[k]).abs() < 1e-5,
+                        "{name} rotation {arm}/{k} t {t}: {} vs {}",
+                        at(t, base + 3 + k),
+                        r[k]
+                    );
+                }
+            }
+        }
+    }
+    let corpus: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap()).unwrap();
+    let tags: Vec<&str> = corpus["datasets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["embodiment"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        tags,
+        [
+            "agilex_cobot_magic",
+            "galaxea_r1_lite",
+            "agilex_split_aloha"
+        ]
+    );
+
+    // A Galaxea dataset whose `action` names no gripper opening is refused before any work,
+    // naming the manifest's line and the dataset.
+    let info_path = root.join("RoboCOIN_SUB/Galaxea_R1_Lite_wipe_table/meta/info.json");
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"]["action"]["names"][12] = "left_gripper_position".into();
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let err = oxemix::corpus::plan::plan(
+        &repo().join("manifests/oxemix.toml"),
+        Some("robocoin"),
+        Some(&root),
+        oxemix::corpus::Shard::WHOLE,
+        None,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    let manifest =
+        std::fs::read_to_string(repo().join("manifests/robocoin_galaxea_r1_lite.toml")).unwrap();
+    let line = manifest
+        .lines()
+        .position(|l| l.contains("action[left_gripper_open]"))
+        .unwrap()
+        + 1;
+    assert!(
+        err.contains(&format!("robocoin_galaxea_r1_lite.toml:{line}:"))
+            && err.contains("no value named 'left_gripper_open'")
+            && err.contains("Galaxea_R1_Lite_wipe_table"),
+        "{err}"
+    );
+}
+
+/// A LeRobot source's AV1 video is copied, not re-encoded: every output packet of every camera
+/// and episode is byte for byte the source's (a v2.1 dataset with a file per episode, and a v3.0
+/// one whose files hold several), the summary and `oxemix.json` count the copied episodes,
+/// `info.json` declares the stream as the source's, and lerobot 0.6.1 loads the result. With
+/// `reencode` every episode is encoded instead.
+#[test]
+fn lerobot_sources_video_is_copied_packet_for_packet() {
+    let dir = tempfile::tempdir().unwrap();
+    let robocoin = one_dataset_mixture(
+        dir.path(),
+        "robocoin_cobot_magic.toml",
+        &repo().join("tests/fixtures/robocoin_like"),
+    );
+    let auge = auge_mixture(dir.path(), Some(15), &["ur5e"]);
+    let mut roots = Vec::new();
+    for (mixture, name) in [
+        (&robocoin, "robocoin_cobot_magic"),
+        (&auge, "toto_auge_ur5e"),
+    ] {
+        let out = dir.path().join(format!("copy-{name}"));
+        let summary = build(mixture, None, &out, true);
+        let d = &summary.datasets[0];
+        assert_eq!((d.video.copied, d.video.encoded), (d.episodes, 0), "{name}");
+        let corpus: Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap())
+                .unwrap();
+        assert_eq!(corpus["datasets"][0]["video"]["copied"], d.episodes);
+        let built = LeRobotDataset::open(&out.join(name)).unwrap();
+        let prov: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(name).join("meta/oxemix.json")).unwrap(),
+        )
+        .unwrap();
+        let source =
+            LeRobotDataset::open(Path::new(prov["source"]["path"].as_str().unwrap())).unwrap();
+        let fps = built.fps();
+        let mut packets = 0;
+        for f in built.features.iter().filter(|f| f.is_video()) {
+            let from_key = prov["cameras"][&f.key].as_str().unwrap();
+            let src_info = &source.info.features[from_key]["info"];
+            let info = &built.info.features[&f.key]["info"];
+            for k in ["video.codec", "video.pix_fmt", "video.g", "video.crf"] {
+                assert_eq!(info[k], src_info[k], "{name} {} {k}", f.key);
+            }
+            for (i, rec) in built.episodes.iter().enumerate() {
+                let span = &rec.videos[&f.key];
+                let s = &source.episodes[i].videos[from_key];
+                let at = |t: f64| (t * fps.as_f64()).round() as u64;
+                let ours = video::packets_of(&span.path, fps, at(span.from_timestamp), rec.length)
+                    .unwrap();
+                let theirs =
+                    video::packets_of(&s.path, fps, at(s.from_timestamp), rec.length).unwrap();
+                assert_eq!(
+                    ours.len() as u64,
+                    rec.length,
+                    "{name} {} episode {i}",
+                    f.key
+                );
+                assert!(
+                    ours[0].1,
+                    "{name} {} episode {i} starts on a keyframe",
+                    f.key
+                );
+                assert!(
+                    ours == theirs,
+                    "{name} {} episode {i}: packets differ",
+                    f.key
+                );
+                packets += ours.len();
+            }
+        }
+        assert!(packets > 0);
+        let report = lerobot::validate::validate(&out.join(name));
+        assert!(report.problems.is_empty(), "{:?}", report.problems);
+        roots.push(out.join(name));
+
+        // --reencode: every episode encoded by oxemix's encoder.
+        let again = dir.path().join(format!("reencode-{name}"));
+        let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+            reencode: true,
+            strict: true,
+            ..common::build_options(mixture, &again)
+        })
+        .unwrap();
+        let d = &summary.datasets[0];
+        assert_eq!((d.video.copied, d.video.encoded), (0, d.episodes), "{name}");
+    }
+    // The copied datasets load in lerobot 0.6.1, every item.
+    if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") {
+        return;
+    }
+    let py = std::env::var("OXEMIX_PYTHON")
+        .expect("OXEMIX_PYTHON (scripts/test sets it), or OXEMIX_SKIP_PYTHON=1");
+    let out = std::process::Command::new(&py)
+        .arg(repo().join("tests/python/check_lerobot_load.py"))
+        .args(&roots)
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_HOME", dir.path().join("hf"))
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "lerobot check failed:\n{text}");
+    assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
 }

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use ingest::rlds::tfds::parse_feature_repr;
 use lerobot::format::Info;
-use oxemix::manifest::lerobot_source::{leaves_of, state_names};
+use oxemix::manifest::lerobot_source::{column_names, leaves_of, state_names};
 use oxemix::manifest::SourceManifest;
 
 /// RLDS datasets without a recorded feature structure, and what checks them instead.
@@ -121,8 +121,27 @@ fn check_lerobot(dir: &Path, m: &SourceManifest) -> Option<String> {
     let info: Info = serde_json::from_str(&std::fs::read_to_string(&path).unwrap())
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let features = info.feature_list().unwrap();
-    m.check_against(&leaves_of(&features))
+    let fitted = m
+        .fit(&leaves_of(&features), &column_names(&features))
         .unwrap_or_else(|e| panic!("{e}"));
+    if m.name == "robocoin_galaxea_r1_lite" {
+        // The Hub's 18-wide action has the openings at [14] and [15] (RoboCOIN_SUB's at [12], [13]).
+        let g = |arm: usize| {
+            fitted.arms[arm]
+                .as_ref()
+                .unwrap()
+                .gripper
+                .as_ref()
+                .unwrap()
+                .key()
+                .start
+        };
+        assert_eq!((g(0), g(1)), (14, 15));
+        assert_eq!(
+            fitted.cameras[0].1.key,
+            "observation.images.cam_high_left_rgb"
+        );
+    }
     assert_eq!(info.fps, 30.0, "{}", path.display());
     assert_eq!(m.fps, video::FrameRate::whole(30).unwrap());
     let state = features

@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use common::{copy_dir, repo};
 use oxemix::manifest::mixture::{Mixture, MixtureFile};
+use serde_json::Value;
 
 /// VLAFlow's `oxe_no_lang`, in its order, with the RLDS (TFDS) name oxemix reads for each of
 /// VLAFlow's directory names and VLAFlow's embodiment tag.
@@ -296,18 +297,33 @@ impl DataRoot {
         // Beside them: a directory that does not match and a file that would.
         std::fs::create_dir_all(root.join("OXE_AugE/toto_original")).unwrap();
         std::fs::write(root.join("OXE_AugE/notes_augmented"), "not a dataset").unwrap();
-        for d in [
-            "Agilex_Cobot_Magic_pour_water_a",
-            "Agilex_Cobot_Magic_storage_towel_fold",
-            "Agilex_Cobot_Magic_fold_towel_b",
-            "Galaxea_R1_Lite_wipe_table",
-            "Agilex_Split_Aloha_make_tea",
-            "Leju_Kuavo_pick",
+        // RoboCOIN_SUB as VLAFlow reads it, with one more Cobot Magic dataset and a robot
+        // VLAFlow leaves out.
+        let sub = fx.join("robocoin_sub");
+        for (from, to) in [
+            (
+                sub.join("Agilex_Cobot_Magic_pour_water"),
+                "Agilex_Cobot_Magic_pour_water",
+            ),
+            (
+                sub.join("Agilex_Cobot_Magic_pour_water"),
+                "Agilex_Cobot_Magic_fold_towel_b",
+            ),
+            (
+                sub.join("Agilex_Cobot_Magic_storage_towel_fold"),
+                "Agilex_Cobot_Magic_storage_towel_fold",
+            ),
+            (
+                sub.join("Galaxea_R1_Lite_wipe_table"),
+                "Galaxea_R1_Lite_wipe_table",
+            ),
+            (
+                sub.join("Agilex_Split_Aloha_make_tea"),
+                "Agilex_Split_Aloha_make_tea",
+            ),
+            (fx.join("robocoin_like"), "Leju_Kuavo_pick"),
         ] {
-            copy_dir(
-                &fx.join("robocoin_like"),
-                &root.join("RoboCOIN_SUB").join(d),
-            );
+            copy_dir(&from, &root.join("RoboCOIN_SUB").join(to));
         }
         DataRoot { dir }
     }
@@ -534,7 +550,7 @@ fn the_plan_counts_what_the_build_then_builds() {
             "toto_augmented__ur5e",
             "toto_augmented__xarm7",
             "Agilex_Cobot_Magic_fold_towel_b",
-            "Agilex_Cobot_Magic_pour_water_a",
+            "Agilex_Cobot_Magic_pour_water",
             "Agilex_Split_Aloha_make_tea",
         ]
     );
@@ -612,4 +628,207 @@ fn the_plan_counts_what_the_build_then_builds() {
     }
     let sub = plan(false, Some("no_rlds"));
     assert_eq!(sub.datasets.len(), 7);
+}
+
+/// Episode filters are off unless a mixture turns them on; then each filtered episode is left
+/// out, listed with its reason in its dataset's `meta/oxemix_filtered.jsonl` and counted per
+/// reason in the summary, `oxemix.json` and the report. The reasons expected are worked out here
+/// from the values the fixtures' generator wrote (tests/fixtures/rlds/*.expected.json).
+#[test]
+fn filters_leave_out_episodes_and_say_why() {
+    let root = DataRoot::new();
+    let work = tempfile::tempdir().unwrap();
+    let m = repo().join("manifests");
+    // Bridge's episode_id as a numeric success record (episode 0 "fails"); DROID with its own
+    // `/success/` rule and without the instruction fallback, so some episodes have none.
+    let bridge = std::fs::read_to_string(m.join("bridge_orig.toml"))
+        .unwrap()
+        .replacen(
+            "[cameras]",
+            "[filters]\nsuccess = { key = \"episode_metadata/episode_id\" }\n\n[cameras]",
+            1,
+        );
+    std::fs::write(work.path().join("bridge_ids.toml"), bridge).unwrap();
+    let droid: String = std::fs::read_to_string(m.join("droid.toml"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with("fallback"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(work.path().join("droid_plain.toml"), droid).unwrap();
+    let mix = work.path().join("filters.toml");
+    std::fs::write(
+        &mix,
+        r#"[mixture]
+name = "plain"
+datasets = ["bridge_orig", "droid"]
+
+[mixtures.filtered]
+datasets = ["bridge_orig", "droid"]
+filters = ["success", "instruction"]
+min_length = 7
+
+[[dataset]]
+id = "bridge_orig"
+manifest = "bridge_ids.toml"
+data = "{data_root}/bridge_orig/1.0.0"
+
+[[dataset]]
+id = "droid"
+manifest = "droid_plain.toml"
+data = "{data_root}/droid/1.0.1"
+"#,
+    )
+    .unwrap();
+    let fx = repo().join("tests/fixtures/rlds");
+    let expected = |name: &str| -> Vec<Value> {
+        let v: Value = serde_json::from_str(
+            &std::fs::read_to_string(fx.join(format!("{name}.expected.json"))).unwrap(),
+        )
+        .unwrap();
+        v["episodes"].as_array().unwrap().clone()
+    };
+    // (reason or None, length) per episode, in file order, by the filters' rules.
+    let judge = |ep: &Value, success: bool| -> (Option<&str>, u64) {
+        let n = ep["num_steps"].as_u64().unwrap();
+        let said = ep["steps/language_instruction"].as_array().unwrap();
+        let reason = if !success {
+            Some("unsuccessful")
+        } else if said.iter().all(|s| s.as_str().unwrap().trim().is_empty()) {
+            Some("no_instruction")
+        } else if n < 7 {
+            Some("too_short")
+        } else {
+            None
+        };
+        (reason, n)
+    };
+    type Judged<'a> = Vec<(Option<&'a str>, u64)>;
+    let want: Vec<(&str, Judged)> = vec![
+        (
+            "bridge_orig",
+            expected("bridge_like")
+                .iter()
+                .map(|e| judge(e, e["episode_metadata/episode_id"].as_u64().unwrap() >= 1))
+                .collect(),
+        ),
+        (
+            "droid",
+            expected("droid_like")
+                .iter()
+                .map(|e| {
+                    let path = e["episode_metadata/file_path"].as_str().unwrap();
+                    judge(e, path.contains("/success/"))
+                })
+                .collect(),
+        ),
+    ];
+    let build = |select: Option<&str>, out: &Path| {
+        oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+            select: select.map(String::from),
+            data_root: Some(root.path().to_path_buf()),
+            strict: true,
+            ..common::build_options(&mix, out)
+        })
+        .unwrap_or_else(|e| panic!("{e}"))
+    };
+
+    // Off: every episode is kept.
+    let plain = build(None, &work.path().join("plain"));
+    assert!(plain.filtered.is_empty(), "{:?}", plain.filtered);
+    for (d, (_, eps)) in plain.datasets.iter().zip(&want) {
+        assert_eq!(d.episodes, eps.len() as u64, "{}", d.name);
+    }
+
+    // On: the filtered episodes leave, each with its reason.
+    let out = work.path().join("filtered");
+    let summary = build(Some("filtered"), &out);
+    let corpus: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oxemix.json")).unwrap()).unwrap();
+    assert_eq!(corpus["filters"]["min_length"], 7);
+    let mut total: BTreeMap<String, u64> = BTreeMap::new();
+    for (i, (name, eps)) in want.iter().enumerate() {
+        let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+        for (r, _) in eps {
+            if let Some(r) = r {
+                *counts.entry(r.to_string()).or_default() += 1;
+                *total.entry(r.to_string()).or_default() += 1;
+            }
+        }
+        let kept: Vec<u64> = eps.iter().filter(|e| e.0.is_none()).map(|e| e.1).collect();
+        let d = &summary.datasets[i];
+        assert_eq!((d.name.as_str(), &d.filtered), (*name, &counts));
+        assert_eq!(d.episodes, kept.len() as u64, "{name}");
+        assert_eq!(d.frames, kept.iter().sum::<u64>(), "{name}");
+        assert_eq!(corpus["datasets"][i]["filtered"], serde_json::json!(counts));
+        // The list names each filtered episode (by its index in the source) and why.
+        let list =
+            std::fs::read_to_string(out.join(name).join("meta/oxemix_filtered.jsonl")).unwrap();
+        let lines: Vec<Value> = list
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let listed: Vec<(u64, &str)> = lines
+            .iter()
+            .map(|l| {
+                (
+                    l["episode"].as_u64().unwrap(),
+                    l["reason"].as_str().unwrap(),
+                )
+            })
+            .collect();
+        let want_listed: Vec<(u64, &str)> = eps
+            .iter()
+            .enumerate()
+            .filter_map(|(e, (r, _))| r.map(|r| (e as u64, r)))
+            .collect();
+        assert_eq!(listed, want_listed, "{name}");
+        assert!(lines
+            .iter()
+            .all(|l| l["origin"].as_str().unwrap().contains(".tfrecord")));
+    }
+    // Every reason occurs in the fixtures, so each rule was exercised.
+    assert_eq!(
+        total.keys().collect::<Vec<_>>(),
+        ["no_instruction", "too_short", "unsuccessful"]
+    );
+    assert_eq!(summary.filtered, total);
+    let report = oxemix::corpus::report::report(&out).unwrap().markdown();
+    assert!(
+        report.contains("## Filtered") && report.contains("- unsuccessful: 1"),
+        "{report}"
+    );
+
+    // A success key the dataset lacks stops the plan before any work, naming the line.
+    let bad = std::fs::read_to_string(work.path().join("bridge_ids.toml"))
+        .unwrap()
+        .replace("episode_metadata/episode_id", "episode_metadata/outcome");
+    std::fs::write(work.path().join("bridge_ids.toml"), &bad).unwrap();
+    let line = bad.lines().position(|l| l.contains("outcome")).unwrap() + 1;
+    let err = oxemix::corpus::plan::plan(
+        &mix,
+        Some("filtered"),
+        Some(root.path()),
+        oxemix::corpus::Shard::WHOLE,
+        None,
+        false,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains(&format!("bridge_ids.toml:{line}:"))
+            && err.contains("episode_metadata/outcome")
+            && err.contains("bridge_orig"),
+        "{err}"
+    );
+    // An unknown filter name is refused where it is written.
+    let text = std::fs::read_to_string(&mix)
+        .unwrap()
+        .replace("\"instruction\"]", "\"instructions\"]");
+    let line = text.lines().position(|l| l.starts_with("filters")).unwrap() + 1;
+    let e = MixtureFile::parse(&mix, &text).unwrap_err().to_string();
+    assert!(
+        e.contains(&format!("filters.toml:{line}:")) && e.contains("unknown filter 'instructions'"),
+        "{e}"
+    );
 }

@@ -544,6 +544,73 @@ impl Mp4Reader {
         &self.info
     }
 
+    /// Why frames `from_frame..from_frame + frames` of this file (frame `i` at time `i / fps`)
+    /// cannot be copied as they are into a stream at `fps` with [`Mp4Concat::append`], or `None`
+    /// when they can: the stream is AV1 or H.264 in yuv420p (what LeRobot declares), the first of
+    /// them is a keyframe, and each of them is one packet. Reads packets only, from the keyframe
+    /// before the first.
+    pub fn copy_check(
+        &mut self,
+        from_frame: u64,
+        frames: u64,
+        fps: FrameRate,
+    ) -> Result<Option<String>, VideoError> {
+        if !matches!(self.info.codec.as_str(), "av1" | "h264") {
+            return Ok(Some(format!(
+                "the stream is {}, not AV1 or H.264",
+                self.info.codec
+            )));
+        }
+        if self.info.pix_fmt != "yuv420p" {
+            return Ok(Some(format!(
+                "the stream is {}, not yuv420p",
+                self.info.pix_fmt
+            )));
+        }
+        let (from, end) = (from_frame as i64, (from_frame + frames) as i64);
+        let start_s = fps.time_of(from_frame);
+        let target = ((start_s - 1e-4).max(0.0) * 1_000_000.0) as i64;
+        if self.ictx.seek(target, ..target + 1).is_err() {
+            self.rewind()?;
+        }
+        let (stream_index, tb, rate) = (self.stream_index, self.time_base, fps.as_f64());
+        let mut first_is_key = None;
+        let mut inside = 0u64;
+        let mut past = 0;
+        for (stream, packet) in self.ictx.packets() {
+            if stream.index() != stream_index {
+                continue;
+            }
+            let Some(pts) = packet.pts().or(packet.dts()) else {
+                return Err(VideoError::invalid(
+                    &self.path,
+                    "a packet without a timestamp",
+                ));
+            };
+            let frame = (pts as f64 * tb * rate).round() as i64;
+            if frame == from {
+                first_is_key = Some(packet.is_key());
+            }
+            if (from..end).contains(&frame) {
+                inside += 1;
+            } else if frame >= end {
+                // Decode order may hold a few later frames before the last ones.
+                past += 1;
+                if past > 64 {
+                    break;
+                }
+            }
+        }
+        Ok(match first_is_key {
+            None => Some(format!("no frame at {start_s:.4} s")),
+            Some(false) => Some(format!("frame {from} ({start_s:.4} s) is not a keyframe")),
+            Some(true) if inside != frames => Some(format!(
+                "{inside} packets for the {frames} frames from {start_s:.4} s (another frame rate?)"
+            )),
+            Some(true) => None,
+        })
+    }
+
     /// Presentation times (seconds) of every frame in the stream, sorted, read from the packets
     /// alone (no decoding).
     pub fn frame_times(&mut self) -> Result<Vec<f64>, VideoError> {
@@ -780,6 +847,21 @@ impl Mp4Concat {
         }))
     }
 
+    /// Whether `piece`'s packets can join this file's stream (the same codec parameters as the
+    /// first piece's); a file with no piece yet takes any.
+    pub fn accepts(&self, piece: &Piece) -> Result<bool, VideoError> {
+        let Some(out) = &self.out else {
+            return Ok(true);
+        };
+        let src = &piece.path;
+        let ictx = ffmpeg::format::input(src).map_err(VideoError::ff(src, "open input"))?;
+        let stream = ictx
+            .streams()
+            .best(ffmpeg::media::Type::Video)
+            .ok_or_else(|| VideoError::invalid(src, "no video stream"))?;
+        Ok(signature(&stream.parameters()) == out.signature)
+    }
+
     /// Appends `piece.frames` frames of `piece.path`, starting at frame `piece.from_frame` (frame
     /// `i` of a source file is the one at time `i / fps`).
     pub fn append(&mut self, piece: &Piece) -> Result<(), VideoError> {
@@ -874,6 +956,42 @@ impl Mp4Concat {
             .map_err(VideoError::ff(&self.path, "write trailer"))?;
         Ok(self.frames)
     }
+}
+
+/// The packets of frames `from_frame..from_frame + frames` of `path`'s video stream (frame `i` at
+/// time `i / fps`), in file order, with each packet's frame index and whether it is a keyframe:
+/// what [`Mp4Concat::append`] copies, for checking a copy against its source byte for byte.
+pub fn packets_of(
+    path: &Path,
+    fps: FrameRate,
+    from_frame: u64,
+    frames: u64,
+) -> Result<Vec<(u64, bool, Vec<u8>)>, VideoError> {
+    init();
+    let mut ictx = ffmpeg::format::input(path).map_err(VideoError::ff(path, "open input"))?;
+    let (index, tb) = {
+        let stream = ictx
+            .streams()
+            .best(ffmpeg::media::Type::Video)
+            .ok_or_else(|| VideoError::invalid(path, "no video stream"))?;
+        (stream.index(), stream.time_base())
+    };
+    let tb = tb.numerator() as f64 / tb.denominator() as f64;
+    let mut out = Vec::new();
+    for (stream, packet) in ictx.packets() {
+        if stream.index() != index {
+            continue;
+        }
+        let Some(pts) = packet.pts().or(packet.dts()) else {
+            return Err(VideoError::invalid(path, "a packet without a timestamp"));
+        };
+        let frame = (pts as f64 * tb * fps.as_f64()).round() as i64;
+        if frame >= from_frame as i64 && frame < (from_frame + frames) as i64 {
+            let data = packet.data().map(<[u8]>::to_vec).unwrap_or_default();
+            out.push((frame as u64 - from_frame, packet.is_key(), data));
+        }
+    }
+    Ok(out)
 }
 
 fn to_rgb(

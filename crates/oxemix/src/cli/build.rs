@@ -56,6 +56,11 @@ pub(crate) struct BuildArgs {
     /// and GR00T compute), applied in every manifest that derives them; recorded in oxemix.json.
     #[arg(long, default_value = "relative", value_parser = parse_rotation)]
     rotation: oxemix::manifest::RotationDifference,
+    /// Re-encode every camera. By default a LeRobot source's AV1 or H.264 video (yuv420p, at the
+    /// output rate, each episode starting on a keyframe) is copied packet for packet, whatever
+    /// --codec says, and declared as it is.
+    #[arg(long)]
+    reencode: bool,
     #[command(flatten)]
     encoding: Encoding,
     /// Print the summary as JSON (and no progress bars).
@@ -86,6 +91,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         alpha,
         global_quantiles,
         rotation,
+        reencode,
         encoding,
         json,
     } = args;
@@ -123,6 +129,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         alpha,
         global_quantiles,
         rotation,
+        reencode,
         progress: !json,
     };
     let summary = pool(jobs)?.install(|| oxemix::corpus::build::build(&opts))?;
@@ -130,7 +137,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "built {} (mixture {}, shard {}/{}) in {:.1} s: {} episodes, {} frames, {} quarantined; \
+            "built {} (mixture {}, shard {}/{}) in {:.1} s: {} episodes, {} frames, {} quarantined{}; \
              {} episodes prepared by this run at {:.0} frames/s",
             summary.output,
             summary.mixture,
@@ -140,6 +147,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
             summary.episodes,
             summary.frames,
             summary.quarantined,
+            super::filtered_text(&summary.filtered),
             summary.prepared_now,
             summary.frames_per_second
         );

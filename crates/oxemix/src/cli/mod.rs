@@ -73,8 +73,32 @@ pub(crate) fn pool(jobs: Option<usize>) -> anyhow::Result<rayon::ThreadPool> {
 pub(crate) fn print_datasets(datasets: &[oxemix::corpus::DatasetSummary]) {
     for d in datasets {
         println!(
-            "  {:<28} {:>7} episodes {:>9} frames {:>8.2} h at {} fps, {} quarantined",
-            d.name, d.episodes, d.frames, d.hours, d.fps, d.quarantined
+            "  {:<28} {:>7} episodes {:>9} frames {:>8.2} h at {} fps, {} quarantined{}{}",
+            d.name,
+            d.episodes,
+            d.frames,
+            d.hours,
+            d.fps,
+            d.quarantined,
+            filtered_text(&d.filtered),
+            if d.video.copied > 0 {
+                format!(
+                    "; video copied for {} episodes, encoded for {}",
+                    d.video.copied, d.video.encoded
+                )
+            } else {
+                String::new()
+            }
         );
     }
+}
+
+/// `, N filtered (reason n, ...)`, or nothing when no episode was filtered.
+pub(crate) fn filtered_text(filtered: &std::collections::BTreeMap<String, u64>) -> String {
+    let n: u64 = filtered.values().sum();
+    if n == 0 {
+        return String::new();
+    }
+    let parts: Vec<String> = filtered.iter().map(|(r, c)| format!("{r} {c}")).collect();
+    format!(", {n} filtered ({})", parts.join(", "))
 }

@@ -5,7 +5,7 @@
 //! fit the features its dataset's first episode set is quarantined here.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use lerobot::stats::{ChannelCounts, NumericAccumulator};
 use lerobot::writer::{CameraStats, EncodedCamera, LeRobotWriter, WriterOptions};
@@ -16,19 +16,24 @@ use sha2::{Digest, Sha256};
 
 use super::prepare::{finished_ranges, part_dir, range_dir, Bars, Source, SourceData};
 use super::{
-    add_valid_actions, io_err, read_assembled, spec_for, write_quarantine_file, Assembled,
-    BuildError, GRIPPER_SLOTS, VALID_ACTION,
+    add_valid_actions, io_err, read_assembled, spec_for, write_filtered_file,
+    write_quarantine_file, Assembled, BuildError, VideoCounts, GRIPPER_SLOTS, VALID_ACTION,
 };
 use crate::manifest::mapping::ACTION_NAMES;
 use crate::manifest::mixture::MixtureDataset;
+use crate::manifest::SourceManifest;
 
 /// A finished part, read back.
 enum Part {
     Ok {
         episode: Episode,
         cameras: Vec<EncodedCamera>,
+        /// Every camera's packets are copied from the source, none encoded.
+        copied: bool,
     },
     Quarantined(Value),
+    /// Left out by a filter: (its line for the filtered list, the reason).
+    Filtered(Value, String),
 }
 
 fn read_part(dir: &Path) -> Result<Part, BuildError> {
@@ -36,6 +41,14 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
     let text = std::fs::read_to_string(&pj).map_err(|e| io_err(&pj, e))?;
     let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&pj, e))?;
     let bad = |what: &str| io_err(&pj, format!("{what} is malformed"));
+    if v["status"] == "filtered" {
+        let reason = v["reason"]
+            .as_str()
+            .ok_or_else(|| bad("reason"))?
+            .to_string();
+        let line = json!({"episode": v["episode"], "origin": v["origin"], "reason": reason});
+        return Ok(Part::Filtered(line, reason));
+    }
     if v["status"] == "quarantined" {
         let mut q = json!({"episode": v["episode"], "origin": v["origin"], "reason": v["reason"]});
         if let Some(t) = v.get("through") {
@@ -96,6 +109,7 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
         ep.numeric.insert(key.clone(), Column::new(shape, values));
     }
     let mut cameras = Vec::new();
+    let mut copied = true;
     for c in v["cameras"].as_array().ok_or_else(|| bad("cameras"))? {
         let key = c["key"]
             .as_str()
@@ -106,10 +120,23 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
             .and_then(|s| s.parse::<video::Codec>().ok())
             .ok_or_else(|| bad("camera codec"))?;
         let counts = ChannelCounts::from_json(&c["counts"]).ok_or_else(|| bad("camera counts"))?;
+        // A copied camera's frames are still in the source's video file.
+        let (path, from_frame) = match &c["source"] {
+            Value::Null => {
+                copied = false;
+                (dir.join(format!("{key}.mp4")), 0)
+            }
+            src => (
+                PathBuf::from(src["path"].as_str().ok_or_else(|| bad("camera source"))?),
+                src["from_frame"]
+                    .as_u64()
+                    .ok_or_else(|| bad("camera source"))?,
+            ),
+        };
         cameras.push(EncodedCamera {
             piece: video::Piece {
-                path: dir.join(format!("{key}.mp4")),
-                from_frame: 0,
+                path,
+                from_frame,
                 frames: c["frames"].as_u64().ok_or_else(|| bad("camera frames"))?,
             },
             key,
@@ -121,13 +148,13 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
     }
     Ok(Part::Ok {
         episode: ep,
+        copied: copied && !cameras.is_empty(),
         cameras,
     })
 }
 
 /// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
-fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
-    let m = &entry.manifest;
+fn provenance(entry: &MixtureDataset, m: &SourceManifest, data: &SourceData) -> Value {
     let source = match data {
         SourceData::Rlds { rlds, .. } => {
             json!({"format": "rlds", "path": entry.data.display().to_string(),
@@ -143,9 +170,9 @@ fn provenance(entry: &MixtureDataset, data: &SourceData) -> Value {
             "notes": notes}),
         SourceData::Mcap { files } => json!({"format": "mcap",
             "path": entry.data.display().to_string(), "episodes": files.len(),
-            "marker": entry.manifest.marker, "clock": entry.manifest.clock,
+            "marker": m.marker, "clock": m.clock,
             "resampling": format!("zero-order hold onto {} fps; a topic more than {} frames behind refuses the episode",
-                entry.manifest.fps, crate::manifest::mcap_source::GAP_FRAMES)}),
+                m.fps, crate::manifest::mcap_source::GAP_FRAMES)}),
     };
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
@@ -176,10 +203,13 @@ fn assemble(
         return read_assembled(&root);
     }
     lerobot::files::remove_dir_within(out, &root)?;
-    let m = &entry.manifest;
+    let m = &source.manifest;
     let mut writer: Option<LeRobotWriter> = None;
     let mut quarantine = Vec::new();
     let mut quarantined = 0u64;
+    let mut filtered_list = Vec::new();
+    let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
+    let mut video = VideoCounts::default();
     let mut valid = NumericAccumulator::default();
     let ranges = finished_ranges(parts, &entry.name);
     let mut e = source.range.0;
@@ -195,7 +225,15 @@ fn assemble(
                 quarantined += next - this;
                 quarantine.push(q);
             }
-            Part::Ok { episode, cameras } => {
+            Part::Filtered(line, reason) => {
+                *filtered.entry(reason).or_default() += 1;
+                filtered_list.push(line);
+            }
+            Part::Ok {
+                episode,
+                cameras,
+                copied,
+            } => {
                 // An episode that does not fit the features its dataset's first episode set is
                 // skipped, not fatal (its shapes differ from every other episode's).
                 if let Some(w) = &writer {
@@ -221,6 +259,11 @@ fn assemble(
                     .as_mut()
                     .expect("created above")
                     .append_episode(&episode, &cameras)?;
+                if copied {
+                    video.copied += 1;
+                } else {
+                    video.encoded += 1;
+                }
             }
         }
     }
@@ -229,11 +272,28 @@ fn assemble(
             episodes: 0,
             frames: 0,
             quarantined,
+            filtered,
+            video,
             valid_action: None,
         });
     };
     write_quarantine_file(&root, &quarantine)?;
-    writer.set_provenance(provenance(entry, &source.kind));
+    write_filtered_file(&root, &filtered_list)?;
+    let mut prov = provenance(entry, m, &source.kind);
+    prov["video"] = json!(video);
+    writer.set_provenance(prov);
+    // Copied cameras keep the source's declared encoder settings.
+    if let (SourceData::LeRobot { features, .. }, true) = (&source.kind, video.copied > 0) {
+        for (role, k) in &m.cameras {
+            if let Some(info) = features
+                .iter()
+                .find(|f| f.key == k.key)
+                .and_then(|f| f.info.as_ref())
+            {
+                writer.set_video_encoding(&format!("observation.images.{role}"), info);
+            }
+        }
+    }
     writer.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = writer.finish()?;
     lerobot::files::remove_dir_within(out, &parts.join(&entry.name))?;
@@ -241,6 +301,8 @@ fn assemble(
         episodes: info.total_episodes,
         frames: info.total_frames,
         quarantined,
+        filtered,
+        video,
         valid_action: Some(valid),
     })
 }

@@ -7,6 +7,7 @@
 //! `--jobs`, on interruptions, or (see [`super::merge`]) on `--shard`. One build at a time holds
 //! `OUT` (`lock_corpus`).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -44,6 +45,8 @@ pub struct BuildOptions {
     /// How rotations derived from consecutive poses are expressed, in every manifest that
     /// derives them.
     pub rotation: RotationDifference,
+    /// Re-encode every camera, even a LeRobot source's whose packets could be copied as they are.
+    pub reencode: bool,
     /// Draw progress bars (on stderr).
     pub progress: bool,
 }
@@ -58,6 +61,8 @@ pub struct BuildSummary {
     pub episodes: u64,
     pub frames: u64,
     pub quarantined: u64,
+    /// Episodes the mixture's filters left out, per reason, over all datasets.
+    pub filtered: BTreeMap<String, u64>,
     /// Episodes prepared by this run (the rest were already done before a resume).
     pub prepared_now: u64,
     pub seconds: f64,
@@ -76,6 +81,7 @@ fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
         "data_files_size_in_mb": opts.writer.data_files_size_in_mb,
         "video_files_size_in_mb": opts.writer.video_files_size_in_mb,
         "chunks_size": opts.writer.chunks_size,
+        "reencode": opts.reencode,
     })
 }
 
@@ -204,6 +210,7 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         alpha,
         method: opts.global_quantiles,
         rotation: opts.rotation,
+        filters: mixture.filters.clone(),
     };
     let shard = (opts.shard.count > 1).then_some(opts.shard);
     let manifest = corpus_manifest(&head, &rows, &assembled, shard);
@@ -227,12 +234,24 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         shard: opts.shard,
         episodes: datasets.iter().map(|d| d.episodes).sum(),
         quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        filtered: total_filtered(&datasets),
         frames,
         datasets,
         prepared_now,
         seconds,
         frames_per_second: now as f64 / seconds.max(1e-9),
     })
+}
+
+/// The filtered episodes of every dataset, per reason.
+pub(crate) fn total_filtered(datasets: &[DatasetSummary]) -> BTreeMap<String, u64> {
+    let mut out = BTreeMap::new();
+    for d in datasets {
+        for (reason, n) in &d.filtered {
+            *out.entry(reason.clone()).or_default() += n;
+        }
+    }
+    out
 }
 
 /// The summary of a build that had already finished (a `--resume` with nothing left to do).
@@ -248,6 +267,8 @@ fn finished_summary(out: &Path, shard: Shard, start: Instant) -> Result<BuildSum
             episodes: d["episodes"].as_u64().ok_or_else(bad)?,
             frames: d["frames"].as_u64().ok_or_else(bad)?,
             quarantined: d["quarantined"].as_u64().unwrap_or(0),
+            filtered: serde_json::from_value(d["filtered"].clone()).unwrap_or_default(),
+            video: serde_json::from_value(d["video"].clone()).unwrap_or_default(),
             fps: d["fps"]
                 .as_f64()
                 .and_then(FrameRate::from_f64)
@@ -262,6 +283,7 @@ fn finished_summary(out: &Path, shard: Shard, start: Instant) -> Result<BuildSum
         episodes: datasets.iter().map(|d| d.episodes).sum(),
         frames: datasets.iter().map(|d| d.frames).sum(),
         quarantined: datasets.iter().map(|d| d.quarantined).sum(),
+        filtered: total_filtered(&datasets),
         datasets,
         prepared_now: 0,
         seconds: start.elapsed().as_secs_f64(),

@@ -158,8 +158,7 @@ pub fn convert_rlds(
     use crate::manifest::SourceManifest;
     let start = Instant::now();
     let ds = ingest::rlds::RldsDataset::open(src)?;
-    let m = SourceManifest::load(manifest)?;
-    m.check_against(&ds.leaves)?;
+    let m = SourceManifest::load(manifest)?.fit(&ds.leaves, &Default::default())?;
     let limit = max_episodes.unwrap_or(usize::MAX);
     let mut writer: Option<LeRobotWriter> = None;
     let (mut episodes, mut frames) = (0usize, 0u64);

@@ -3,6 +3,7 @@
 //! each episode's video packets are copied out of the shard's MP4 files, its data rows are
 //! re-indexed, and the statistics are merged from the shards' histograms and pixel counts.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -15,9 +16,10 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::corpus::{
-    add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_quarantine_file,
-    Assembled, BuildError, CorpusHead, DatasetRow, DatasetSummary, GlobalQuantiles, Shard,
-    CORPUS_MANIFEST, QUARANTINE_PATH, VALID_ACTION,
+    add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_filtered_file,
+    write_quarantine_file, Assembled, BuildError, CorpusHead, DatasetRow, DatasetSummary,
+    GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, FILTERED_PATH, QUARANTINE_PATH,
+    VALID_ACTION,
 };
 use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator, QUANTILES};
 use lerobot::writer::{
@@ -182,6 +184,10 @@ fn merge_dataset(
     let mut writer: Option<LeRobotWriter> = None;
     let mut quarantine: Vec<Value> = Vec::new();
     let mut quarantined = 0;
+    let mut filtered_list: Vec<Value> = Vec::new();
+    let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
+    let mut video = VideoCounts::default();
+    let mut provenance: Option<Value> = None;
     let mut valid = NumericAccumulator::default();
     for input in inputs {
         let entry = input.manifest["datasets"]
@@ -194,6 +200,12 @@ fn merge_dataset(
                 )
             })?;
         quarantined += entry["quarantined"].as_u64().unwrap_or(0);
+        if let Some(counts) = entry["filtered"].as_object() {
+            for (reason, n) in counts {
+                *filtered.entry(reason.clone()).or_default() += n.as_u64().unwrap_or(0);
+            }
+        }
+        video += serde_json::from_value(entry["video"].clone()).unwrap_or_default();
         let src = input.root.join(name);
         if !src.join("meta/info.json").is_file() {
             if entry["episodes"].as_u64().unwrap_or(0) > 0 {
@@ -208,9 +220,15 @@ fn merge_dataset(
         let spec = spec_of(&ds);
         if writer.is_none() {
             let mut w = LeRobotWriter::create(&root, spec.clone(), options.clone())?;
+            // The shard declares how its cameras were encoded; so does the merged dataset.
+            for f in ds.features.iter().filter(|f| f.is_video()) {
+                if let Some(info) = &f.info {
+                    w.set_video_encoding(&f.key, info);
+                }
+            }
             let prov = src.join("meta/oxemix.json");
             if let Ok(text) = std::fs::read_to_string(&prov) {
-                w.set_provenance(serde_json::from_str(&text).map_err(|e| io_err(&prov, e))?);
+                provenance = Some(serde_json::from_str(&text).map_err(|e| io_err(&prov, e))?);
             }
             writer = Some(w);
         }
@@ -300,22 +318,38 @@ fn merge_dataset(
                 quarantine.push(serde_json::from_str(line).map_err(|e| io_err(&qpath, e))?);
             }
         }
+        let fpath = src.join(FILTERED_PATH);
+        if let Ok(text) = std::fs::read_to_string(&fpath) {
+            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+                filtered_list.push(serde_json::from_str(line).map_err(|e| io_err(&fpath, e))?);
+            }
+        }
     }
     let Some(mut w) = writer else {
         return Ok(Assembled {
             episodes: 0,
             frames: 0,
             quarantined,
+            filtered,
+            video,
             valid_action: None,
         });
     };
     write_quarantine_file(&root, &quarantine)?;
+    write_filtered_file(&root, &filtered_list)?;
+    // The first shard's provenance, with the whole dataset's video counts.
+    if let Some(mut p) = provenance {
+        p["video"] = serde_json::json!(video);
+        w.set_provenance(p);
+    }
     w.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = w.finish()?;
     Ok(Assembled {
         episodes: info.total_episodes,
         frames: info.total_frames,
         quarantined,
+        filtered,
+        video,
         valid_action: Some(valid),
     })
 }
@@ -433,6 +467,8 @@ fn merge_into(
         // The shards agree on it: it is part of their manifest hash.
         rotation: serde_json::from_value(head_json["rotation_difference"].clone())
             .unwrap_or_default(),
+        // So do the filters (the mixture file's text is hashed).
+        filters: serde_json::from_value(head_json["filters"].clone()).unwrap_or_default(),
     };
     let assembled: Vec<Assembled> = rows
         .par_iter()

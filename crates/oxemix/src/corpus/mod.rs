@@ -12,6 +12,7 @@
 //! directory the user named, through `lerobot::files` (atomic, durable, confined); imports no
 //! annotation pass.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use lerobot::files::{WriterLock, LOCK_FILE};
@@ -38,6 +39,8 @@ pub const VALID_ACTION: &str = "action@valid";
 
 /// A dataset's quarantine list: one JSON object per skipped episode.
 pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
+/// The episodes a mixture's filters left out, one JSON line each (episode, origin, reason).
+pub const FILTERED_PATH: &str = "meta/oxemix_filtered.jsonl";
 
 /// The corpus manifest at the root of a corpus.
 pub const CORPUS_MANIFEST: &str = "oxemix.json";
@@ -172,6 +175,10 @@ pub struct DatasetSummary {
     pub episodes: u64,
     pub frames: u64,
     pub quarantined: u64,
+    /// Episodes the mixture's filters left out, per reason.
+    pub filtered: BTreeMap<String, u64>,
+    /// Episodes whose video was copied from the source, and encoded.
+    pub video: VideoCounts,
     pub fps: FrameRate,
     pub hours: f64,
 }
@@ -221,11 +228,30 @@ pub(crate) fn add_valid_actions(acc: &mut NumericAccumulator, ep: &Episode) {
     acc.add_episode(&moments, &columns);
 }
 
+/// How a dataset's episodes got their video: copied packet for packet from a LeRobot source, or
+/// encoded (every RLDS and MCAP episode; a LeRobot one whose video could not be copied, or
+/// under `build --reencode`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct VideoCounts {
+    pub copied: u64,
+    pub encoded: u64,
+}
+
+impl std::ops::AddAssign for VideoCounts {
+    fn add_assign(&mut self, o: VideoCounts) {
+        self.copied += o.copied;
+        self.encoded += o.encoded;
+    }
+}
+
 /// A finished dataset of the corpus: counts and the accumulators for corpus-wide statistics.
 pub(crate) struct Assembled {
     pub episodes: u64,
     pub frames: u64,
     pub quarantined: u64,
+    /// Episodes left out by the mixture's filters, per reason.
+    pub filtered: BTreeMap<String, u64>,
+    pub video: VideoCounts,
     pub valid_action: Option<NumericAccumulator>,
 }
 
@@ -238,12 +264,50 @@ pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
         Ok(t) => quarantined_episodes(&t),
         Err(_) => 0,
     };
+    let fpath = root.join(FILTERED_PATH);
+    let filtered = match std::fs::read_to_string(&fpath) {
+        Ok(t) => filtered_counts(&t),
+        Err(_) => BTreeMap::new(),
+    };
+    let prov = root.join("meta/oxemix.json");
+    let video = std::fs::read_to_string(&prov)
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .and_then(|v| serde_json::from_value(v["video"].clone()).ok())
+        .unwrap_or_default();
     Ok(Assembled {
         episodes: info.total_episodes,
         frames: info.total_frames,
         quarantined,
+        filtered,
+        video,
         valid_action: acc.numeric.get(VALID_ACTION).cloned(),
     })
+}
+
+/// How many episodes a filtered list holds, per reason.
+pub(crate) fn filtered_counts(text: &str) -> BTreeMap<String, u64> {
+    let mut out = BTreeMap::new();
+    for l in text.lines().filter(|l| !l.trim().is_empty()) {
+        let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
+        let reason = v["reason"].as_str().unwrap_or("unknown").to_string();
+        *out.entry(reason).or_default() += 1;
+    }
+    out
+}
+
+/// Writes a dataset's filtered list (nothing when no episode was filtered).
+pub(crate) fn write_filtered_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
+    if lines.is_empty() {
+        return Ok(());
+    }
+    let mut text = String::new();
+    for l in lines {
+        text.push_str(&l.to_string());
+        text.push('\n');
+    }
+    write_atomic(&root.join(FILTERED_PATH), text.as_bytes())?;
+    Ok(())
 }
 
 /// How many episodes a quarantine list covers: one per line, or `through - episode` for a line
@@ -406,6 +470,7 @@ pub(crate) struct CorpusHead {
     pub alpha: f64,
     pub method: GlobalQuantiles,
     pub rotation: crate::manifest::RotationDifference,
+    pub filters: crate::manifest::filter::EpisodeFilters,
 }
 
 /// The corpus manifest (`oxemix.json`).
@@ -443,6 +508,8 @@ pub(crate) fn corpus_manifest(
                 "episodes": a.episodes,
                 "frames": a.frames,
                 "quarantined": a.quarantined,
+                "filtered": a.filtered,
+                "video": a.video,
                 "fps": r.fps,
                 "hours": hours,
                 "probability": p,
@@ -456,6 +523,7 @@ pub(crate) fn corpus_manifest(
         "manifest": head.manifest,
         "manifest_hash": head.manifest_hash,
         "rotation_difference": head.rotation,
+        "filters": head.filters,
         "sampling": {"alpha": head.alpha, "rule": "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length"},
         "datasets": list,
         "totals": {"episodes": total_episodes, "frames": total_frames, "hours": total_hours},
@@ -531,6 +599,8 @@ pub(crate) fn dataset_summaries(
             episodes: a.episodes,
             frames: a.frames,
             quarantined: a.quarantined,
+            filtered: a.filtered.clone(),
+            video: a.video,
             fps: r.fps,
             hours: a.frames as f64 / r.fps.as_f64() / 3600.0,
         })

@@ -16,24 +16,31 @@ use std::time::Instant;
 use indicatif::{MultiProgress, ProgressBar};
 use ingest::rlds::tfrecord::TfRecordReader;
 use ingest::rlds::RldsDataset;
-use lerobot::writer::{encode_cameras, write_atomic, CameraStats, EncodedCamera};
+use lerobot::writer::{
+    copy_or_encode_cameras, encode_cameras, write_atomic, CameraStats, PreparedCamera,
+};
 use lerobot::{Episode, LeRobotDataset, Values};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
 use super::build::BuildOptions;
 use super::{files_io, io_err, BuildError, Shard};
-use crate::manifest::mapping::{map_episode, map_rlds_episode};
+use crate::manifest::filter::{success_of, verdict, EpisodeFilters, FilterReason};
+use crate::manifest::mapping::map_episode;
 use crate::manifest::mixture::{Mixture, MixtureDataset};
-use crate::manifest::SourceKind;
+use crate::manifest::{SourceKind, SourceManifest};
 
 /// One source dataset, opened, with its share of episodes.
 pub(super) struct Source<'a> {
     pub entry: &'a MixtureDataset,
+    /// The entry's manifest fitted to this dataset (its camera names, `KEY[name]` indices).
+    pub manifest: SourceManifest,
     pub kind: SourceData,
     pub range: (u64, u64),
     /// The names of `observation.state`: the manifest's, else (LeRobot sources) the source's own.
     pub state_names: Option<Vec<String>>,
+    /// The episode filters of the mixture.
+    pub filters: EpisodeFilters,
 }
 
 pub(super) enum SourceData {
@@ -53,6 +60,8 @@ pub(super) enum SourceData {
         notes: Vec<String>,
         /// Frames per episode, as the episode metadata gives them.
         lengths: Vec<u64>,
+        /// The features its info.json declares.
+        features: Vec<lerobot::format::Feature>,
     },
     Mcap {
         /// The episodes in file-name order: a recording, and with episode markers the log-time
@@ -309,7 +318,7 @@ fn write_part(
     dir: &Path,
     episode: u64,
     ep: &Episode,
-    cameras: &[EncodedCamera],
+    cameras: &[PreparedCamera],
 ) -> Result<(), BuildError> {
     let mut bin = Vec::new();
     let mut numeric = serde_json::Map::new();
@@ -341,13 +350,23 @@ fn write_part(
         .map_err(|e| files_io(&data, e))?;
     let cams: Vec<Value> = cameras
         .iter()
-        .map(|c| {
+        .map(|p| {
+            let c = &p.camera;
             let counts = match &c.stats {
                 CameraStats::Counts(c) => c.to_json(),
                 CameraStats::Episode(_) => Value::Null,
             };
-            json!({"key": c.key, "frames": c.piece.frames, "codec": c.codec.stream_name(),
-                   "height": c.height, "width": c.width, "counts": counts})
+            let mut v = json!({"key": c.key, "frames": c.piece.frames,
+                "codec": c.codec.stream_name(), "height": c.height, "width": c.width,
+                "counts": counts});
+            match &p.reencoded {
+                // Copied: the packets stay in the source file until the dataset is assembled.
+                None => {
+                    v["source"] = json!({"path": c.piece.path, "from_frame": c.piece.from_frame})
+                }
+                Some(why) => v["reencoded"] = json!(why),
+            }
+            v
         })
         .collect();
     let part = json!({
@@ -355,6 +374,21 @@ fn write_part(
         "tasks": ep.tasks, "frame_tasks": ep.frame_tasks, "numeric": numeric,
         "strings": ep.strings, "cameras": cams,
     });
+    write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
+    Ok(())
+}
+
+/// Records that episode `episode` was left out by a filter: nothing of it is kept but why.
+fn write_filtered(
+    out: &Path,
+    dir: &Path,
+    episode: u64,
+    origin: &str,
+    reason: FilterReason,
+) -> Result<(), BuildError> {
+    lerobot::files::remove_dir_within(out, dir)?;
+    let part = json!({"episode": episode, "status": "filtered", "origin": origin,
+        "reason": reason.as_str()});
     write_atomic(&dir.join("part.json"), part.to_string().as_bytes())?;
     Ok(())
 }
@@ -383,8 +417,7 @@ pub(super) fn open_sources<'a>(
     let mut sources = Vec::new();
     let generation = GENERATION.fetch_add(1, Ordering::Relaxed);
     for entry in &mixture.datasets {
-        let mut state_names = entry.manifest.state_names.clone();
-        let (kind, total) = match entry.manifest.source {
+        let (kind, total, manifest) = match entry.manifest.source {
             SourceKind::Rlds => open_rlds(entry)?,
             SourceKind::Mcap => {
                 let recordings = crate::manifest::mcap_source::episode_files(&entry.data)
@@ -392,34 +425,33 @@ pub(super) fn open_sources<'a>(
                 let leaves =
                     crate::manifest::mcap_source::leaves_for(&recordings[0], &entry.manifest)
                         .map_err(BuildError::Plan)?;
-                entry
+                let manifest = entry
                     .manifest
-                    .check_against(&leaves)
+                    .fit(&leaves, &BTreeMap::new())
                     .map_err(|e| in_dataset(e, entry))?;
-                let files = crate::manifest::mcap_source::episodes_for(recordings, &entry.manifest)
+                let files = crate::manifest::mcap_source::episodes_for(recordings, &manifest)
                     .map_err(BuildError::Plan)?;
                 let total = files.len() as u64;
-                (SourceData::Mcap { files }, total)
+                (SourceData::Mcap { files }, total, manifest)
             }
             SourceKind::LeRobot => {
                 let ds = LeRobotDataset::open(&entry.data)?;
-                entry
+                let manifest = entry
                     .manifest
-                    .check_against(&crate::manifest::lerobot_source::leaves(&ds))
+                    .fit(
+                        &crate::manifest::lerobot_source::leaves(&ds),
+                        &crate::manifest::lerobot_source::column_names(&ds.features),
+                    )
                     .map_err(|e| in_dataset(e, entry))?;
-                if ds.fps() != entry.manifest.fps {
+                if ds.fps() != manifest.fps {
                     return Err(BuildError::Plan(format!(
                         "{}: the dataset runs at {} fps but {} says {} (give its mixture entry `fps = {}`)",
                         entry.data.display(),
                         ds.fps(),
                         entry.manifest_path.display(),
-                        entry.manifest.fps,
+                        manifest.fps,
                         ds.fps()
                     )));
-                }
-                if state_names.is_none() {
-                    state_names =
-                        crate::manifest::lerobot_source::state_names(&ds.features, &entry.manifest);
                 }
                 let total = ds.num_episodes() as u64;
                 for note in &ds.shape_notes {
@@ -435,15 +467,24 @@ pub(super) fn open_sources<'a>(
                         .file_name()
                         .map(|n| n.to_string_lossy().into_owned())
                         .unwrap_or_default(),
+                    features: ds.features.clone(),
                 };
-                (kind, total)
+                (kind, total, manifest)
             }
         };
+        let state_names = manifest.state_names.clone().or_else(|| match &kind {
+            SourceData::LeRobot { features, .. } => {
+                crate::manifest::lerobot_source::state_names(features, &manifest)
+            }
+            _ => None,
+        });
         sources.push(Source {
             entry,
+            manifest,
             kind,
             range: shard.range(total),
             state_names,
+            filters: mixture.filters.clone(),
         });
     }
     Ok(sources)
@@ -462,11 +503,11 @@ fn in_dataset(e: crate::manifest::ManifestError, entry: &MixtureDataset) -> Buil
     })
 }
 
-fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
+fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64, SourceManifest), BuildError> {
     let rlds = RldsDataset::open(&entry.data)?;
-    entry
+    let manifest = entry
         .manifest
-        .check_against(&rlds.leaves)
+        .fit(&rlds.leaves, &BTreeMap::new())
         .map_err(|e| in_dataset(e, entry))?;
     let split = rlds
         .info
@@ -518,13 +559,12 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64), BuildError> {
             )
         })?;
     }
-    let keys = entry
-        .manifest
+    let keys = manifest
         .key_refs()
         .into_iter()
         .map(|k| k.key.clone())
         .collect();
-    Ok((SourceData::Rlds { rlds, files, keys }, first))
+    Ok((SourceData::Rlds { rlds, files, keys }, first, manifest))
 }
 
 /// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
@@ -535,16 +575,35 @@ fn read_lerobot(
     s: usize,
     generation: u64,
     e: u64,
-) -> Result<Result<Episode, String>, BuildError> {
+) -> Result<Result<(Mapped, SourceVideos), String>, BuildError> {
     let read = LEROBOT_HANDLES.with(|cell| {
         let mut handles = cell.borrow_mut();
         handles.retain(|(g, _), _| *g == generation);
         if let std::collections::btree_map::Entry::Vacant(v) = handles.entry((generation, s)) {
             v.insert(LeRobotDataset::open(&src.entry.data)?);
         }
-        handles[&(generation, s)].read_episode(e as usize)
+        let ds = &handles[&(generation, s)];
+        let ep = ds.read_episode(e as usize)?;
+        // Where each output camera's frames are in the source's own video files.
+        let fps = ds.fps().as_f64();
+        let mut videos = SourceVideos::new();
+        if let Some(rec) = ds.episodes.get(e as usize) {
+            for (role, k) in &src.manifest.cameras {
+                if let Some(span) = rec.videos.get(&k.key) {
+                    videos.insert(
+                        format!("observation.images.{role}"),
+                        lerobot::writer::SourceVideo {
+                            path: span.path.clone(),
+                            from_frame: (span.from_timestamp * fps).round() as u64
+                                + src.manifest.drop_first as u64,
+                        },
+                    );
+                }
+            }
+        }
+        Ok::<_, lerobot::ReadError>((ep, videos))
     });
-    let read = match read {
+    let (read, videos) = match read {
         Ok(ep) => ep,
         Err(err) if err.is_resource() => {
             return Err(BuildError::Resource {
@@ -556,7 +615,28 @@ fn read_lerobot(
     };
     let (input, decoded) =
         crate::manifest::lerobot_source::mapper_input(read, &src.entry.data, e as usize);
-    Ok(map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason))
+    Ok(map_with_success(src, &input, &decoded).map(|m| (m, videos)))
+}
+
+/// Per output camera key, where its frames already are, encoded (LeRobot sources).
+type SourceVideos = BTreeMap<String, lerobot::writer::SourceVideo>;
+
+/// An episode mapped, with its success as its dataset records it (if it does).
+type Mapped = (Episode, Option<bool>);
+
+/// Maps `input` by the source's manifest and reads its success where the manifest says where
+/// the dataset records it.
+fn map_with_success(
+    src: &Source<'_>,
+    input: &ingest::rlds::RldsEpisode,
+    decoded: &BTreeMap<String, lerobot::ImageStream>,
+) -> Result<Mapped, String> {
+    let success = match &src.manifest.success {
+        Some(rule) => Some(success_of(rule, input)?),
+        None => None,
+    };
+    let ep = map_episode(&src.manifest, input, decoded).map_err(|err| err.reason)?;
+    Ok((ep, success))
 }
 
 /// The progress bars of a build: one per dataset and one for all.
@@ -650,31 +730,52 @@ pub(super) fn prepare_all(
         lerobot::files::remove_dir_within(out, &dir)?;
         lerobot::files::create_dir_durably(&dir)?;
         type Outcome = Result<u64, (String, String)>;
-        let finish =
-            |mapped: Result<Episode, String>, origin: String| -> Result<Outcome, BuildError> {
-                let ep = match mapped {
-                    Err(reason) => return Ok(Err((origin, reason))),
-                    Ok(ep) => ep,
-                };
-                if let Err(err) = ep.check() {
-                    return Ok(Err((origin, err.reason)));
-                }
-                match encode_cameras(&ep, &dir, src.entry.manifest.fps, &opts.writer.encoder) {
-                    // A full disk or no memory is not the episode's fault: stop, keep nothing.
-                    Err(error) if error.is_resource() => {
-                        let _ = lerobot::files::remove_dir_within(out, &dir);
-                        Err(BuildError::Resource {
-                            context: format!("{origin}: "),
-                            error: Box::new(BuildError::Write(error)),
-                        })
-                    }
-                    Err(err) => Ok(Err((origin, err.to_string()))),
-                    Ok(cameras) => {
-                        write_part(&dir, e, &ep, &cameras)?;
-                        Ok(Ok(ep.length as u64))
-                    }
-                }
+        let finish = |mapped: Result<Mapped, String>,
+                      origin: String,
+                      videos: Option<SourceVideos>|
+         -> Result<Outcome, BuildError> {
+            let (ep, success) = match mapped {
+                Err(reason) => return Ok(Err((origin, reason))),
+                Ok(m) => m,
             };
+            if let Some(reason) = verdict(&src.filters, success, &ep) {
+                write_filtered(out, &dir, e, &origin, reason)?;
+                return Ok(Ok(0));
+            }
+            if let Err(err) = ep.check() {
+                return Ok(Err((origin, err.reason)));
+            }
+            let fps = src.manifest.fps;
+            let encoder = &opts.writer.encoder;
+            let prepared = match videos {
+                Some(videos) if !opts.reencode => {
+                    copy_or_encode_cameras(&ep, &dir, fps, encoder, &videos)
+                }
+                _ => encode_cameras(&ep, &dir, fps, encoder).map(|cams| {
+                    cams.into_iter()
+                        .map(|camera| PreparedCamera {
+                            camera,
+                            reencoded: Some("encoded".into()),
+                        })
+                        .collect()
+                }),
+            };
+            match prepared {
+                // A full disk or no memory is not the episode's fault: stop, keep nothing.
+                Err(error) if error.is_resource() => {
+                    let _ = lerobot::files::remove_dir_within(out, &dir);
+                    Err(BuildError::Resource {
+                        context: format!("{origin}: "),
+                        error: Box::new(BuildError::Write(error)),
+                    })
+                }
+                Err(err) => Ok(Err((origin, err.to_string()))),
+                Ok(cameras) => {
+                    write_part(&dir, e, &ep, &cameras)?;
+                    Ok(Ok(ep.length as u64))
+                }
+            }
+        };
         let outcome: Outcome = match item {
             Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
             Work::MachineFailed { .. } => unreachable!("returned above"),
@@ -686,12 +787,10 @@ pub(super) fn prepare_all(
                 let mapped = crate::manifest::mcap_source::mapper_input(
                     episode,
                     e as usize,
-                    src.entry.manifest.fps,
-                    src.entry.manifest.clock.as_deref(),
+                    src.manifest.fps,
+                    src.manifest.clock.as_deref(),
                 )
-                .and_then(|(input, decoded)| {
-                    map_episode(&src.entry.manifest, &input, &decoded).map_err(|err| err.reason)
-                });
+                .and_then(|(input, decoded)| map_with_success(src, &input, &decoded));
                 // The MCAP reader passes OS errors on as text: one of the machine's stops here.
                 if let Err(reason) = &mapped {
                     if lerobot::files::errno_in_message(reason)
@@ -703,14 +802,17 @@ pub(super) fn prepare_all(
                         });
                     }
                 }
-                finish(mapped, episode.to_string())?
+                finish(mapped, episode.to_string(), None)?
             }
             Work::LeRobot { .. } => {
                 let SourceData::LeRobot { generation, .. } = &src.kind else {
                     unreachable!("LeRobot work comes from LeRobot sources")
                 };
                 let origin = format!("{} episode {e}", src.entry.data.display());
-                finish(read_lerobot(src, s, *generation, e)?, origin)?
+                match read_lerobot(src, s, *generation, e)? {
+                    Ok((mapped, videos)) => finish(Ok(mapped), origin, Some(videos))?,
+                    Err(reason) => finish(Err(reason), origin, None)?,
+                }
             }
             Work::Record {
                 file,
@@ -729,11 +831,9 @@ pub(super) fn prepare_all(
                 let mapped = rlds
                     .decode_record_only(&file, offset, index_in_file, &bytes, &|k| keys.contains(k))
                     .map_err(|err| err.to_string())
-                    .and_then(|rec| {
-                        map_rlds_episode(&src.entry.manifest, &rec).map_err(|err| err.to_string())
-                    });
+                    .and_then(|rec| map_with_success(src, &rec, &BTreeMap::new()));
                 drop(bytes);
-                finish(mapped, origin)?
+                finish(mapped, origin, None)?
             }
         };
         match outcome {

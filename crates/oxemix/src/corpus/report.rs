@@ -20,6 +20,8 @@ pub struct ReportRow {
     pub hours: f64,
     pub probability: f64,
     pub quarantined: u64,
+    /// Episodes the mixture's filters left out, per reason.
+    pub filtered: BTreeMap<String, u64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -55,6 +57,7 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
             hours: d["hours"].as_f64().ok_or_else(|| bad("hours"))?,
             probability: d["probability"].as_f64().unwrap_or(0.0),
             quarantined: d["quarantined"].as_u64().unwrap_or(0),
+            filtered: serde_json::from_value(d["filtered"].clone()).unwrap_or_default(),
             name: name.clone(),
             group: group.clone(),
         };
@@ -112,21 +115,46 @@ impl Report {
         );
         let _ = writeln!(
             s,
-            "| dataset | group | trajectories | frames | hours | sampling p | quarantined |"
+            "| dataset | group | trajectories | frames | hours | sampling p | quarantined | filtered |"
         );
-        let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|");
+        let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|");
         for d in &self.datasets {
+            let filtered: Vec<String> =
+                d.filtered.iter().map(|(r, n)| format!("{n} {r}")).collect();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {:.4} | {} |",
+                "| {} | {} | {} | {} | {} | {:.4} | {} | {} |",
                 d.name,
                 d.group,
                 d.episodes,
                 d.frames,
                 hours(d.hours),
                 d.probability,
-                d.quarantined
+                d.quarantined,
+                if filtered.is_empty() {
+                    "0".to_string()
+                } else {
+                    filtered.join(", ")
+                }
             );
+        }
+        let mut filtered: BTreeMap<&str, u64> = BTreeMap::new();
+        for d in &self.datasets {
+            for (r, n) in &d.filtered {
+                *filtered.entry(r.as_str()).or_default() += n;
+            }
+        }
+        if !filtered.is_empty() {
+            let _ = writeln!(s, "\n## Filtered\n");
+            let _ = writeln!(
+                s,
+                "The mixture's filters left out (each episode with its reason in the dataset's \
+                 `{}`):\n",
+                crate::corpus::FILTERED_PATH
+            );
+            for (r, n) in &filtered {
+                let _ = writeln!(s, "- {r}: {n} episode(s)");
+            }
         }
         let q: u64 = self.datasets.iter().map(|d| d.quarantined).sum();
         let _ = writeln!(s, "\n## Quarantine\n");

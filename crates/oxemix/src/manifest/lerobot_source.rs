@@ -68,6 +68,23 @@ pub fn leaves_of(features: &[Feature]) -> Vec<Leaf> {
     out
 }
 
+/// Each feature's column names, where info.json lists one string per value (`names` as a list;
+/// the `KEY[name]` references of a manifest are looked up here).
+pub fn column_names(features: &[Feature]) -> BTreeMap<String, Vec<String>> {
+    features
+        .iter()
+        .filter_map(|f| {
+            let names: Vec<String> = f
+                .names
+                .as_array()?
+                .iter()
+                .map(|n| n.as_str().map(String::from))
+                .collect::<Option<_>>()?;
+            Some((f.key.clone(), names))
+        })
+        .collect()
+}
+
 /// The names of a manifest's state as the source declares them, when the state is one whole
 /// feature whose `names` list has its width (RoboCOIN's `observation.state` is 16 to 118 wide
 /// depending on the robot, and not always the same for one robot's datasets, so its manifests

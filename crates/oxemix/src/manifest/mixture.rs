@@ -45,6 +45,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use toml::Spanned;
 
+use crate::manifest::filter::{EpisodeFilters, FILTER_NAMES};
 use crate::manifest::{line_of, ManifestError, SourceKind, SourceManifest};
 
 #[derive(Debug, Deserialize)]
@@ -61,6 +62,12 @@ struct MixtureSection {
     datasets: Option<Spanned<Vec<String>>>,
     #[serde(default)]
     groups: Option<Spanned<Vec<String>>>,
+    /// Episode filters of the default mixture: `success`, `instruction` (none by default).
+    #[serde(default)]
+    filters: Option<Spanned<Vec<String>>>,
+    /// Leave out episodes shorter than this many frames.
+    #[serde(default)]
+    min_length: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -116,6 +123,11 @@ struct NamedMixture {
     alpha: Option<Spanned<f64>>,
     #[serde(default)]
     description: Option<String>,
+    /// This mixture's episode filters (not inherited from `[mixture]`).
+    #[serde(default)]
+    filters: Option<Spanned<Vec<String>>>,
+    #[serde(default)]
+    min_length: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -170,6 +182,8 @@ pub struct MixtureFile {
     pub description: Option<String>,
     pub alpha: f64,
     pub entries: Vec<Entry>,
+    /// The `[mixture]` section's episode filters.
+    filters: EpisodeFilters,
     default: Option<Choice>,
     named: BTreeMap<String, Choice>,
 }
@@ -182,6 +196,7 @@ struct Choice {
     weights: BTreeMap<String, f64>,
     alpha: Option<f64>,
     description: Option<String>,
+    filters: EpisodeFilters,
 }
 
 /// The entries a mixture selects, with their manifests loaded and the mixture's weights.
@@ -191,6 +206,8 @@ pub struct Selection {
     pub name: String,
     pub description: Option<String>,
     pub alpha: f64,
+    /// The episode filters the mixture applies.
+    pub filters: EpisodeFilters,
     /// The selected entries, in file order.
     pub entries: Vec<SelectedEntry>,
     hasher: Sha256,
@@ -240,6 +257,8 @@ pub struct Mixture {
     pub name: String,
     pub description: Option<String>,
     pub alpha: f64,
+    /// The episode filters the build applies to every dataset.
+    pub filters: EpisodeFilters,
     pub datasets: Vec<MixtureDataset>,
     /// SHA-256 over the mixture file, the chosen mixture, every source manifest it uses and the
     /// name of every dataset it resolved to, in order (not their paths, which differ between
@@ -419,7 +438,8 @@ impl MixtureFile {
                       groups: &Option<Spanned<Vec<String>>>,
                       weights: Option<&Spanned<BTreeMap<String, f64>>>,
                       alpha: &Option<Spanned<f64>>,
-                      description: &Option<String>|
+                      description: &Option<String>,
+                      filters: EpisodeFilters|
          -> Result<Choice, ManifestError> {
             let ids = datasets
                 .as_ref()
@@ -462,7 +482,37 @@ impl MixtureFile {
                     .map_err(|(at, r)| fail(at, r))?
                     .map(|a| a.0),
                 description: description.clone(),
+                filters,
             })
+        };
+        let filters = |names: &Option<Spanned<Vec<String>>>,
+                       min_length: &Option<Spanned<i64>>|
+         -> Result<EpisodeFilters, ManifestError> {
+            let mut f = EpisodeFilters::default();
+            if let Some(n) = names {
+                for name in n.get_ref() {
+                    match name.as_str() {
+                        "success" => f.success = true,
+                        "instruction" => f.instruction = true,
+                        other => {
+                            return Err(fail(
+                                n.span().start,
+                                format!("unknown filter '{other}' (expected one of {FILTER_NAMES:?}, and `min_length = N`)"),
+                            ))
+                        }
+                    }
+                }
+            }
+            if let Some(m) = min_length {
+                if *m.get_ref() < 1 {
+                    return Err(fail(
+                        m.span().start,
+                        "min_length is a number of frames >= 1".into(),
+                    ));
+                }
+                f.min_length = Some(*m.get_ref() as u64);
+            }
+            Ok(f)
         };
         let m = &file.mixture;
         let declared = m.datasets.is_some() || m.groups.is_some();
@@ -479,6 +529,7 @@ impl MixtureFile {
                 None,
                 &None,
                 &m.description,
+                filters(&m.filters, &m.min_length)?,
             )?)
         } else {
             None
@@ -503,6 +554,7 @@ impl MixtureFile {
                 n.weights.as_ref(),
                 &n.alpha,
                 &n.description,
+                filters(&n.filters, &n.min_length)?,
             )?;
             if name == "default" {
                 if declared {
@@ -532,6 +584,7 @@ impl MixtureFile {
             description: m.description.clone(),
             alpha,
             entries,
+            filters: filters(&m.filters, &m.min_length)?,
             default,
             named,
         })
@@ -635,6 +688,7 @@ impl MixtureFile {
                 }
             }),
             alpha: choice.and_then(|c| c.alpha).unwrap_or(self.alpha),
+            filters: choice.map_or_else(|| self.filters.clone(), |c| c.filters.clone()),
             name,
             entries,
             hasher,
@@ -841,6 +895,7 @@ impl Selection {
             name: self.name,
             description: self.description,
             alpha: self.alpha,
+            filters: self.filters,
             datasets,
             hash: format!("sha256:{:x}", self.hasher.finalize()),
         })

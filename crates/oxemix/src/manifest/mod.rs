@@ -12,12 +12,14 @@
 //! Reads source files only, through `ingest` and `lerobot`; writes nothing; imports no other
 //! stage of this crate.
 
+pub mod filter;
 pub mod inspect;
 pub mod lerobot_source;
 pub mod mapping;
 pub mod mcap_source;
 pub mod mixture;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ingest::rlds::tfds::{Leaf, TfdsFeature};
@@ -150,12 +152,40 @@ struct ManifestFile {
     dataset: DatasetSection,
     language: Option<LanguageSection>,
     #[serde(default)]
-    cameras: std::collections::BTreeMap<String, Spanned<String>>,
+    cameras: std::collections::BTreeMap<String, Spanned<CameraKeys>>,
     #[serde(default)]
     state: StateSection,
     #[serde(default)]
     episode: EpisodeSection,
+    #[serde(default)]
+    filters: FiltersSection,
     arm: ArmsSection,
+}
+
+/// What the dataset records for the episode filters a mixture may apply.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct FiltersSection {
+    /// `{ key = "KEY" }` (a boolean or number, success where >= 0.5, a per-step one at the last
+    /// step) or `{ key = "KEY", contains = "TEXT" }` (a text value).
+    success: Option<Spanned<SuccessSection>>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SuccessSection {
+    key: String,
+    contains: Option<String>,
+}
+
+/// A camera role's feature, or the names it has in different releases of one dataset, tried in
+/// order (RoboCOIN's Hub datasets call the head camera `cam_high_rgb`, the RoboCOIN_SUB copies
+/// VLAFlow reads `cam_head_rgb`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+enum CameraKeys {
+    One(String),
+    FirstOf(Vec<String>),
 }
 
 /// The camera roles oxemix knows (SPEC section 3).
@@ -163,7 +193,7 @@ pub const CAMERA_ROLES: [&str; 5] = ["primary", "secondary", "wrist", "wrist_lef
 /// The gripper operations (OpenVLA's data_utils.py names).
 pub const GRIPPER_OPS: [&str; 4] = ["invert", "clip01", "binarize", "rel2abs"];
 
-/// A parsed key reference `KEY[a:b]`, `KEY[i]` or `KEY`.
+/// A parsed key reference `KEY[a:b]`, `KEY[i]`, `KEY[name]` or `KEY`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeyRef {
     pub key: String,
@@ -171,9 +201,24 @@ pub struct KeyRef {
     /// `None`: to the end of the value.
     pub end: Option<usize>,
     pub line: usize,
+    /// `KEY[name]`: the one value the source's own column names call `name` (LeRobot's
+    /// `names` in info.json), found when the manifest is fitted to a dataset
+    /// ([`SourceManifest::fit`]); until then `start`/`end` mean nothing.
+    pub name: Option<String>,
 }
 
 impl KeyRef {
+    /// The whole of `key`.
+    pub fn whole(key: &str) -> KeyRef {
+        KeyRef {
+            key: key.to_string(),
+            start: 0,
+            end: None,
+            line: 0,
+            name: None,
+        }
+    }
+
     pub fn width(&self, leaf_width: usize) -> usize {
         self.end.unwrap_or(leaf_width).saturating_sub(self.start)
     }
@@ -210,6 +255,19 @@ pub enum RotationDifference {
 
 impl Slots {
     pub fn key(&self) -> &KeyRef {
+        match self {
+            Slots::Direct(k)
+            | Slots::DeltaOf(k)
+            | Slots::RelativeRotationOf(k)
+            | Slots::RelativeRotationOfQuaternion(k, _)
+            | Slots::RpyOfQuaternion(k, _)
+            | Slots::EulerDifferenceOf(k)
+            | Slots::EulerDifferenceOfQuaternion(k, _)
+            | Slots::UnitVelocityOf(k, _) => k,
+        }
+    }
+
+    fn key_mut(&mut self) -> &mut KeyRef {
         match self {
             Slots::Direct(k)
             | Slots::DeltaOf(k)
@@ -267,6 +325,9 @@ pub struct SourceManifest {
     pub language_fallback: Vec<KeyRef>,
     /// (role, key) in role order.
     pub cameras: Vec<(String, KeyRef)>,
+    /// (role, other names of its feature, tried in order after the one in `cameras`); empty once
+    /// the manifest is fitted to a dataset.
+    pub camera_alternatives: Vec<(String, Vec<KeyRef>)>,
     pub state: Vec<KeyRef>,
     pub state_names: Option<Vec<String>>,
     pub drop_first: usize,
@@ -276,6 +337,8 @@ pub struct SourceManifest {
     pub marker: Option<String>,
     /// Index 0: left arm (slots 0..7), 1: right arm (slots 7..14).
     pub arms: [Option<Arm>; 2],
+    /// Where the dataset records each episode's success (`[filters] success`).
+    pub success: Option<filter::SuccessRule>,
 }
 
 pub(crate) fn line_of(text: &str, offset: usize) -> usize {
@@ -302,6 +365,7 @@ impl SourceManifest {
                 out.push(s.key());
             }
         }
+        out.extend(self.success.iter().map(|r| &r.key));
         out
     }
 
@@ -373,14 +437,40 @@ impl SourceManifest {
             }
         };
         let mut cameras = Vec::new();
-        for (role, key) in &file.cameras {
+        let mut camera_alternatives = Vec::new();
+        for (role, keys) in &file.cameras {
+            let l = line(&keys.span());
             if !CAMERA_ROLES.contains(&role.as_str()) {
                 return Err(err(
-                    line(&key.span()),
+                    l,
                     format!("unknown camera role '{role}' (expected one of {CAMERA_ROLES:?})"),
                 ));
             }
-            cameras.push((role.clone(), keyref(key)?));
+            let names = match keys.get_ref() {
+                CameraKeys::One(k) => vec![k.clone()],
+                CameraKeys::FirstOf(ks) => ks.clone(),
+            };
+            let mut refs = Vec::new();
+            for k in &names {
+                let r = parse_keyref(k, l).map_err(|r| err(l, r))?;
+                if r != (KeyRef {
+                    line: l,
+                    ..KeyRef::whole(&r.key)
+                }) {
+                    return Err(err(
+                        l,
+                        format!("camera '{role}': '{k}' is not a feature name"),
+                    ));
+                }
+                refs.push(r);
+            }
+            let Some(first) = (!refs.is_empty()).then(|| refs.remove(0)) else {
+                return Err(err(l, format!("camera '{role}' names no feature")));
+            };
+            cameras.push((role.clone(), first));
+            if !refs.is_empty() {
+                camera_alternatives.push((role.clone(), refs));
+            }
         }
         cameras.sort_by_key(|(r, _)| CAMERA_ROLES.iter().position(|x| x == r));
         let slots = |s: &Option<Spanned<SlotSource>>| -> Result<Option<Slots>, ManifestError> {
@@ -502,6 +592,7 @@ impl SourceManifest {
                 None => Vec::new(),
             },
             cameras,
+            camera_alternatives,
             state: file
                 .state
                 .keys
@@ -513,12 +604,19 @@ impl SourceManifest {
             clock: mcap_only(&file.episode.clock, "clock")?,
             marker: mcap_only(&file.episode.marker, "marker")?,
             arms,
+            success: match &file.filters.success {
+                Some(r) => {
+                    let l = line(&r.span());
+                    Some(filter::SuccessRule {
+                        key: parse_keyref(&r.get_ref().key, l).map_err(|e| err(l, e))?,
+                        contains: r.get_ref().contains.clone(),
+                    })
+                }
+                None => None,
+            },
         })
     }
 
-    /// Checks every key against a dataset's feature tree: it exists, is per step, has the width
-    /// its use needs (3 for translation and rotation, 1 for a gripper), cameras are images, the
-    /// state names match the state's width.
     /// This manifest with every rotation derived from consecutive poses expressed as `how` says.
     pub fn with_rotation_difference(mut self, how: RotationDifference) -> SourceManifest {
         if how == RotationDifference::EulerDifference {
@@ -535,7 +633,92 @@ impl SourceManifest {
         self
     }
 
+    /// This manifest as it reads one dataset: each camera role's first name the dataset has,
+    /// and each `KEY[name]` as the index `names` gives it (`names`: a feature's column names, as
+    /// LeRobot's info.json declares them; none for RLDS and MCAP), then checked against the
+    /// dataset's features ([`SourceManifest::check_against`]).
+    pub fn fit(
+        &self,
+        leaves: &[Leaf],
+        names: &BTreeMap<String, Vec<String>>,
+    ) -> Result<SourceManifest, ManifestError> {
+        let err = |line: usize, reason: String| ManifestError {
+            path: self.path.clone(),
+            line,
+            reason,
+        };
+        let mut m = self.clone();
+        for (role, others) in std::mem::take(&mut m.camera_alternatives) {
+            let Some(slot) = m.cameras.iter_mut().find(|(r, _)| *r == role) else {
+                continue;
+            };
+            let has = |k: &KeyRef| leaves.iter().any(|l| l.key == k.key);
+            if has(&slot.1) {
+                continue;
+            }
+            match others.iter().find(|k| has(k)) {
+                Some(k) => slot.1 = k.clone(),
+                None => {
+                    let tried: Vec<&str> = std::iter::once(&slot.1)
+                        .chain(&others)
+                        .map(|k| k.key.as_str())
+                        .collect();
+                    return Err(err(
+                        slot.1.line,
+                        format!("camera '{role}': the dataset has none of {tried:?}"),
+                    ));
+                }
+            }
+        }
+        let mut refs: Vec<&mut KeyRef> = m.state.iter_mut().collect();
+        refs.extend(m.language_fallback.iter_mut());
+        if let Some((k, _)) = m.language.as_mut() {
+            refs.push(k);
+        }
+        for arm in m.arms.iter_mut().flatten() {
+            for s in [&mut arm.translation, &mut arm.rotation, &mut arm.gripper]
+                .into_iter()
+                .flatten()
+            {
+                refs.push(s.key_mut());
+            }
+        }
+        for k in refs {
+            let Some(name) = k.name.clone() else { continue };
+            let Some(cols) = names.get(&k.key) else {
+                return Err(err(
+                    k.line,
+                    format!(
+                        "'{}[{name}]' picks a value by name, but the dataset declares no names for '{}'",
+                        k.key, k.key
+                    ),
+                ));
+            };
+            let Some(i) = cols.iter().position(|c| *c == name) else {
+                return Err(err(
+                    k.line,
+                    format!(
+                        "'{}' has no value named '{name}' (its names: {})",
+                        k.key,
+                        cols.join(", ")
+                    ),
+                ));
+            };
+            (k.start, k.end, k.name) = (i, Some(i + 1), None);
+        }
+        m.check_fitted(leaves)?;
+        Ok(m)
+    }
+
+    /// Checks every key against a dataset's feature tree (as [`SourceManifest::fit`] does, with
+    /// no column names known): it exists, is per step, has the width its use needs (3 for
+    /// translation and rotation, 1 for a gripper), cameras are images, the state names match the
+    /// state's width.
     pub fn check_against(&self, leaves: &[Leaf]) -> Result<(), ManifestError> {
+        self.fit(leaves, &BTreeMap::new()).map(|_| ())
+    }
+
+    fn check_fitted(&self, leaves: &[Leaf]) -> Result<(), ManifestError> {
         let err = |line: usize, reason: String| ManifestError {
             path: self.path.clone(),
             line,
@@ -626,6 +809,26 @@ impl SourceManifest {
                 ));
             }
         }
+        if let Some(rule) = &self.success {
+            let k = &rule.key;
+            let leaf = find(k)?;
+            let ok = match (&leaf.feature, &rule.contains) {
+                (TfdsFeature::Text, Some(_)) => true,
+                (TfdsFeature::Tensor { .. }, None) => width_of(k, leaf)? == 1,
+                _ => false,
+            };
+            if !ok {
+                return Err(err(
+                    k.line,
+                    format!(
+                        "success key '{}' is {}: it takes one boolean or number per episode or \
+                         step, or text with `contains`",
+                        k.key,
+                        leaf.describe()
+                    ),
+                ));
+            }
+        }
         for arm in self.arms.iter().flatten() {
             for (what, slots, need) in [
                 ("translation", &arm.translation, 3),
@@ -660,32 +863,38 @@ impl SourceManifest {
 fn parse_keyref(s: &str, line: usize) -> Result<KeyRef, String> {
     let Some(open) = s.find('[') else {
         return Ok(KeyRef {
-            key: s.to_string(),
-            start: 0,
-            end: None,
             line,
+            ..KeyRef::whole(s)
         });
     };
     let inner = s[open + 1..]
         .strip_suffix(']')
         .ok_or_else(|| format!("'{s}': a slice ends with ']'"))?;
+    let key = s[..open].to_string();
     let num = |x: &str| {
         x.trim()
             .parse::<usize>()
             .map_err(|_| format!("'{s}': '{x}' is not an index"))
     };
-    let (start, end) = match inner.split_once(':') {
-        Some((a, b)) => (num(a)?, Some(num(b)?)),
+    let named = |x: &str| {
+        !x.is_empty()
+            && !x.starts_with(|c: char| c.is_ascii_digit())
+            && x.chars().all(|c| c.is_alphanumeric() || "_.-".contains(c))
+    };
+    let (start, end, name) = match inner.split_once(':') {
+        Some((a, b)) => (num(a)?, Some(num(b)?), None),
+        None if named(inner.trim()) => (0, Some(1), Some(inner.trim().to_string())),
         None => {
             let i = num(inner)?;
-            (i, Some(i + 1))
+            (i, Some(i + 1), None)
         }
     };
     Ok(KeyRef {
-        key: s[..open].to_string(),
+        key,
         start,
         end,
         line,
+        name,
     })
 }
 
@@ -718,7 +927,8 @@ gripper_ops = ["binarize"]
                 key: "steps/action".into(),
                 start: 3,
                 end: Some(6),
-                line: 4
+                line: 4,
+                name: None,
             }
         );
         assert_eq!(parse_keyref("steps/action[6]", 1).unwrap().end, Some(7));
@@ -726,6 +936,93 @@ gripper_ops = ["binarize"]
         assert!(parse_keyref("steps/a[x:2]", 1)
             .unwrap_err()
             .contains("'x' is not an index"));
+    }
+
+    /// A camera named differently in two releases, and a gripper picked by its column name.
+    #[test]
+    fn fitting_picks_the_camera_name_a_dataset_has_and_indexes_columns_by_name() {
+        use ingest::rlds::tfds::{TensorEncoding, TfDtype};
+        let tensor = |key: &str, n: usize| Leaf {
+            key: key.into(),
+            per_step: true,
+            feature: TfdsFeature::Tensor {
+                shape: vec![Some(n)],
+                dtype: TfDtype::Float32,
+                encoding: TensorEncoding::None,
+            },
+        };
+        let image = |key: &str| Leaf {
+            key: key.into(),
+            per_step: true,
+            feature: TfdsFeature::Image {
+                shape: vec![Some(8), Some(8), Some(3)],
+                dtype: TfDtype::Uint8,
+                format: None,
+            },
+        };
+        let text = GOOD
+            .replace(
+                "primary = \"steps/observation/image\"",
+                "primary = [\"head\", \"high\"]",
+            )
+            .replace("steps/action[6]", "steps/action[right_gripper]");
+        let m = SourceManifest::parse(Path::new("m.toml"), &text).unwrap();
+        let cols = |names: &[&str]| {
+            BTreeMap::from([(
+                "steps/action".to_string(),
+                names.iter().map(|n| n.to_string()).collect::<Vec<_>>(),
+            )])
+        };
+        let names = cols(&[
+            "x",
+            "y",
+            "z",
+            "a",
+            "b",
+            "c",
+            "left_gripper",
+            "right_gripper",
+        ]);
+        let fitted = m
+            .fit(&[image("high"), tensor("steps/action", 8)], &names)
+            .unwrap();
+        assert_eq!(fitted.cameras[0].1.key, "high");
+        assert!(fitted.camera_alternatives.is_empty());
+        let g = fitted.arms[1]
+            .as_ref()
+            .unwrap()
+            .gripper
+            .as_ref()
+            .unwrap()
+            .key();
+        assert_eq!((g.start, g.end, g.name.as_deref()), (7, Some(8), None));
+        // The first name wins where both are there.
+        let both = m
+            .fit(
+                &[image("high"), image("head"), tensor("steps/action", 8)],
+                &names,
+            )
+            .unwrap();
+        assert_eq!(both.cameras[0].1.key, "head");
+        // Neither camera; a name the columns lack; no names at all (an RLDS dataset).
+        let e = m.fit(&[tensor("steps/action", 8)], &names).unwrap_err();
+        assert!(e.reason.contains("none of [\"head\", \"high\"]"), "{e}");
+        let e = m
+            .fit(&[image("head"), tensor("steps/action", 8)], &cols(&["x"]))
+            .unwrap_err();
+        assert!(e.reason.contains("no value named 'right_gripper'"), "{e}");
+        let e = m
+            .check_against(&[image("head"), tensor("steps/action", 8)])
+            .unwrap_err();
+        assert!(e.reason.contains("declares no names"), "{e}");
+        assert!(SourceManifest::parse(
+            Path::new("m.toml"),
+            &GOOD.replace(
+                "primary = \"steps/observation/image\"",
+                "primary = [\"a[0:2]\"]"
+            )
+        )
+        .is_err());
     }
 
     #[test]
@@ -764,7 +1061,8 @@ gripper_ops = ["binarize"]
                     key: "steps/action".into(),
                     start: 2,
                     end: Some(6),
-                    line: 14
+                    line: 14,
+                    name: None,
                 },
                 true
             ))

@@ -97,6 +97,7 @@ pub fn build_options(mixture: &Path, out: &Path) -> oxemix::corpus::build::Build
         alpha: None,
         global_quantiles: oxemix::corpus::GlobalQuantiles::Merged,
         rotation: oxemix::manifest::RotationDifference::Relative,
+        reencode: false,
         progress: false,
     }
 }
