@@ -291,6 +291,9 @@ fn encode_camera(
 pub struct SourceVideo {
     pub path: PathBuf,
     pub from_frame: u64,
+    /// The codec the source dataset declares for the camera (`video.codec`), which its episodes
+    /// keep whether copied or encoded; `None`: the stream's.
+    pub codec: Option<Codec>,
 }
 
 /// A camera's episode as [`copy_or_encode_cameras`] made it.
@@ -303,10 +306,11 @@ pub struct PreparedCamera {
 
 /// [`encode_cameras`] for an episode whose cameras are already encoded in `sources` (by key):
 /// a camera whose source frames can be copied as they are (AV1 or H.264 in yuv420p at `fps`,
-/// starting on a keyframe: [`video::Mp4Reader::copy_check`]) becomes a piece of the source file,
-/// its packets copied when the dataset is assembled and never re-encoded, its statistics counted
-/// from the decoded frames `ep` holds. The others are encoded into `dir`, in the source's codec
-/// where it is AV1 or H.264 (so one dataset's episodes share a codec), else as `encoder` says.
+/// starting on a keyframe: [`video::Mp4Reader::copy_check`]; in the codec the source declares)
+/// becomes a piece of the source file, its packets copied when the dataset is assembled and never
+/// re-encoded, its statistics counted from the decoded frames `ep` holds. The others are encoded
+/// into `dir`, in the source's declared codec where it is AV1 or H.264 (so one dataset's episodes
+/// share a codec), else as `encoder` says.
 pub fn copy_or_encode_cameras(
     ep: &Episode,
     dir: &Path,
@@ -336,7 +340,16 @@ pub fn copy_or_encode_cameras(
             )),
             other => other,
         };
-        let codec = info.codec.parse::<video::Codec>().ok();
+        let stream = info.codec.parse::<video::Codec>().ok();
+        let codec = src.codec.or(stream);
+        let why = match (why, stream, codec) {
+            (None, Some(s), Some(c)) if s != c => Some(format!(
+                "the stream is {}, the dataset declares {}",
+                s.stream_name(),
+                c.stream_name()
+            )),
+            (why, ..) => why,
+        };
         match (why, codec) {
             (None, Some(codec)) => out.push(PreparedCamera {
                 camera: EncodedCamera {
@@ -834,6 +847,28 @@ impl LeRobotWriter {
         let scratch = self.root.join(".oxemix-scratch");
         let cameras = encode_cameras(ep, &scratch, self.spec.fps, &self.options.encoder)?;
         let written = self.append_episode(ep, &cameras);
+        let _ = crate::files::remove_dir_within(&self.root, &scratch);
+        written
+    }
+
+    /// [`LeRobotWriter::write_episode`] for an episode whose cameras are already encoded in
+    /// `sources` (by camera key): each is copied where it can be ([`copy_or_encode_cameras`]),
+    /// else encoded. Returns also whether every camera was copied.
+    pub fn write_episode_from(
+        &mut self,
+        ep: &Episode,
+        sources: &BTreeMap<String, SourceVideo>,
+    ) -> Result<(EpisodeWritten, bool), WriteError> {
+        let scratch = self.root.join(".oxemix-scratch");
+        let written =
+            copy_or_encode_cameras(ep, &scratch, self.spec.fps, &self.options.encoder, sources)
+                .and_then(|prepared| {
+                    let copied =
+                        !prepared.is_empty() && prepared.iter().all(|p| p.reencoded.is_none());
+                    let cameras: Vec<EncodedCamera> =
+                        prepared.into_iter().map(|p| p.camera).collect();
+                    self.append_episode(ep, &cameras).map(|w| (w, copied))
+                });
         let _ = crate::files::remove_dir_within(&self.root, &scratch);
         written
     }

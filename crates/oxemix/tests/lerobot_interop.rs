@@ -259,6 +259,7 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
             &out,
             WriterOptions::default(),
             None,
+            false,
             |_, _| {},
         )
         .unwrap();

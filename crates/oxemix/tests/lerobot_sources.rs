@@ -1228,6 +1228,37 @@ fn lerobot_sources_video_is_copied_packet_for_packet() {
         assert!(report.problems.is_empty(), "{:?}", report.problems);
         roots.push(out.join(name));
 
+        // `oxemix convert` takes the same path: every episode copied, the packets the source's.
+        let converted = dir.path().join(format!("convert-{name}"));
+        let c = oxemix::corpus::convert::convert(
+            Path::new(prov["source"]["path"].as_str().unwrap()),
+            &converted,
+            lerobot::writer::WriterOptions::default(),
+            None,
+            false,
+            |_, _| {},
+        )
+        .unwrap();
+        assert_eq!((c.video.copied, c.video.encoded), (c.episodes, 0), "{name}");
+        let conv = LeRobotDataset::open(&converted).unwrap();
+        for (i, rec) in conv.episodes.iter().enumerate() {
+            for (key, span) in &rec.videos {
+                let s = &source.episodes[i].videos[key];
+                let at = |t: f64| (t * fps.as_f64()).round() as u64;
+                assert!(
+                    video::packets_of(&span.path, fps, at(span.from_timestamp), rec.length)
+                        .unwrap()
+                        == video::packets_of(&s.path, fps, at(s.from_timestamp), rec.length)
+                            .unwrap(),
+                    "convert {name} {key} episode {i}"
+                );
+            }
+        }
+        // (The lerobot check reads action chunks; OXE-AugE has no action column.)
+        if conv.features.iter().any(|f| f.key == "action") {
+            roots.push(converted);
+        }
+
         // --reencode: every episode encoded by oxemix's encoder.
         let again = dir.path().join(format!("reencode-{name}"));
         let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
@@ -1240,6 +1271,11 @@ fn lerobot_sources_video_is_copied_packet_for_packet() {
         assert_eq!((d.video.copied, d.video.encoded), (0, d.episodes), "{name}");
     }
     // The copied datasets load in lerobot 0.6.1, every item.
+    assert_lerobot_loads(dir.path(), &roots);
+}
+
+/// lerobot 0.6.1 loads every dataset of `roots`, every item (tests/python/check_lerobot_load.py).
+fn assert_lerobot_loads(dir: &Path, roots: &[PathBuf]) {
     if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") {
         return;
     }
@@ -1247,9 +1283,9 @@ fn lerobot_sources_video_is_copied_packet_for_packet() {
         .expect("OXEMIX_PYTHON (scripts/test sets it), or OXEMIX_SKIP_PYTHON=1");
     let out = std::process::Command::new(&py)
         .arg(repo().join("tests/python/check_lerobot_load.py"))
-        .args(&roots)
+        .args(roots)
         .env("HF_HUB_OFFLINE", "1")
-        .env("HF_HOME", dir.path().join("hf"))
+        .env("HF_HOME", dir.join("hf"))
         .output()
         .unwrap();
     let text = format!(
@@ -1259,4 +1295,115 @@ fn lerobot_sources_video_is_copied_packet_for_packet() {
     );
     assert!(out.status.success(), "lerobot check failed:\n{text}");
     assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
+}
+
+/// Re-encodes episode `episode`'s video of every camera of the v2.1 dataset `data` with the
+/// ffmpeg command into H.264 with the extra `args`.
+fn transcode_to_h264(data: &Path, episode: usize, args: &[&str]) {
+    let videos = data.join("videos/chunk-000");
+    for cam in std::fs::read_dir(&videos).unwrap() {
+        let mp4 = cam
+            .unwrap()
+            .path()
+            .join(format!("episode_{episode:06}.mp4"));
+        let h264 = mp4.with_extension("h264.mp4");
+        let out = std::process::Command::new("ffmpeg")
+            .args(["-loglevel", "error", "-y", "-i"])
+            .arg(&mp4)
+            .args([
+                "-c:v", "libx264", "-pix_fmt", "yuv420p", "-g", "2", "-bf", "0",
+            ])
+            .args(args)
+            .arg(&h264)
+            .output()
+            .expect("the ffmpeg command (scripts/setup-system installs it)");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::fs::rename(&h264, &mp4).unwrap();
+    }
+}
+
+/// Builds the RoboCOIN-shaped `data`; returns the dataset's root and its video files per camera
+/// and episode, after checking that the episodes listed in `copied` hold the source's packets.
+fn build_and_compare(dir: &Path, data: &Path, copied: &[usize]) -> (PathBuf, Vec<Vec<PathBuf>>) {
+    std::fs::create_dir_all(dir).unwrap();
+    let mixture = one_dataset_mixture(dir, "robocoin_cobot_magic.toml", data);
+    let out = dir.join("corpus");
+    let summary = build(&mixture, None, &out, true);
+    let d = &summary.datasets[0];
+    assert_eq!(
+        (d.episodes, d.video.copied, d.video.encoded),
+        (3, copied.len() as u64, 3 - copied.len() as u64)
+    );
+    let root = out.join("robocoin_cobot_magic");
+    let built = LeRobotDataset::open(&root).unwrap();
+    let source = LeRobotDataset::open(data).unwrap();
+    let prov: Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/oxemix.json")).unwrap())
+            .unwrap();
+    let fps = built.fps();
+    let mut files = Vec::new();
+    for f in built.features.iter().filter(|f| f.is_video()) {
+        assert_eq!(
+            built.info.features[&f.key]["info"]["video.codec"],
+            source.info.features[prov["cameras"][&f.key].as_str().unwrap()]["info"]["video.codec"]
+        );
+        files.push(
+            built
+                .episodes
+                .iter()
+                .map(|r| r.videos[&f.key].path.clone())
+                .collect(),
+        );
+        for &i in copied {
+            let span = &built.episodes[i].videos[&f.key];
+            let from = (span.from_timestamp * fps.as_f64()).round() as u64;
+            let n = built.episodes[i].length;
+            let ours = video::packets_of(&span.path, fps, from, n).unwrap();
+            let src_key = prov["cameras"][&f.key].as_str().unwrap();
+            let s = &source.episodes[i].videos[src_key];
+            let theirs = video::packets_of(&s.path, fps, 0, n).unwrap();
+            assert!(ours == theirs, "{} episode {i}", f.key);
+        }
+    }
+    assert!(lerobot::validate::validate(&root).problems.is_empty());
+    assert_lerobot_loads(dir, std::slice::from_ref(&root));
+    (root, files)
+}
+
+/// An episode whose video is not in the codec its dataset declares (episode 1 re-encoded to
+/// H.264 by the ffmpeg command, in an AV1 dataset) is encoded in the dataset's codec, the others
+/// copied byte for byte. In an H.264 dataset whose episode 1 has other codec parameters (another
+/// profile), every episode is copied and that one's packets start a new video file, as do the
+/// next episode's. lerobot 0.6.1 loads both.
+#[test]
+fn an_episode_that_cannot_be_copied_as_declared_is_encoded_and_other_streams_start_a_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("av1");
+    copy_dir(&repo().join("tests/fixtures/robocoin_like"), &data);
+    transcode_to_h264(&data, 1, &[]);
+    build_and_compare(&dir.path().join("a"), &data, &[0, 2]);
+
+    let data = dir.path().join("h264");
+    copy_dir(&repo().join("tests/fixtures/robocoin_like"), &data);
+    for e in [0, 2] {
+        transcode_to_h264(&data, e, &["-profile:v", "high"]);
+    }
+    transcode_to_h264(&data, 1, &["-profile:v", "baseline"]);
+    let info_path = data.join("meta/info.json");
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    for (_, f) in info["features"].as_object_mut().unwrap() {
+        if f["dtype"] == "video" {
+            f["info"]["video.codec"] = "h264".into();
+        }
+    }
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let (_, files) = build_and_compare(&dir.path().join("b"), &data, &[0, 1, 2]);
+    for cam in &files {
+        assert!(cam[0] != cam[1] && cam[1] != cam[2], "{cam:?}");
+    }
 }

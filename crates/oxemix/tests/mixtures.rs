@@ -287,12 +287,13 @@ impl DataRoot {
         ] {
             copy_dir(&fx.join(fixture), &root.join(at));
         }
+        // OXE-AugE datasets rendered onto every robot (lerobot 0.6.1 wrote the fixture).
         for d in [
             "toto_augmented",
             "bridge_augmented",
             "language_table_blocktoblock_augmented",
         ] {
-            copy_dir(&fx.join("auge_like"), &root.join("OXE_AugE").join(d));
+            copy_dir(&fx.join("auge_all_robots"), &root.join("OXE_AugE").join(d));
         }
         // Beside them: a directory that does not match and a file that would.
         std::fs::create_dir_all(root.join("OXE_AugE/toto_original")).unwrap();
@@ -394,6 +395,56 @@ fn the_mixtures_resolve_to_the_datasets_vlaflows_registry_would_list() {
     assert_eq!(m.datasets[0].embodiment, "oxe_auge_widowx");
     assert_eq!(m.datasets[0].manifest.name, "oxe_auge_widowx");
 
+    // Planned and built: every (dataset, robot) of the AugE listing, each robot's translation
+    // from its own rendering's poses (values from the generator's record).
+    let plan = oxemix::corpus::plan::plan(
+        &oxemix_toml(),
+        Some("oxe_auge"),
+        Some(root.path()),
+        oxemix::corpus::Shard::WHOLE,
+        None,
+        false,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let planned: Vec<&str> = plan.datasets.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(planned, want);
+    let work = tempfile::tempdir().unwrap();
+    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        select: Some("oxe_auge".into()),
+        data_root: Some(root.path().to_path_buf()),
+        strict: true,
+        ..common::build_options(&oxemix_toml(), &work.path().join("corpus"))
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
+    let expected: Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("tests/fixtures/auge_all_robots.expected.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    let rec = &expected["episodes"][0];
+    let n = rec["length"].as_u64().unwrap() as usize;
+    for (d, p) in summary.datasets.iter().zip(&plan.datasets) {
+        assert_eq!((d.episodes, d.frames), (p.episodes, p.frames.unwrap()));
+        assert_eq!(d.video.copied, d.episodes, "{}", d.name);
+        let robot = d.name.split("__").nth(1).unwrap();
+        let column = if robot == "widowx" { "widowX" } else { robot };
+        let pose: Vec<Vec<f64>> =
+            serde_json::from_value(rec["robots"][column]["ee_pose"].clone()).unwrap();
+        let ds = lerobot::LeRobotDataset::open(&work.path().join("corpus").join(&d.name)).unwrap();
+        let ep = ds.read_episode(0).unwrap();
+        let a = &ep.numeric["action"];
+        for t in 0..n - 1 {
+            for k in 0..3 {
+                let want = pose[t + 1][k] - pose[t][k];
+                assert!(
+                    (a.values.get_f64(t * 14 + 7 + k) - want).abs() < 1e-6,
+                    "{} t {t} axis {k}",
+                    d.name
+                );
+            }
+        }
+    }
+
     // The default mixture resolves too (its RLDS entries are checked when opened, not here).
     let m = Mixture::load(&oxemix_toml(), None, Some(root.path())).unwrap();
     assert_eq!(m.datasets.len(), 24 + 16 + 4);
@@ -441,8 +492,11 @@ fn a_pattern_that_matches_nothing_or_a_non_dataset_stops_before_any_work() {
     );
 
     // A matched dataset lacking a robot's columns: the plan stops naming the manifest's line and
-    // the dataset (the fixture renders UR5e and xArm7 only, so WidowX, the first robot, fails).
+    // the dataset (this one renders UR5e and xArm7 only, so WidowX, the first robot, fails).
     let root = DataRoot::new();
+    let bridge = root.path().join("OXE_AugE/bridge_augmented");
+    std::fs::remove_dir_all(&bridge).unwrap();
+    copy_dir(&repo().join("tests/fixtures/auge_like"), &bridge);
     let err = oxemix::corpus::plan::plan(
         &oxemix_toml(),
         Some("oxe_auge"),

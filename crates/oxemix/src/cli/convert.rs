@@ -28,6 +28,10 @@ pub(crate) struct ConvertArgs {
     /// Convert only the first N episodes.
     #[arg(long)]
     episodes: Option<usize>,
+    /// Re-encode every camera of a LeRobot source (by default AV1 or H.264 video starting on a
+    /// keyframe is copied packet for packet, whatever --codec says).
+    #[arg(long)]
+    reencode: bool,
     #[command(flatten)]
     encoding: Encoding,
     /// Print the summary as JSON.
@@ -45,6 +49,7 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             episodes,
             encoding,
             json,
+            ..
         } if source.join("features.json").is_file() => {
             let manifest = manifest.context("an RLDS source needs --manifest (see manifests/)")?;
             let summary = oxemix::corpus::convert::convert_rlds(
@@ -81,6 +86,7 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             source,
             out,
             episodes,
+            reencode,
             encoding,
             json,
             ..
@@ -102,6 +108,7 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 &out,
                 encoding.options(),
                 episodes,
+                reencode,
                 |done, f| {
                     frames += f;
                     bar.set_position(done as u64);
@@ -117,11 +124,13 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
                 println!(
-                    "converted {} ({}) -> {}: {} episodes, {} frames in {:.1} s ({:.0} frames/s)",
+                    "converted {} ({}) -> {}: {} episodes ({} with their video copied, {} encoded), {} frames in {:.1} s ({:.0} frames/s)",
                     summary.source,
                     summary.source_version,
                     summary.output,
                     summary.episodes,
+                    summary.video.copied,
+                    summary.video.encoded,
                     summary.frames,
                     summary.seconds,
                     summary.frames_per_second

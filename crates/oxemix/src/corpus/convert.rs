@@ -1,5 +1,6 @@
-//! `oxemix convert`: any LeRobot v2.1 or v3.0 dataset to a fresh LeRobot v3.0 dataset, re-encoded
-//! with oxemix's writer (cameras as AV1 or H.264 video, lerobot's statistics recomputed).
+//! `oxemix convert`: any LeRobot v2.1 or v3.0 dataset to a fresh LeRobot v3.0 dataset, written by
+//! oxemix's writer (lerobot's statistics recomputed): AV1 or H.264 video copied packet for packet
+//! where it can be, as `oxemix build` does, other cameras encoded.
 //!
 //! This is the LeRobot-to-LeRobot path of the pipeline on its own: v2.1 datasets (RoboCOIN,
 //! older hub datasets) come out loadable by lerobot 0.6, and `image` features come out as video.
@@ -29,8 +30,41 @@ pub struct ConvertSummary {
     pub output: String,
     pub episodes: u64,
     pub frames: u64,
+    /// Episodes whose video was copied from the source, and encoded.
+    pub video: super::VideoCounts,
     pub seconds: f64,
     pub frames_per_second: f64,
+}
+
+/// Where episode `i`'s cameras are in `ds`'s own video files, with the codecs `ds` declares.
+fn source_videos(
+    ds: &LeRobotDataset,
+    i: usize,
+) -> std::collections::BTreeMap<String, lerobot::writer::SourceVideo> {
+    let fps = ds.fps().as_f64();
+    let Some(rec) = ds.episodes.get(i) else {
+        return Default::default();
+    };
+    rec.videos
+        .iter()
+        .map(|(key, span)| {
+            let codec = ds
+                .features
+                .iter()
+                .find(|f| &f.key == key)
+                .and_then(|f| f.info.as_ref())
+                .and_then(|info| info["video.codec"].as_str())
+                .and_then(|c| c.parse().ok());
+            (
+                key.clone(),
+                lerobot::writer::SourceVideo {
+                    path: span.path.clone(),
+                    from_frame: (span.from_timestamp * fps).round() as u64,
+                    codec,
+                },
+            )
+        })
+        .collect()
 }
 
 /// The output spec for a source dataset: its features as declared (names kept), cameras as
@@ -65,12 +99,13 @@ pub fn spec_for(src: &LeRobotDataset, first: &lerobot::Episode) -> DatasetSpec {
 }
 
 /// Converts `src` into a new dataset at `out`; `on_episode` is called after each episode with
-/// (episodes done, frames in the episode).
+/// (episodes done, frames in the episode). With `reencode` every camera is encoded, none copied.
 pub fn convert(
     src: &Path,
     out: &Path,
     options: WriterOptions,
     max_episodes: Option<usize>,
+    reencode: bool,
     mut on_episode: impl FnMut(usize, u64),
 ) -> Result<ConvertSummary, ConvertError> {
     let start = Instant::now();
@@ -87,15 +122,35 @@ pub fn convert(
     let first = ds.read_episode(0)?;
     let mut writer = LeRobotWriter::create(out, spec_for(&ds, &first), options)?;
     let mut frames = 0;
-    let w = writer.write_episode(&first)?;
-    frames += w.frames;
-    on_episode(1, w.frames);
+    let mut video = super::VideoCounts::default();
+    let mut write = |writer: &mut LeRobotWriter, i: usize, ep: &lerobot::Episode| {
+        let (w, copied) = if reencode {
+            (writer.write_episode(ep)?, false)
+        } else {
+            writer.write_episode_from(ep, &source_videos(&ds, i))?
+        };
+        if copied {
+            video.copied += 1;
+        } else {
+            video.encoded += 1;
+        }
+        frames += w.frames;
+        on_episode(i + 1, w.frames);
+        Ok::<_, ConvertError>(())
+    };
+    write(&mut writer, 0, &first)?;
     drop(first);
     for i in 1..n {
         let ep = ds.read_episode(i)?;
-        let w = writer.write_episode(&ep)?;
-        frames += w.frames;
-        on_episode(i + 1, w.frames);
+        write(&mut writer, i, &ep)?;
+    }
+    // Copied cameras keep the source's declared encoder settings.
+    if video.copied > 0 {
+        for f in ds.features.iter().filter(|f| f.is_video()) {
+            if let Some(info) = &f.info {
+                writer.set_video_encoding(&f.key, info);
+            }
+        }
     }
     writer.finish()?;
     let seconds = start.elapsed().as_secs_f64();
@@ -105,6 +160,7 @@ pub fn convert(
         output: out.display().to_string(),
         episodes: n as u64,
         frames,
+        video,
         seconds,
         frames_per_second: frames as f64 / seconds.max(1e-9),
     })

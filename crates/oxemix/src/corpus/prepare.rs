@@ -590,12 +590,20 @@ fn read_lerobot(
         if let Some(rec) = ds.episodes.get(e as usize) {
             for (role, k) in &src.manifest.cameras {
                 if let Some(span) = rec.videos.get(&k.key) {
+                    let declared = ds
+                        .features
+                        .iter()
+                        .find(|f| f.key == k.key)
+                        .and_then(|f| f.info.as_ref())
+                        .and_then(|i| i["video.codec"].as_str())
+                        .and_then(|c| c.parse().ok());
                     videos.insert(
                         format!("observation.images.{role}"),
                         lerobot::writer::SourceVideo {
                             path: span.path.clone(),
                             from_frame: (span.from_timestamp * fps).round() as u64
                                 + src.manifest.drop_first as u64,
+                            codec: declared,
                         },
                     );
                 }
