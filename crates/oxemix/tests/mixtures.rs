@@ -8,7 +8,7 @@
 //! with copies of the fixtures the real writers made (tensorflow-datasets for RLDS, lerobot
 //! 0.6.1 for the AugE-shaped v3.0 dataset, RoboCOIN's lerobot-0.3.x layout for v2.1).
 
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
 mod common;
 
