@@ -266,6 +266,7 @@ fn encode_camera(
     drop(crate::files::create_partial(&partial)?);
     let mut mp4 = Mp4Writer::create(&partial, cam.width, cam.height, fps, encoder)?;
     let codec = mp4.codec();
+    let (width, height) = mp4.size();
     for i in 0..ep.length {
         mp4.push_rgb(cam.frame(i))?;
     }
@@ -279,8 +280,8 @@ fn encode_camera(
             frames,
         },
         codec,
-        height: cam.height,
-        width: cam.width,
+        height,
+        width,
         stats: CameraStats::Counts(Box::new(ChannelCounts::of(&cam.pixels, ep.length))),
     })
 }

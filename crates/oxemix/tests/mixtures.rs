@@ -287,6 +287,10 @@ impl DataRoot {
         ] {
             copy_dir(&fx.join(fixture), &root.join(at));
         }
+        // The other 21 OXE datasets, each in its recorded feature structure, written by TFDS
+        // (tests/fixtures/rlds/generate_oxe_root.py), under the names and versions oxemix.toml
+        // reads.
+        copy_dir(&fx.join("rlds/oxe_root"), root);
         // OXE-AugE datasets rendered onto every robot (lerobot 0.6.1 wrote the fixture).
         for d in [
             "toto_augmented",
@@ -455,6 +459,65 @@ fn the_mixtures_resolve_to_the_datasets_vlaflows_registry_would_list() {
         Mixture::load(&oxemix_toml(), Some(sub), Some(bare.path()))
             .unwrap_or_else(|e| panic!("{sub}: {e}"));
     }
+}
+
+/// `oxe_mix_full` over a data root holding every source it names: the plan opens every dataset
+/// and checks its manifest against the features TFDS, lerobot 0.3.3 and lerobot 0.6.1 wrote, and
+/// lists exactly what VLAFlow's registry would, in its order; `oxe_original` then builds, every
+/// dataset with the frames the counted plan gave it.
+#[test]
+fn the_whole_mixture_plans_over_a_data_root_of_every_source() {
+    let root = DataRoot::new();
+    let plan = |select: Option<&str>, count: bool| {
+        oxemix::corpus::plan::plan(
+            &oxemix_toml(),
+            select,
+            Some(root.path()),
+            oxemix::corpus::Shard::WHOLE,
+            None,
+            count,
+        )
+        .unwrap_or_else(|e| panic!("{e}"))
+    };
+    let full = plan(None, false);
+    let mut want: Vec<String> = OXE_NO_LANG.iter().map(|(_, n, _)| n.to_string()).collect();
+    for d in root.listing("OXE_AugE", |n| {
+        n.ends_with("_augmented") && !n.starts_with("language_table_")
+    }) {
+        want.extend(AUGE_ROBOTS.iter().map(|r| format!("{d}__{r}")));
+    }
+    want.extend(root.listing("RoboCOIN_SUB", |n| {
+        n.starts_with("Agilex_Cobot_Magic") && !n.contains("Agilex_Cobot_Magic_storage_towel")
+    }));
+    want.extend(root.listing("RoboCOIN_SUB", |n| n.starts_with("Galaxea_R1_Lite")));
+    want.extend(root.listing("RoboCOIN_SUB", |n| n.starts_with("Agilex_Split_Aloha")));
+    let listed: Vec<&str> = full.datasets.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(listed, want);
+    assert_eq!(want.len(), 24 + 2 * 8 + 4);
+    let groups: Vec<&str> = full.groups.iter().map(|g| g.group.as_str()).collect();
+    assert_eq!(groups, ["OpenX", "OpenX-Augmented", "RoboCOIN"]);
+
+    let counted = plan(Some("oxe_original"), true);
+    let work = tempfile::tempdir().unwrap();
+    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        select: Some("oxe_original".into()),
+        data_root: Some(root.path().to_path_buf()),
+        strict: true,
+        ..common::build_options(&oxemix_toml(), &work.path().join("corpus"))
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
+    let built: Vec<(String, u64, u64)> = summary
+        .datasets
+        .iter()
+        .map(|d| (d.name.clone(), d.episodes, d.frames))
+        .collect();
+    let planned: Vec<(String, u64, u64)> = counted
+        .datasets
+        .iter()
+        .map(|d| (d.name.clone(), d.episodes, d.frames.unwrap()))
+        .collect();
+    assert_eq!(built, planned);
+    assert!(built.iter().all(|(_, e, _)| *e >= 1), "{built:?}");
 }
 
 /// The line of `oxemix.toml` holding `needle`.

@@ -196,12 +196,23 @@ pub struct Mp4Writer {
     yuv: ffmpeg::frame::Video,
     enc_time_base: ffmpeg::Rational,
     stream_time_base: ffmpeg::Rational,
+    /// The frames' size as given to [`Mp4Writer::push_rgb`].
     width: u32,
     height: u32,
+    /// The stream's: the frames' rounded up to even sides ([`encoded_size`]).
+    enc_width: u32,
+    enc_height: u32,
     frames: u64,
     codec: Codec,
     flushed: bool,
     encoded_bytes: u64,
+}
+
+/// The size frames of `width` x `height` are encoded at: yuv420p needs even sides (SVT-AV1 and
+/// x264 refuse odd ones, and OXE has odd cameras: bc_z's 171x213), so an odd side gets one more
+/// pixel, a copy of its last row or column.
+pub fn encoded_size(width: u32, height: u32) -> (u32, u32) {
+    (width + width % 2, height + height % 2)
 }
 
 /// Ends an encoder whose output is abandoned: one (blank) frame if it has had none, end of
@@ -250,13 +261,9 @@ impl Mp4Writer {
                 format!("cannot encode {width}x{height} frames at {fps} fps"),
             ));
         }
+        let (frame_width, frame_height) = (width, height);
+        let (width, height) = encoded_size(width, height);
         let codec_kind = config.effective_codec(width, height);
-        if codec_kind == Codec::H264 && (width % 2 == 1 || height % 2 == 1) {
-            return Err(VideoError::invalid(
-                path,
-                format!("H.264 yuv420p needs even frame sides, got {width}x{height}"),
-            ));
-        }
         let codec = ffmpeg::encoder::find_by_name(codec_kind.encoder_name()).ok_or_else(|| {
             VideoError::invalid(
                 path,
@@ -379,8 +386,10 @@ impl Mp4Writer {
             yuv,
             enc_time_base,
             stream_time_base,
-            width,
-            height,
+            width: frame_width,
+            height: frame_height,
+            enc_width: width,
+            enc_height: height,
             frames: 0,
             codec: codec_kind,
             flushed: false,
@@ -391,6 +400,11 @@ impl Mp4Writer {
     /// The codec this file is encoded with (after any small-frame fallback).
     pub fn codec(&self) -> Codec {
         self.codec
+    }
+
+    /// The stream's (width, height): the frames' with odd sides made even ([`encoded_size`]).
+    pub fn size(&self) -> (u32, u32) {
+        (self.enc_width, self.enc_height)
     }
 
     /// Bytes of encoded video produced so far (the encoder may still hold a few frames).
@@ -420,9 +434,20 @@ impl Mp4Writer {
             ));
         }
         let stride = self.rgb.stride(0);
+        let enc_row = self.enc_width as usize * 3;
         let plane = self.rgb.data_mut(0);
         for (y, src) in rgb.chunks_exact(row).enumerate() {
-            plane[y * stride..y * stride + row].copy_from_slice(src);
+            let dst = &mut plane[y * stride..y * stride + enc_row];
+            dst[..row].copy_from_slice(src);
+            // An odd width: the last column once more.
+            if enc_row > row {
+                dst.copy_within(row - 3..row, row);
+            }
+        }
+        // An odd height: the last row once more.
+        if self.enc_height > self.height {
+            let last = (self.height as usize - 1) * stride;
+            plane.copy_within(last..last + enc_row, last + stride);
         }
         self.scaler
             .run(&self.rgb, &mut self.yuv)
@@ -1102,6 +1127,36 @@ mod tests {
             assert!(d < 6.0, "frame {t} differs by {d} on average");
         }
         (codec, r.info().clone())
+    }
+
+    /// yuv420p needs even sides: a 67x65 camera (odd, as bc_z's 171x213) is encoded 68x66, its
+    /// last column and row repeated, in either codec.
+    #[test]
+    fn odd_sides_are_encoded_one_pixel_larger_with_the_edge_repeated() {
+        let (w, h) = (67u32, 65u32);
+        for config in [EncoderConfig::default(), EncoderConfig::h264()] {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("odd.mp4");
+            let mut m = Mp4Writer::create(&path, w, h, ten(), &config).unwrap();
+            assert_eq!(m.size(), (68, 66));
+            for t in 0..3 {
+                m.push_rgb(&gradient(w, h, t)).unwrap();
+            }
+            assert_eq!(m.finish().unwrap(), 3);
+            let mut r = Mp4Reader::open(&path).unwrap();
+            assert_eq!((r.info().width, r.info().height), (68, 66));
+            let frames = r.decode_range(0.0, 1.0).unwrap();
+            assert_eq!(frames.len(), 3);
+            let f = &frames[1].rgb;
+            let px = |x: usize, y: usize| &f[(y * 68 + x) * 3..(y * 68 + x) * 3 + 3];
+            let crop: Vec<u8> = (0..h as usize)
+                .flat_map(|y| (0..w as usize).flat_map(move |x| px(x, y).to_vec()))
+                .collect();
+            let d = mean_abs_diff(&crop, &gradient(w, h, 1));
+            assert!(d < 6.0, "{config:?}: the frame differs by {d} on average");
+            let edge = |a: &[u8], b: &[u8]| a.iter().zip(b).all(|(x, y)| x.abs_diff(*y) < 24);
+            assert!(edge(px(67, 30), px(66, 30)) && edge(px(30, 65), px(30, 64)));
+        }
     }
 
     #[test]

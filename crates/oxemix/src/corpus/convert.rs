@@ -81,6 +81,8 @@ pub fn spec_for(src: &LeRobotDataset, first: &lerobot::Episode) -> DatasetSpec {
                 .get(&f.key)
                 .map(|c| (c.height, c.width))
                 .unwrap_or((f.shape[0] as u32, f.shape[1] as u32));
+            // As encoded: odd sides made even.
+            let (w, h) = video::encoded_size(w, h);
             features.push(video_feature(&f.key, h, w));
         } else {
             let mut f = f.clone();
