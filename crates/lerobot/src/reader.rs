@@ -446,9 +446,20 @@ impl LeRobotDataset {
     /// Reads episode `i` (by position in the episodes metadata): its numeric, string and image
     /// features from parquet and its cameras decoded from MP4.
     pub fn read_episode(&self, i: usize) -> Result<Episode, ReadError> {
+        self.read_episode_with(i, |_| true)
+    }
+
+    /// [`LeRobotDataset::read_episode`] decoding only the video cameras `keep` says: a source's
+    /// other cameras cost nothing (an OXE-AugE dataset has one per robot rendering, and a build
+    /// maps one of them).
+    pub fn read_episode_with(
+        &self,
+        i: usize,
+        keep: impl Fn(&str) -> bool,
+    ) -> Result<Episode, ReadError> {
         let mut ep = self.read_episode_data(i)?;
         let rec = &self.episodes[i];
-        for (key, span) in &rec.videos {
+        for (key, span) in rec.videos.iter().filter(|(k, _)| keep(k)) {
             let frames = self.decode_span(key, span, ep.length)?;
             ep.images.insert(key.clone(), frames);
         }

@@ -583,7 +583,10 @@ fn read_lerobot(
             v.insert(LeRobotDataset::open(&src.entry.data)?);
         }
         let ds = &handles[&(generation, s)];
-        let ep = ds.read_episode(e as usize)?;
+        // Only the cameras the manifest maps are decoded.
+        let ep = ds.read_episode_with(e as usize, |k| {
+            src.manifest.cameras.iter().any(|(_, c)| c.key == k)
+        })?;
         // Where each output camera's frames are in the source's own video files.
         let fps = ds.fps().as_f64();
         let mut videos = SourceVideos::new();
