@@ -23,6 +23,7 @@
 //!     rotation: oxemix::manifest::RotationDifference::Relative,
 //!     reencode: false,
 //!     progress: false,
+//!     progress_lines: None,
 //! })?;
 //! println!("{} episodes, {} quarantined", summary.episodes, summary.quarantined);
 //! # Ok::<(), oxemix::corpus::BuildError>(())

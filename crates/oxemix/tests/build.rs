@@ -572,3 +572,77 @@ fn a_fractional_frame_rate_survives_sharding_merging_and_reporting() {
     let text = ok(oxemix(&["report", whole.to_str().unwrap()]));
     assert!(text.contains("bridge_orig"), "{text}");
 }
+
+/// Off a terminal a build reports progress as lines: `--progress plain` every
+/// `--progress-interval` seconds (episodes, rate, elapsed, ETA), `--progress json` as JSON
+/// objects; by default a `--json` build prints none, and its stdout is the summary alone.
+#[test]
+fn progress_off_a_terminal_is_lines_of_text_or_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args: Vec<String> = [
+            "build",
+            "--manifest",
+            sample().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--jobs",
+            "1",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let r = oxemix(&refs);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        (
+            String::from_utf8_lossy(&r.stdout).into_owned(),
+            String::from_utf8_lossy(&r.stderr).into_owned(),
+        )
+    };
+    let (_, err) = run(
+        "plain",
+        &["--progress", "plain", "--progress-interval", "0.05"],
+    );
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("oxemix build: "))
+        .collect();
+    assert!(!lines.is_empty(), "no progress line in:\n{err}");
+    assert!(
+        lines
+            .iter()
+            .all(|l| l.contains("elapsed")
+                && (l.contains(" episodes (") || l.contains("assembling"))),
+        "{lines:?}"
+    );
+    let (out, err) = run(
+        "json",
+        &[
+            "--json",
+            "--progress",
+            "json",
+            "--progress-interval",
+            "0.05",
+        ],
+    );
+    serde_json::from_str::<Value>(&out).expect("stdout is the summary alone");
+    let objects: Vec<Value> = err
+        .lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(!objects.is_empty(), "no JSON progress in:\n{err}");
+    for o in &objects {
+        assert!(o["episodes"].as_u64().unwrap() == 20, "{o}");
+        assert!(o["episodes_done"].as_u64().unwrap() <= 20, "{o}");
+        assert!(["prepare", "assemble"].contains(&o["stage"].as_str().unwrap()));
+    }
+    let (_, err) = run("quiet", &["--json"]);
+    assert!(
+        !err.contains("oxemix build: ") && !err.contains("\"stage\""),
+        "{err}"
+    );
+}

@@ -49,6 +49,53 @@ pub struct BuildOptions {
     pub reencode: bool,
     /// Draw progress bars (on stderr).
     pub progress: bool,
+    /// Instead of bars, a progress line on stderr every so often (for logs: a cluster job, a
+    /// pipe); wins over `progress`.
+    pub progress_lines: Option<ProgressLines>,
+}
+
+/// Progress as lines, for stderr that is not a terminal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProgressLines {
+    pub every: std::time::Duration,
+    /// One JSON object a line instead of text.
+    pub json: bool,
+}
+
+/// The progress line of `bar` (the build's overall bar) `elapsed` into the build.
+fn progress_line(bar: &ProgressBar, elapsed: std::time::Duration, json: bool) -> String {
+    let (done, total) = (bar.position(), bar.length().unwrap_or(0));
+    let stage = if bar.prefix().contains("assemble") {
+        "assemble"
+    } else {
+        "prepare"
+    };
+    let eta = (done > 0 && done < total).then(|| bar.eta().as_secs());
+    // The prepare stage's rate, as its workers report it ("N frames/s").
+    let fps: Option<f64> = bar
+        .message()
+        .split_whitespace()
+        .next()
+        .and_then(|n| n.parse().ok());
+    if json {
+        return json!({"stage": stage, "episodes_done": done, "episodes": total,
+            "frames_per_second": fps, "elapsed_s": elapsed.as_secs(), "eta_s": eta})
+        .to_string();
+    }
+    let clock = |s: u64| format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60);
+    if stage == "assemble" {
+        return format!(
+            "oxemix build: assembling the datasets ({done} episodes prepared), elapsed {}",
+            clock(elapsed.as_secs())
+        );
+    }
+    format!(
+        "oxemix build: {stage} {done}/{total} episodes ({:.0}%){}, elapsed {}{}",
+        100.0 * done as f64 / total.max(1) as f64,
+        fps.map_or(String::new(), |f| format!(", {f:.0} frames/s")),
+        clock(elapsed.as_secs()),
+        eta.map_or(String::new(), |e| format!(", ETA {}", clock(e)))
+    )
 }
 
 /// What a build did.
@@ -163,11 +210,12 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     }
     let sources = open_sources(&mixture, opts.shard)?;
 
-    let multi = MultiProgress::with_draw_target(if opts.progress {
-        ProgressDrawTarget::stderr()
-    } else {
-        ProgressDrawTarget::hidden()
-    });
+    let multi =
+        MultiProgress::with_draw_target(if opts.progress && opts.progress_lines.is_none() {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        });
     let bars: Vec<ProgressBar> = sources
         .iter()
         .map(|s| {
@@ -188,10 +236,33 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         per_source: bars,
         overall,
     };
-    // Stage 1: prepare every episode not yet prepared, in parallel.
-    let (frames_now, prepared_now) = prepare_all(&sources, &parts, opts, &bars, start)?;
-    // Stage 2: assemble each dataset from its parts, in episode order.
-    let assembled = assemble_all(&sources, &parts, out, &opts.writer, &bars)?;
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let stages = std::thread::scope(|scope| {
+        // Progress lines, every `every` while the stages run, and one at the end.
+        if let Some(lines) = opts.progress_lines {
+            let (overall, done) = (&bars.overall, &done);
+            scope.spawn(move || {
+                let mut last = Instant::now();
+                while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                    std::thread::sleep(std::time::Duration::from_millis(100));
+                    if last.elapsed() >= lines.every {
+                        last = Instant::now();
+                        eprintln!("{}", progress_line(overall, start.elapsed(), lines.json));
+                    }
+                }
+            });
+        }
+        let result = (|| {
+            // Stage 1: prepare every episode not yet prepared, in parallel.
+            let (frames_now, prepared_now) = prepare_all(&sources, &parts, opts, &bars, start)?;
+            // Stage 2: assemble each dataset from its parts, in episode order.
+            let assembled = assemble_all(&sources, &parts, out, &opts.writer, &bars)?;
+            Ok::<_, BuildError>((frames_now, prepared_now, assembled))
+        })();
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        result
+    });
+    let (frames_now, prepared_now, assembled) = stages?;
     let Bars {
         per_source: bars,
         overall,

@@ -99,6 +99,7 @@ pub fn build_options(mixture: &Path, out: &Path) -> oxemix::corpus::build::Build
         rotation: oxemix::manifest::RotationDifference::Relative,
         reencode: false,
         progress: false,
+        progress_lines: None,
     }
 }
 
