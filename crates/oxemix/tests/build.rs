@@ -576,6 +576,7 @@ fn a_fractional_frame_rate_survives_sharding_merging_and_reporting() {
 /// Off a terminal a build reports progress as lines: `--progress plain` every
 /// `--progress-interval` seconds (episodes, rate, elapsed, ETA), `--progress json` as JSON
 /// objects; by default a `--json` build prints none, and its stdout is the summary alone.
+/// `oxemix convert` does the same for LeRobot and RLDS sources.
 #[test]
 fn progress_off_a_terminal_is_lines_of_text_or_json() {
     let dir = tempfile::tempdir().unwrap();

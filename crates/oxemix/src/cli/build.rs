@@ -108,13 +108,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
     if !(progress_interval.is_finite() && progress_interval > 0.0) {
         anyhow::bail!("--progress-interval is a number of seconds > 0");
     }
-    use std::io::IsTerminal;
-    let progress = match progress.as_str() {
-        "auto" if json => "off",
-        "auto" if std::io::stderr().is_terminal() => "bar",
-        "auto" => "plain",
-        p => p,
-    };
+    let progress = super::progress_mode(&progress, json);
     let progress_lines =
         matches!(progress, "plain" | "json").then(|| oxemix::corpus::build::ProgressLines {
             every: std::time::Duration::from_secs_f64(progress_interval),

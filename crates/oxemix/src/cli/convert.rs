@@ -34,12 +34,25 @@ pub(crate) struct ConvertArgs {
     reencode: bool,
     #[command(flatten)]
     encoding: Encoding,
+    /// Progress on stderr: bar, plain (a line every --progress-interval seconds, for logs),
+    /// json (the same as JSON lines), off, or auto (a bar on a terminal, else plain; off with
+    /// --json).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "bar", "plain", "json", "off"])]
+    progress: String,
+    /// Seconds between progress lines (--progress plain or json).
+    #[arg(long, default_value_t = 30.0)]
+    progress_interval: f64,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
 }
 
 pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
+    if !(args.progress_interval.is_finite() && args.progress_interval > 0.0) {
+        anyhow::bail!("--progress-interval is a number of seconds > 0");
+    }
+    let mode = super::progress_mode(&args.progress, args.json).to_string();
+    let mut lines = super::ProgressLines::new("convert", &mode, args.progress_interval);
     match args {
         ConvertArgs {
             source,
@@ -59,7 +72,15 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 encoding.options(),
                 episodes,
                 skip_bad,
-                |_, _| {},
+                {
+                    let mut frames = 0;
+                    move |done, f| {
+                        frames += f;
+                        if let Some(l) = lines.as_mut() {
+                            l.tick(done as u64, None, frames);
+                        }
+                    }
+                },
             )
             .with_context(|| format!("converting {}", source.display()))?;
             if json {
@@ -94,7 +115,11 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             let total = lerobot::read_info(&source)
                 .map(|i| episodes.map_or(i.total_episodes, |n| i.total_episodes.min(n as u64)))
                 .unwrap_or(0);
-            let bar = ProgressBar::new(total);
+            let bar = if mode == "bar" {
+                ProgressBar::new(total)
+            } else {
+                ProgressBar::hidden()
+            };
             bar.set_style(
                 ProgressStyle::with_template(
                     "{bar:40} {pos}/{len} episodes, {msg} [{elapsed} < {eta}]",
@@ -111,6 +136,9 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 reencode,
                 |done, f| {
                     frames += f;
+                    if let Some(l) = lines.as_mut() {
+                        l.tick(done as u64, Some(total), frames);
+                    }
                     bar.set_position(done as u64);
                     bar.set_message(format!(
                         "{:.0} frames/s",

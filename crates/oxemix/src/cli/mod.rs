@@ -93,6 +93,66 @@ pub(crate) fn print_datasets(datasets: &[oxemix::corpus::DatasetSummary]) {
     }
 }
 
+/// What `--progress auto` means: bars on a terminal, lines when stderr is not one, nothing with
+/// `--json` (whose stdout is the summary).
+pub(crate) fn progress_mode(arg: &str, json: bool) -> &str {
+    use std::io::IsTerminal;
+    match arg {
+        "auto" if json => "off",
+        "auto" if std::io::stderr().is_terminal() => "bar",
+        "auto" => "plain",
+        other => other,
+    }
+}
+
+/// Progress lines on stderr for a long command (`--progress plain|json`): at most one a
+/// `every`, each saying how far it is.
+pub(crate) struct ProgressLines {
+    what: &'static str,
+    every: std::time::Duration,
+    json: bool,
+    start: std::time::Instant,
+    last: std::time::Instant,
+}
+
+impl ProgressLines {
+    /// Lines for `mode` (`plain` or `json`; `None` for any other).
+    pub(crate) fn new(what: &'static str, mode: &str, every_s: f64) -> Option<ProgressLines> {
+        let now = std::time::Instant::now();
+        matches!(mode, "plain" | "json").then(|| ProgressLines {
+            what,
+            every: std::time::Duration::from_secs_f64(every_s.max(0.001)),
+            json: mode == "json",
+            start: now,
+            last: now,
+        })
+    }
+
+    /// `done` of `total` episodes and `frames` frames so far: a line if `every` has passed.
+    pub(crate) fn tick(&mut self, done: u64, total: Option<u64>, frames: u64) {
+        if self.last.elapsed() < self.every {
+            return;
+        }
+        self.last = std::time::Instant::now();
+        let elapsed = self.start.elapsed().as_secs_f64();
+        let fps = frames as f64 / elapsed.max(1e-9);
+        if self.json {
+            eprintln!(
+                "{}",
+                serde_json::json!({"command": self.what, "episodes_done": done,
+                    "episodes": total, "frames": frames, "frames_per_second": fps,
+                    "elapsed_s": elapsed as u64})
+            );
+        } else {
+            let of = total.map_or(String::new(), |t| format!("/{t}"));
+            eprintln!(
+                "oxemix {}: {done}{of} episodes, {frames} frames, {fps:.0} frames/s, elapsed {:.0} s",
+                self.what, elapsed
+            );
+        }
+    }
+}
+
 /// `, N filtered (reason n, ...)`, or nothing when no episode was filtered.
 pub(crate) fn filtered_text(filtered: &std::collections::BTreeMap<String, u64>) -> String {
     let n: u64 = filtered.values().sum();
