@@ -10,7 +10,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use lerobot::writer::{write_dataset, DatasetSpec, WriterOptions};
 use lerobot::Episode;
@@ -118,18 +117,6 @@ fn write_at(
     )
     .unwrap();
     Written { root, episodes }
-}
-
-fn python() -> Option<String> {
-    if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") {
-        return None;
-    }
-    Some(std::env::var("OXEMIX_PYTHON").unwrap_or_else(|_| {
-        panic!(
-            "OXEMIX_PYTHON is not set: run scripts/test (which installs lerobot in a virtualenv), \
-             or set OXEMIX_SKIP_PYTHON=1 to skip the lerobot check on purpose"
-        )
-    }))
 }
 
 fn assert_reads_back_equal(w: &Written) {
@@ -296,24 +283,5 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
             report.problems
         );
     }
-    let Some(py) = python() else {
-        eprintln!("OXEMIX_SKIP_PYTHON=1: lerobot check skipped");
-        return;
-    };
-    let script =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/check_lerobot_load.py");
-    let out = Command::new(&py)
-        .arg(&script)
-        .args(&roots)
-        .env("HF_HUB_OFFLINE", "1")
-        .env("HF_HOME", dir.path().join("hf"))
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "lerobot check failed:\n{text}");
-    assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
+    common::assert_lerobot_loads(dir.path(), &roots);
 }

@@ -10,7 +10,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{build, copy_dir, one_dataset_mixture, repo};
+use common::{assert_lerobot_loads, build, copy_dir, one_dataset_mixture, repo};
 use lerobot::LeRobotDataset;
 use serde_json::Value;
 
@@ -1272,29 +1272,6 @@ fn lerobot_sources_video_is_copied_packet_for_packet() {
     }
     // The copied datasets load in lerobot 0.6.1, every item.
     assert_lerobot_loads(dir.path(), &roots);
-}
-
-/// lerobot 0.6.1 loads every dataset of `roots`, every item (tests/python/check_lerobot_load.py).
-fn assert_lerobot_loads(dir: &Path, roots: &[PathBuf]) {
-    if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") {
-        return;
-    }
-    let py = std::env::var("OXEMIX_PYTHON")
-        .expect("OXEMIX_PYTHON (scripts/test sets it), or OXEMIX_SKIP_PYTHON=1");
-    let out = std::process::Command::new(&py)
-        .arg(repo().join("tests/python/check_lerobot_load.py"))
-        .args(roots)
-        .env("HF_HUB_OFFLINE", "1")
-        .env("HF_HOME", dir.join("hf"))
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "lerobot check failed:\n{text}");
-    assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
 }
 
 /// Re-encodes episode `episode`'s video of every camera of the v2.1 dataset `data` with the

@@ -351,6 +351,39 @@ impl DataRoot {
     }
 }
 
+/// `oxemix build --plan` of mixture `select` of `mixture` over `root`, the whole range.
+fn plan(
+    mixture: &Path,
+    select: Option<&str>,
+    root: &Path,
+    count: bool,
+) -> Result<oxemix::corpus::plan::Plan, oxemix::corpus::BuildError> {
+    oxemix::corpus::plan::plan(
+        mixture,
+        select,
+        Some(root),
+        oxemix::corpus::Shard::WHOLE,
+        None,
+        count,
+    )
+}
+
+/// A strict build of mixture `select` of `mixture` over `root` into `out`.
+fn build(
+    mixture: &Path,
+    select: Option<&str>,
+    root: &Path,
+    out: &Path,
+) -> oxemix::corpus::build::BuildSummary {
+    oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
+        select: select.map(String::from),
+        data_root: Some(root.to_path_buf()),
+        strict: true,
+        ..common::build_options(mixture, out)
+    })
+    .unwrap_or_else(|e| panic!("{e}"))
+}
+
 fn names(m: &Mixture) -> Vec<String> {
     m.datasets.iter().map(|d| d.name.clone()).collect()
 }
@@ -401,25 +434,17 @@ fn the_mixtures_resolve_to_the_datasets_vlaflows_registry_would_list() {
 
     // Planned and built: every (dataset, robot) of the AugE listing, each robot's translation
     // from its own rendering's poses (values from the generator's record).
-    let plan = oxemix::corpus::plan::plan(
-        &oxemix_toml(),
-        Some("oxe_auge"),
-        Some(root.path()),
-        oxemix::corpus::Shard::WHOLE,
-        None,
-        false,
-    )
-    .unwrap_or_else(|e| panic!("{e}"));
+    let plan = plan(&oxemix_toml(), Some("oxe_auge"), root.path(), false)
+        .unwrap_or_else(|e| panic!("{e}"));
     let planned: Vec<&str> = plan.datasets.iter().map(|d| d.name.as_str()).collect();
     assert_eq!(planned, want);
     let work = tempfile::tempdir().unwrap();
-    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        select: Some("oxe_auge".into()),
-        data_root: Some(root.path().to_path_buf()),
-        strict: true,
-        ..common::build_options(&oxemix_toml(), &work.path().join("corpus"))
-    })
-    .unwrap_or_else(|e| panic!("{e}"));
+    let summary = build(
+        &oxemix_toml(),
+        Some("oxe_auge"),
+        root.path(),
+        &work.path().join("corpus"),
+    );
     let expected: Value = serde_json::from_str(
         &std::fs::read_to_string(repo().join("tests/fixtures/auge_all_robots.expected.json"))
             .unwrap(),
@@ -469,15 +494,7 @@ fn the_mixtures_resolve_to_the_datasets_vlaflows_registry_would_list() {
 fn the_whole_mixture_plans_over_a_data_root_of_every_source() {
     let root = DataRoot::new();
     let plan = |select: Option<&str>, count: bool| {
-        oxemix::corpus::plan::plan(
-            &oxemix_toml(),
-            select,
-            Some(root.path()),
-            oxemix::corpus::Shard::WHOLE,
-            None,
-            count,
-        )
-        .unwrap_or_else(|e| panic!("{e}"))
+        plan(&oxemix_toml(), select, root.path(), count).unwrap_or_else(|e| panic!("{e}"))
     };
     let full = plan(None, false);
     let mut want: Vec<String> = OXE_NO_LANG.iter().map(|(_, n, _)| n.to_string()).collect();
@@ -499,13 +516,12 @@ fn the_whole_mixture_plans_over_a_data_root_of_every_source() {
 
     let counted = plan(Some("oxe_original"), true);
     let work = tempfile::tempdir().unwrap();
-    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        select: Some("oxe_original".into()),
-        data_root: Some(root.path().to_path_buf()),
-        strict: true,
-        ..common::build_options(&oxemix_toml(), &work.path().join("corpus"))
-    })
-    .unwrap_or_else(|e| panic!("{e}"));
+    let summary = build(
+        &oxemix_toml(),
+        Some("oxe_original"),
+        root.path(),
+        &work.path().join("corpus"),
+    );
     let built: Vec<(String, u64, u64)> = summary
         .datasets
         .iter()
@@ -560,16 +576,9 @@ fn a_pattern_that_matches_nothing_or_a_non_dataset_stops_before_any_work() {
     let bridge = root.path().join("OXE_AugE/bridge_augmented");
     std::fs::remove_dir_all(&bridge).unwrap();
     copy_dir(&repo().join("tests/fixtures/auge_like"), &bridge);
-    let err = oxemix::corpus::plan::plan(
-        &oxemix_toml(),
-        Some("oxe_auge"),
-        Some(root.path()),
-        oxemix::corpus::Shard::WHOLE,
-        None,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = plan(&oxemix_toml(), Some("oxe_auge"), root.path(), false)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("oxe_auge_widowx.toml:")
             && err.contains("observation.images.widowX")
@@ -643,15 +652,7 @@ fn the_plan_counts_what_the_build_then_builds() {
     let work = tempfile::tempdir().unwrap();
     let mix = fixture_mixture(work.path());
     let plan = |count: bool, select: Option<&str>| {
-        oxemix::corpus::plan::plan(
-            &mix,
-            select,
-            Some(root.path()),
-            oxemix::corpus::Shard::WHOLE,
-            None,
-            count,
-        )
-        .unwrap_or_else(|e| panic!("{e}"))
+        plan(&mix, select, root.path(), count).unwrap_or_else(|e| panic!("{e}"))
     };
     let quick = plan(false, None);
     let counted = plan(true, None);
@@ -698,12 +699,7 @@ fn the_plan_counts_what_the_build_then_builds() {
 
     // The build makes what the plan counted, dataset by dataset, and records the tags.
     let out = work.path().join("corpus");
-    let summary = oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-        data_root: Some(root.path().to_path_buf()),
-        strict: true,
-        ..common::build_options(&mix, &out)
-    })
-    .unwrap();
+    let summary = build(&mix, None, root.path(), &out);
     let built: Vec<(String, u64, u64)> = summary
         .datasets
         .iter()
@@ -840,15 +836,7 @@ data = "{data_root}/droid/1.0.1"
                 .collect(),
         ),
     ];
-    let build = |select: Option<&str>, out: &Path| {
-        oxemix::corpus::build::build(&oxemix::corpus::build::BuildOptions {
-            select: select.map(String::from),
-            data_root: Some(root.path().to_path_buf()),
-            strict: true,
-            ..common::build_options(&mix, out)
-        })
-        .unwrap_or_else(|e| panic!("{e}"))
-    };
+    let build = |select: Option<&str>, out: &Path| build(&mix, select, root.path(), out);
 
     // Off: every episode is kept.
     let plain = build(None, &work.path().join("plain"));
@@ -922,16 +910,9 @@ data = "{data_root}/droid/1.0.1"
         .replace("episode_metadata/episode_id", "episode_metadata/outcome");
     std::fs::write(work.path().join("bridge_ids.toml"), &bad).unwrap();
     let line = bad.lines().position(|l| l.contains("outcome")).unwrap() + 1;
-    let err = oxemix::corpus::plan::plan(
-        &mix,
-        Some("filtered"),
-        Some(root.path()),
-        oxemix::corpus::Shard::WHOLE,
-        None,
-        false,
-    )
-    .unwrap_err()
-    .to_string();
+    let err = plan(&mix, Some("filtered"), root.path(), false)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains(&format!("bridge_ids.toml:{line}:"))
             && err.contains("episode_metadata/outcome")

@@ -612,7 +612,7 @@ impl Mp4Reader {
                     "a packet without a timestamp",
                 ));
             };
-            let frame = (pts as f64 * tb * rate).round() as i64;
+            let frame = frame_index(pts, tb, rate);
             if frame == from {
                 first_is_key = Some(packet.is_key());
             }
@@ -918,7 +918,7 @@ impl Mp4Concat {
         };
         let fps = self.fps.as_f64();
         let tb = in_tb.numerator() as f64 / in_tb.denominator() as f64;
-        let to_frame = |ts: i64| (ts as f64 * tb * fps).round() as i64;
+        let to_frame = |ts: i64| frame_index(ts, tb, fps);
         let (from, end) = (
             piece.from_frame as i64,
             (piece.from_frame + piece.frames) as i64,
@@ -983,6 +983,12 @@ impl Mp4Concat {
     }
 }
 
+/// The frame a timestamp `ts` in a stream of time base `tb` seconds stands for at `fps` (frame `i`
+/// is the one at `i / fps`).
+fn frame_index(ts: i64, tb: f64, fps: f64) -> i64 {
+    (ts as f64 * tb * fps).round() as i64
+}
+
 /// The packets of frames `from_frame..from_frame + frames` of `path`'s video stream (frame `i` at
 /// time `i / fps`), in file order, with each packet's frame index and whether it is a keyframe:
 /// what [`Mp4Concat::append`] copies, for checking a copy against its source byte for byte.
@@ -1010,7 +1016,7 @@ pub fn packets_of(
         let Some(pts) = packet.pts().or(packet.dts()) else {
             return Err(VideoError::invalid(path, "a packet without a timestamp"));
         };
-        let frame = (pts as f64 * tb * fps.as_f64()).round() as i64;
+        let frame = frame_index(pts, tb, fps.as_f64());
         if frame >= from_frame as i64 && frame < (from_frame + frames) as i64 {
             let data = packet.data().map(<[u8]>::to_vec).unwrap_or_default();
             out.push((frame as u64 - from_frame, packet.is_key(), data));

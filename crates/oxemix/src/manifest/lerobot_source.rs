@@ -73,15 +73,16 @@ pub fn leaves_of(features: &[Feature]) -> Vec<Leaf> {
 pub fn column_names(features: &[Feature]) -> BTreeMap<String, Vec<String>> {
     features
         .iter()
-        .filter_map(|f| {
-            let names: Vec<String> = f
-                .names
-                .as_array()?
-                .iter()
-                .map(|n| n.as_str().map(String::from))
-                .collect::<Option<_>>()?;
-            Some((f.key.clone(), names))
-        })
+        .filter_map(|f| Some((f.key.clone(), names_of(f)?)))
+        .collect()
+}
+
+/// A feature's `names`, when info.json gives them as a list of strings.
+fn names_of(f: &Feature) -> Option<Vec<String>> {
+    f.names
+        .as_array()?
+        .iter()
+        .map(|n| n.as_str().map(String::from))
         .collect()
 }
 
@@ -101,12 +102,7 @@ pub fn state_names(
     if k.start != 0 || k.end.is_some_and(|e| e != width) {
         return None;
     }
-    let names: Vec<String> = f
-        .names
-        .as_array()?
-        .iter()
-        .map(|n| n.as_str().map(String::from))
-        .collect::<Option<_>>()?;
+    let names = names_of(f)?;
     (names.len() == width).then_some(names)
 }
 

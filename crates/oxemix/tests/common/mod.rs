@@ -159,3 +159,41 @@ pub fn ok(out: std::process::Output) -> String {
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// The interpreter with lerobot 0.6.1 (`OXEMIX_PYTHON`, which `scripts/test` sets up), or `None`
+/// when `OXEMIX_SKIP_PYTHON=1` says to skip the lerobot checks on purpose; unset, it panics
+/// rather than let a check pass without running.
+pub fn python() -> Option<String> {
+    if std::env::var("OXEMIX_SKIP_PYTHON").as_deref() == Ok("1") {
+        return None;
+    }
+    Some(std::env::var("OXEMIX_PYTHON").unwrap_or_else(|_| {
+        panic!(
+            "OXEMIX_PYTHON is not set: run scripts/test (which installs lerobot in a virtualenv), \
+             or set OXEMIX_SKIP_PYTHON=1 to skip the lerobot check on purpose"
+        )
+    }))
+}
+
+/// lerobot 0.6.1 loads every dataset of `roots`, every item (`tests/python/check_lerobot_load.py`,
+/// its Hugging Face cache under `dir`); skipped only under `OXEMIX_SKIP_PYTHON=1`.
+pub fn assert_lerobot_loads(dir: &Path, roots: &[PathBuf]) {
+    let Some(py) = python() else {
+        eprintln!("OXEMIX_SKIP_PYTHON=1: lerobot check skipped");
+        return;
+    };
+    let out = std::process::Command::new(&py)
+        .arg(repo().join("tests/python/check_lerobot_load.py"))
+        .args(roots)
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_HOME", dir.join("hf"))
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "lerobot check failed:\n{text}");
+    assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
+}
