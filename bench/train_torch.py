@@ -3,9 +3,9 @@ clipping at 1.0, AdamW betas (0.9, 0.95)) of the same model (tests/python/traine
 checked against the Rust one to 1e-7) on a fixed random batch of the same shapes, with the same
 number of threads.
 
-usage: python bench/train_torch.py [--paradigm lwpi] [--dim 256] [--heads 8] [--depth 6]
-       [--context-depth 2] [--latent-tokens 64] [--latent-dim 1024] [--batch 8] [--replicas 4]
-       [--steps 10] [--threads N]
+usage: python bench/train_torch.py [--paradigm lwpi] [--current-latent] [--dim 256] [--heads 8]
+       [--depth 6] [--context-depth DEPTH] [--image-size 64] [--patch 8] [--latent-tokens 64]
+       [--latent-dim 1024] [--batch 8] [--replicas 4] [--steps 10] [--threads N]
 """
 
 import argparse
@@ -21,15 +21,19 @@ from trainer_torch import ACTION_DIM, CHUNK, PAD, BOS, Model  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--paradigm", default="lwpi")
-for k, v in [("dim", 256), ("heads", 8), ("depth", 6), ("context-depth", 2), ("latent-tokens", 64),
-             ("latent-dim", 1024), ("batch", 8), ("replicas", 4), ("steps", 10),
-             ("threads", os.cpu_count())]:
+ap.add_argument("--current-latent", action="store_true")
+for k, v in [("dim", 256), ("heads", 8), ("depth", 6), ("context-depth", None), ("image-size", 64),
+             ("patch", 8), ("latent-tokens", 64), ("latent-dim", 1024), ("batch", 8), ("replicas", 4),
+             ("steps", 10), ("threads", os.cpu_count())]:
     ap.add_argument(f"--{k}", type=int, default=v)
 a = ap.parse_args()
+if a.context_depth is None:
+    a.context_depth = a.depth
 torch.set_num_threads(a.threads)
 torch.manual_seed(0)
 cfg = dict(paradigm=a.paradigm, dim=a.dim, heads=a.heads, depth=a.depth, context_depth=a.context_depth,
-           mlp_ratio=4, latent_tokens=a.latent_tokens, latent_dim=a.latent_dim, text_len=64, description_len=128)
+           mlp_ratio=4, image_size=a.image_size, patch=a.patch, current_latent=a.current_latent,
+           latent_tokens=a.latent_tokens, latent_dim=a.latent_dim, text_len=64, description_len=128)
 model = Model(cfg)
 b, r = a.batch, a.replicas
 n = b * r
@@ -51,6 +55,7 @@ batch = {
     "replicas": r,
     "text": tokens(64, 30),
     "description": tokens(128, 60, BOS),
+    "image": torch.rand(b, (a.image_size // a.patch) ** 2, 3 * a.patch ** 2) * 2 - 1,
     "z_cur": torch.randn(b, a.latent_tokens, a.latent_dim),
     "z_fut": torch.randn(b, a.latent_tokens, a.latent_dim),
     "has_future": torch.ones(b),
@@ -64,7 +69,7 @@ opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), eps=1e-8
 
 def step():
     opt.zero_grad(set_to_none=True)
-    total, *_ = model.losses(batch, 1.0, 0.1)
+    total, *_ = model.losses(batch, 1.0, 1.0, 0.1)
     total.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
     opt.step()

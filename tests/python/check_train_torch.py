@@ -29,7 +29,8 @@ with torch.no_grad():
         named[k].copy_(v)
 batch = load_file(os.path.join(d, "batch.safetensors"))
 batch["replicas"] = cfg["replicas"]
-total, action, latent, language = model.losses(batch, cfg["weights"]["latent"], cfg["weights"]["language"])
+w = cfg["weights"]
+total, action, latent, language = model.losses(batch, w.get("action", 1.0), w["latent"], w["language"])
 total.backward()
 grads = load_file(os.path.join(d, "grads.safetensors"))
 report = {"losses": {}, "worst_gradient": None, "failures": []}

@@ -48,25 +48,31 @@ class Model(torch.nn.Module):
             P[f"{name}.bias"] = torch.zeros(d)
 
         lang, lat = cfg["paradigm"] in ("lpi", "lwpi"), cfg["paradigm"] in ("wpi", "lwpi")
+        reads = lat or cfg.get("current_latent", False)
+        self.n_image = (cfg["image_size"] // cfg["patch"]) ** 2
         P["context.byte_embed"] = torch.randn(VOCAB, d) * 0.02
         P["context.text_pos"] = torch.randn(cfg["text_len"], d) * 0.02
         if lang:
             P["context.description_pos"] = torch.randn(cfg["description_len"], d) * 0.02
-        lin("context.latent_proj", cfg["latent_dim"], d)
-        P["context.latent_pos"] = torch.randn(cfg["latent_tokens"], d) * 0.02
-        for i in range(cfg["context_depth"]):
+        lin("context.image_in", 3 * cfg["patch"] ** 2, d)
+        P["context.image_pos"] = torch.randn(self.n_image, d) * 0.02
+        # Without the language head the last shared block is keys and values only.
+        self.n_context = cfg["context_depth"] if lang else cfg["depth"]
+        for i in range(self.n_context):
             n = f"context.block{i}"
             ln(f"{n}.norm1")
             lin(f"{n}.qkv", d, 3 * d)
-            lin(f"{n}.proj", d, d)
-            ln(f"{n}.norm2")
-            mlp(f"{n}.mlp", d, hidden, d)
-        ln("context.norm")
+            if lang or i + 1 < self.n_context:
+                lin(f"{n}.proj", d, d)
+                ln(f"{n}.norm2")
+                mlp(f"{n}.mlp", d, hidden, d)
+        if lang:
+            ln("context.norm")
         mlp("expert.time_mlp", 256, d, d)
         lin("expert.action_in", ACTION_DIM, d)
         mlp("expert.action_mix", 2 * d, d, d)
         P["expert.action_pos"] = torch.randn(CHUNK, d) * 0.02
-        if lat:
+        if reads:
             mlp("expert.latent_in", cfg["latent_dim"], d, d)
             P["expert.latent_pos"] = torch.randn(cfg["latent_tokens"], d) * 0.02
         for i in range(cfg["depth"]):
@@ -84,7 +90,7 @@ class Model(torch.nn.Module):
             mlp("expert.latent_out", d, max(d, 64), cfg["latent_dim"])
         # Dots are not allowed in parameter names: keep a name map.
         self.p = torch.nn.ParameterDict({k.replace(".", "__"): torch.nn.Parameter(v) for k, v in P.items()})
-        self.lang, self.lat = lang, lat
+        self.lang, self.lat, self.reads = lang, lat, reads
 
     def w(self, name):
         return self.p[name.replace(".", "__")]
@@ -112,13 +118,14 @@ class Model(torch.nn.Module):
         s = q @ k.transpose(2, 3) / math.sqrt(hd) + mask
         return (torch.softmax(s, dim=-1) @ v).transpose(1, 2).reshape(b, lq, d)
 
-    def encode_context(self, text, z_cur, description=None):
+    def encode_context(self, text, image, description=None):
+        """Returns the keys and values of the context positions at each shared layer, the key
+        mask and the description states."""
         cfg, d = self.cfg, self.cfg["dim"]
         b, lt = text.shape
-        nz = cfg["latent_tokens"]
-        lc = lt + nz
+        lc = lt + self.n_image
         parts = [self.w("context.byte_embed")[text] + self.w("context.text_pos"),
-                 self.lin("context.latent_proj", z_cur) + self.w("context.latent_pos")]
+                 self.lin("context.image_in", image) + self.w("context.image_pos")]
         ld = 0
         if description is not None and self.lang:
             ld = description.shape[1]
@@ -132,15 +139,21 @@ class Model(torch.nn.Module):
         pad[:, :lt] = text == PAD
         blocked |= pad[:, None, :]
         mask = torch.where(blocked, BLOCKED, 0.0)[:, None]
-        for i in range(cfg["context_depth"]):
+        layers = []
+        for i in range(self.n_context):
             n = f"context.block{i}"
             h = self.ln(x, f"{n}.norm1")
             qkv = self.lin(f"{n}.qkv", h)
-            x = x + self.lin(f"{n}.proj", self.attention(qkv[..., :d], qkv[..., d:2 * d], qkv[..., 2 * d:], mask))
+            k, v = qkv[..., d:2 * d], qkv[..., 2 * d:]
+            if i < cfg["depth"]:
+                layers.append((k[:, :lc], v[:, :lc]))
+            if f"{n}.proj.weight".replace(".", "__") not in self.p:
+                break
+            x = x + self.lin(f"{n}.proj", self.attention(qkv[..., :d], k, v, mask))
             x = x + self.mlp(f"{n}.mlp", self.ln(x, f"{n}.norm2"))
-        x = self.ln(x, "context.norm")
         key_mask = torch.where(pad[:, :lc], BLOCKED, 0.0)[:, None, None, :]
-        return x[:, :lc], key_mask, (x[:, lc:] if ld else None)
+        desc = self.ln(x[:, lc:], "context.norm") if ld else None
+        return layers, key_mask, desc
 
     def expert(self, ctx, key_mask, z_cur, x_t, t, r):
         """ctx, key_mask and z_cur are per sample; x_t and t per row (r rows a sample)."""
@@ -150,28 +163,31 @@ class Model(torch.nn.Module):
         tb = sincos(torch.floor(t * 1000.0), d, 10000.0)[:, None, :].expand(n, CHUNK, d)
         a = torch.cat([self.lin("expert.action_in", x_t), tb], 2)
         a = F.silu(self.mlp("expert.action_mix", a)) + self.w("expert.action_pos")
-        nl = cfg["latent_tokens"] if self.lat else 0
+        nl = cfg["latent_tokens"] if self.reads else 0
         rep = lambda y: y.repeat_interleave(r, 0)
         x = torch.cat([rep(self.mlp("expert.latent_in", z_cur) + self.w("expert.latent_pos")), a], 1) if nl else a
         le = nl + CHUNK
         own = torch.zeros(le, le)
         own[:nl, nl:] = BLOCKED
-        lc = ctx.shape[1]
+        lc = key_mask.shape[3]
         mask = torch.cat([rep(key_mask).expand(n, 1, le, lc), own[None, None].expand(n, 1, le, le)], 3)
         for i in range(cfg["depth"]):
             nm = f"expert.block{i}"
             m = self.lin(f"{nm}.adaln", c)[:, None, :]
             ch = lambda j: m[..., j * d:(j + 1) * d]
             h = self.ln(x) * (1 + ch(1)) + ch(0)
-            kv = torch.cat([rep(self.lin(f"{nm}.kv", ctx)), self.lin(f"{nm}.kv", h)], 1)
-            att = self.attention(self.lin(f"{nm}.q", h), kv[..., :d], kv[..., d:], mask)
+            kv = self.lin(f"{nm}.kv", h)
+            k_ctx, v_ctx = ctx[i]
+            k = torch.cat([rep(k_ctx), kv[..., :d]], 1)
+            v = torch.cat([rep(v_ctx), kv[..., d:]], 1)
+            att = self.attention(self.lin(f"{nm}.q", h), k, v, mask)
             x = x + self.lin(f"{nm}.proj", att) * ch(2)
             h = self.ln(x) * (1 + ch(4)) + ch(3)
             x = x + self.mlp(f"{nm}.mlp", h) * ch(5)
         m = self.lin("expert.final_adaln", c)[:, None, :]
         x = self.ln(x) * (1 + m[..., d:]) + m[..., :d]
         v = self.mlp("expert.action_out", x[:, nl:], act=F.relu)
-        z = self.mlp("expert.latent_out", x[:, :nl]) if nl else None
+        z = self.mlp("expert.latent_out", x[:, :nl]) if self.lat else None
         return v, z
 
     def language_loss(self, states, description):
@@ -185,20 +201,20 @@ class Model(torch.nn.Module):
         picked = logp.gather(1, torch.where(target == PAD, 0, target)[:, None])[:, 0]
         return -(picked * valid).sum() / valid.sum().clamp(min=1.0)
 
-    def losses(self, batch, w_latent, w_language):
+    def losses(self, batch, w_action, w_latent, w_language):
         cfg = self.cfg
         r = int(batch["replicas"])
         lang = self.lang and w_language > 0
-        ctx, key_mask, desc = self.encode_context(batch["text"], batch["z_cur"], batch["description"] if lang else None)
+        ctx, key_mask, desc = self.encode_context(batch["text"], batch["image"], batch["description"] if lang else None)
         language = self.language_loss(desc, batch["description"]) if desc is not None else None
         rep = lambda x: x.repeat_interleave(r, 0)
         a, mask = rep(batch["actions"]), rep(batch["mask"])
         eps, t = batch["noise"], batch["t"]
         tt = t[:, None, None]
         x_t = eps * (1 - tt) + a * tt
-        v, z = self.expert(ctx, key_mask, batch["z_cur"] if self.lat else None, x_t, t, r)
+        v, z = self.expert(ctx, key_mask, batch["z_cur"] if self.reads else None, x_t, t, r)
         action = ((v - (a - eps)) ** 2 * mask).sum() / mask.sum().clamp(min=1.0)
-        total = action
+        total = w_action * action
         latent = None
         if z is not None:
             has = rep(batch["has_future"])[:, None, None]

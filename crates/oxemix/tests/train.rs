@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use lerobot::LeRobotDataset;
 use serde_json::Value;
-use train::data::{Corpus, CorpusOptions, Language};
+use train::data::{Corpus, CorpusOptions, Language, NormMode};
 
 /// The sample corpus with descriptions and 4-token, 48-wide latents (offset 2).
 fn corpus(dir: &Path) -> PathBuf {
@@ -28,8 +28,8 @@ const SMALL: &[&str] = &[
     "4",
     "--depth",
     "2",
-    "--context-depth",
-    "1",
+    "--image-size",
+    "16",
     "--batch",
     "8",
     "--lr-context",
@@ -75,30 +75,73 @@ fn metrics(run: &Path) -> (Vec<Value>, Vec<Value>) {
     lines.into_iter().partition(|v| v.get("eval").is_none())
 }
 
+fn options(corpus: &Path, latents: bool, normalization: NormMode) -> CorpusOptions {
+    CorpusOptions {
+        corpus: corpus.to_path_buf(),
+        holdout: 0.2,
+        eval_samples: 64,
+        language: Language::Auto,
+        seed: 0,
+        image_size: 16,
+        latents,
+        latent_pool: 1,
+        normalization,
+    }
+}
+
+/// The valid values of each action slot of a dataset, read from its parquet.
+fn valid_values(root: &Path) -> Vec<Vec<f64>> {
+    let ds = LeRobotDataset::open(root).unwrap();
+    let mut out = vec![Vec::new(); 14];
+    for e in 0..ds.num_episodes() {
+        let ep = ds.read_episode_data(e).unwrap();
+        let (action, mask) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+        for i in 0..ep.length * 14 {
+            if mask.values.get_f64(i) != 0.0 {
+                out[i % 14].push(action.values.get_f64(i));
+            }
+        }
+    }
+    out
+}
+
+/// numpy's default quantile (linear interpolation between order statistics).
+fn exact_quantile(v: &[f64], q: f64) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let h = (v.len() - 1) as f64 * q;
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    v[lo] + (h - lo as f64) * (v[hi] - v[lo])
+}
+
 #[test]
 fn trains_every_paradigm_on_the_sample_corpus() {
     let dir = tempfile::tempdir().unwrap();
     let corpus = corpus(dir.path());
     let c = corpus.to_str().unwrap();
 
-    // What the trainer reads is the corpus: the actions of a frame normalised with the global
-    // q01/q99 (worked out here from the parquet and oxemix.json), the mask, the latent rows.
-    let opened = Corpus::open(CorpusOptions {
-        corpus: corpus.clone(),
-        holdout: 0.2,
-        eval_samples: 64,
-        language: Language::Auto,
-        seed: 0,
-    })
-    .unwrap();
-    let stats: Value =
-        serde_json::from_str(&std::fs::read_to_string(corpus.join("oxemix.json")).unwrap())
-            .unwrap();
-    let q = |k: &str, s: usize| stats["stats"]["action"][k][s].as_f64().unwrap();
-    let ds = LeRobotDataset::open(&corpus.join("bridge_orig")).unwrap();
+    // What the trainer reads is the corpus: the actions of a frame normalised with its
+    // dataset's own valid-slot q01/q99 (worked out here from the parquet), the mask, the
+    // frame of the primary camera, the latent rows.
+    let opened = Corpus::open(options(&corpus, true, NormMode::Dataset)).unwrap();
+    let root = corpus.join("bridge_orig");
+    let values = valid_values(&root);
+    let stats = opened.normalization.get("bridge_orig").unwrap();
+    for s in (0..14).filter(|s| *s != 6 && *s != 13 && !values[*s].is_empty()) {
+        let range = values[s].iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - values[s].iter().cloned().fold(f64::INFINITY, f64::min);
+        for (got, q) in [(stats.low[s], 0.01), (stats.high[s], 0.99)] {
+            let want = exact_quantile(&values[s], q);
+            assert!(
+                (got - want).abs() <= 1e-4 * range.max(1e-12),
+                "slot {s} q{q}: {got} vs {want}"
+            );
+        }
+    }
+    let ds = LeRobotDataset::open(&root).unwrap();
     let ep = ds.read_episode_data(1).unwrap();
     let (action, mask) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
-    let sample = opened.frame_sample("bridge_orig", 1, 2).unwrap();
+    let sample = opened.frame_sample("bridge_orig", 1, 2).unwrap().unwrap();
     for k in 0..16 {
         for s in 0..14 {
             let (got, m) = (sample.actions[k * 14 + s] as f64, sample.mask[k * 14 + s]);
@@ -113,9 +156,13 @@ fn trains_every_paradigm_on_the_sample_corpus() {
             let want = if !valid {
                 0.0
             } else if s == 6 || s == 13 {
-                a
+                if a >= 0.5 {
+                    1.0
+                } else {
+                    0.0
+                }
             } else {
-                (2.0 * (a - q("q01", s)) / (q("q99", s) - q("q01", s) + 1e-6) - 1.0)
+                (2.0 * (a - stats.low[s]) / (stats.high[s] - stats.low[s] + 1e-6) - 1.0)
                     .clamp(-1.0, 1.0)
             };
             assert!(
@@ -128,7 +175,21 @@ fn trains_every_paradigm_on_the_sample_corpus() {
     assert_eq!(sample.description, ep.strings["annotation.action_text"][2]);
     assert!(!sample.description.is_empty());
     assert_eq!(sample.z_cur.len(), 4 * 48);
-    let later = opened.frame_sample("bridge_orig", 1, 4).unwrap();
+    // The image is frame 2 of the episode's primary camera, scaled to 16 x 16.
+    let camera = ds.read_camera(1, "observation.images.primary").unwrap();
+    let full = camera.frame(2);
+    let (h, w) = (camera.height as usize, camera.width as usize);
+    assert_eq!(sample.image.len(), 16 * 16 * 3);
+    let mean = |v: &[u8]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+    assert!(
+        (mean(&sample.image) - mean(full)).abs() < 3.0,
+        "the {w}x{h} frame's mean {} vs the scaled image's {}",
+        mean(full),
+        mean(&sample.image)
+    );
+    let other = opened.frame_sample("bridge_orig", 1, 0).unwrap().unwrap();
+    assert_ne!(other.image, sample.image, "another frame, another image");
+    let later = opened.frame_sample("bridge_orig", 1, 4).unwrap().unwrap();
     assert_eq!(
         sample.z_fut.as_ref().unwrap(),
         &later.z_cur,
@@ -136,10 +197,11 @@ fn trains_every_paradigm_on_the_sample_corpus() {
     );
     let last = opened
         .frame_sample("bridge_orig", 1, ep.length - 1)
+        .unwrap()
         .unwrap();
     assert!(last.z_fut.is_none(), "no future past the episode's end");
     // DROID has no physical units: its description is the integer form.
-    let droid = opened.frame_sample("droid", 0, 0).unwrap();
+    let droid = opened.frame_sample("droid", 0, 0).unwrap().unwrap();
     assert!(
         droid
             .description
@@ -149,13 +211,51 @@ fn trains_every_paradigm_on_the_sample_corpus() {
         droid.description
     );
 
+    // pi and lpi never read the latents: with every latents directory moved away they train;
+    // wpi, lwpi and the current-latent control need them.
+    let away = dir.path().join("latents-away");
+    std::fs::create_dir_all(&away).unwrap();
+    let names: Vec<String> = opened.split_summary().into_iter().map(|d| d.0).collect();
+    for n in &names {
+        std::fs::rename(corpus.join(n).join("latents"), away.join(n)).unwrap();
+    }
+    for paradigm in ["pi", "lpi"] {
+        let run = dir.path().join(format!("bare-{paradigm}"));
+        common::ok(common::run_oxemix(&train_args(
+            c,
+            run.to_str().unwrap(),
+            paradigm,
+            "2",
+        )));
+    }
+    let x = dir.path().join("x");
+    for (paradigm, extra) in [
+        ("wpi", None),
+        ("lwpi", None),
+        ("pi", Some("--current-latent")),
+    ] {
+        let mut args = train_args(c, x.to_str().unwrap(), paradigm, "2");
+        args.extend(extra);
+        let out = common::run_oxemix(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success()
+                && err.contains("no latents for")
+                && err.contains("oxemix latents"),
+            "{paradigm} {extra:?}: {err}"
+        );
+    }
+    for n in &names {
+        std::fs::rename(away.join(n), corpus.join(n).join("latents")).unwrap();
+    }
+
     // A dataset without latents, or with a damaged shard, is an error naming it.
     let lat = corpus.join("droid/latents");
     std::fs::rename(&lat, corpus.join("droid/latents.away")).unwrap();
     let out = common::run_oxemix(&train_args(
         c,
         dir.path().join("x").to_str().unwrap(),
-        "pi",
+        "wpi",
         "2",
     ));
     let err = String::from_utf8_lossy(&out.stderr);
@@ -172,7 +272,7 @@ fn trains_every_paradigm_on_the_sample_corpus() {
     let out = common::run_oxemix(&train_args(
         c,
         dir.path().join("y").to_str().unwrap(),
-        "pi",
+        "wpi",
         "2",
     ));
     let err = String::from_utf8_lossy(&out.stderr);
@@ -233,20 +333,131 @@ fn model_bytes(run: &Path, step: &str) -> Vec<u8> {
     std::fs::read(run.join(format!("checkpoints/{step}/model.safetensors"))).unwrap()
 }
 
+fn strs(a: &[String]) -> Vec<&str> {
+    a.iter().map(String::as_str).collect()
+}
+
+/// A corpus of the sample's Bridge dataset alone (another dataset to fine-tune on).
+fn bridge_only(corpus: &Path, out: &Path) {
+    common::copy_dir(&corpus.join("bridge_orig"), &out.join("bridge_orig"));
+    let mut m: Value =
+        serde_json::from_str(&std::fs::read_to_string(corpus.join("oxemix.json")).unwrap())
+            .unwrap();
+    let list = m["datasets"].as_array_mut().unwrap();
+    list.retain(|d| d["name"] == "bridge_orig");
+    list[0]["probability"] = 1.0.into();
+    std::fs::write(out.join("oxemix.json"), m.to_string()).unwrap();
+}
+
+/// Pre-train then fine-tune, as every transfer result of the paper: a small lwpi run
+/// pre-trained on the sample corpus, fine-tuned with `--init` on Bridge alone at 1 : 0.1 : 0.
+/// The fine-tune starts from the pre-trained weights (its first logged loss is the pre-trained
+/// model's loss on the fine-tune's first batch under the fine-tune's weights), warms up for 2%
+/// of its steps, may drop heads (wpi from lwpi), refuses a checkpoint that does not fit, and a
+/// fine-tune killed after a checkpoint and resumed equals one that was not, bit for bit.
 #[test]
-fn a_killed_run_resumes_bit_for_bit() {
+fn fine_tunes_from_a_pretrained_run_and_resumes_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let corpus = corpus(dir.path());
     let c = corpus.to_str().unwrap();
+    let pre = dir.path().join("pre");
+    common::ok(common::run_oxemix(&train_args(
+        c,
+        pre.to_str().unwrap(),
+        "lwpi",
+        "10",
+    )));
+    let bridge = dir.path().join("bridge");
+    bridge_only(&corpus, &bridge);
+    let b = bridge.to_str().unwrap();
+    let finetune = |out: &Path| {
+        let mut a: Vec<String> = train_args(b, out.to_str().unwrap(), "lwpi", "100")
+            .into_iter()
+            .map(String::from)
+            .collect();
+        let w = a.iter().position(|x| x == "--warmup").unwrap();
+        a.drain(w..w + 2);
+        for x in [
+            "--init",
+            pre.to_str().unwrap(),
+            "--stage",
+            "finetune",
+            "--save-every",
+            "10",
+            "--eval-every",
+            "50",
+        ] {
+            a.push(x.to_string());
+        }
+        a
+    };
     let full = dir.path().join("full");
-    let mut args = train_args(c, full.to_str().unwrap(), "lwpi", "30");
-    args.extend(["--save-every", "10", "--eval-every", "10"]);
-    common::ok(common::run_oxemix(&args));
+    common::ok(common::run_oxemix(&strs(&finetune(&full))));
+    let cfg: train::RunConfig =
+        serde_json::from_str(&std::fs::read_to_string(full.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        (cfg.weights.action, cfg.weights.latent, cfg.weights.language),
+        (1.0, 0.1, 0.0)
+    );
+    assert_eq!(cfg.optim.warmup, 2, "2% of 100 steps");
+    let init = cfg.init.clone().unwrap();
+    assert_eq!((init.checkpoint.as_str(), init.step), ("step-00000010", 10));
+    assert!(init.dropped.is_empty(), "{:?}", init.dropped);
+    // The first step's loss is the pre-trained model's on that batch.
+    let (_, pre_model, _) = train::run::load_run(&pre, &candle_core::Device::Cpu).unwrap();
+    let source = Corpus::open(cfg.data.clone().unwrap()).unwrap();
+    let batch =
+        train::data::training_batch(&source, &cfg.model, cfg.batch, cfg.replicas, cfg.seed, 0)
+            .unwrap();
+    let want = pre_model.losses(&batch, cfg.weights).unwrap().total;
+    let want = want.to_scalar::<f32>().unwrap() as f64;
+    let (steps, _) = metrics(&full);
+    let got = steps[0]["loss"].as_f64().unwrap();
+    assert!(
+        (got - want).abs() <= 1e-6 * want.abs().max(1.0),
+        "first fine-tune loss {got}, pre-trained model's {want}"
+    );
 
-    // The same run, SIGKILLed once its step-10 checkpoint is written, then resumed.
+    // wpi from the lwpi checkpoint drops the language head; an lwpi with wider MLPs, or one
+    // from a pi checkpoint, does not fit, and the error names the parameter.
+    let wpi = dir.path().join("wpi");
+    let mut args = train_args(b, wpi.to_str().unwrap(), "wpi", "2");
+    // (pooled as lwpi pools: the latent positions are per token)
+    args.extend(["--init", pre.to_str().unwrap(), "--latent-pool", "avg4"]);
+    common::ok(common::run_oxemix(&args));
+    let w: Value =
+        serde_json::from_str(&std::fs::read_to_string(wpi.join("config.json")).unwrap()).unwrap();
+    let dropped = w["init"]["dropped"].to_string();
+    assert!(dropped.contains("context.description_pos"), "{dropped}");
+    let bad = dir.path().join("bad");
+    let mut args = train_args(b, bad.to_str().unwrap(), "lwpi", "2");
+    args.extend(["--init", pre.to_str().unwrap(), "--mlp-ratio", "2"]);
+    let out = common::run_oxemix(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--init") && err.contains("the model needs"),
+        "{err}"
+    );
+    let pi = dir.path().join("pi");
+    common::ok(common::run_oxemix(&train_args(
+        c,
+        pi.to_str().unwrap(),
+        "pi",
+        "2",
+    )));
+    let bad2 = dir.path().join("bad2");
+    let mut args = train_args(b, bad2.to_str().unwrap(), "lwpi", "2");
+    args.extend(["--init", pi.to_str().unwrap()]);
+    let out = common::run_oxemix(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no tensor '") && err.contains("this model needs"),
+        "{err}"
+    );
+
+    // The same fine-tune, SIGKILLed once its step-10 checkpoint is written, then resumed.
     let killed = dir.path().join("killed");
-    let mut args = train_args(c, killed.to_str().unwrap(), "lwpi", "30");
-    args.extend(["--save-every", "10", "--eval-every", "10"]);
+    let args = finetune(&killed);
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_oxemix"))
         .args(&args)
         .stdout(std::process::Stdio::null())
@@ -265,25 +476,129 @@ fn a_killed_run_resumes_bit_for_bit() {
     child.kill().unwrap();
     child.wait().unwrap();
     let (steps, _) = metrics(&killed);
-    assert!(steps.len() < 30, "the run finished before it was killed");
+    assert!(steps.len() < 100, "the run finished before it was killed");
     // Settings other than the run's are refused.
     let mut other = args.clone();
-    other.push("--resume");
-    other.extend(["--seed", "9"]);
-    let out = common::run_oxemix(&other);
+    other.push("--resume".into());
+    other.extend(["--seed".into(), "9".into()]);
+    let out = common::run_oxemix(&strs(&other));
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("seed"),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    args.push("--resume");
-    let out: Value = serde_json::from_str(common::ok(common::run_oxemix(&args)).trim()).unwrap();
+    let mut args = args;
+    args.push("--resume".into());
+    let out: Value =
+        serde_json::from_str(common::ok(common::run_oxemix(&strs(&args))).trim()).unwrap();
     assert!(out["first_step"].as_u64().unwrap() >= 10);
-    assert_eq!(out["steps"], 30);
-    assert!(model_bytes(&full, "step-00000030") == model_bytes(&killed, "step-00000030"));
+    assert_eq!(out["steps"], 100);
+    assert!(model_bytes(&full, "step-00000100") == model_bytes(&killed, "step-00000100"));
     assert_eq!(
         std::fs::read_to_string(full.join("metrics.jsonl")).unwrap(),
         std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap()
     );
+}
+
+/// Bridge's centimetre steps and DROID's unit velocities side by side: each dataset's
+/// normalised actions span [-1, 1] with its own statistics (with one corpus-wide set, Bridge's
+/// would not); the run records every dataset's statistics in `config.json`, and predictions come
+/// back in the units of the dataset asked for. VLAFlow's per-embodiment merge is the option.
+#[test]
+fn each_dataset_is_normalised_with_its_own_statistics() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    common::verbalized_sample(&corpus);
+    let opened = Corpus::open(options(&corpus, false, NormMode::Dataset)).unwrap();
+    let pooled = Corpus::open(options(&corpus, false, NormMode::Corpus)).unwrap();
+    let span = |stats: &train::data::SlotStats, v: &[f64], s: usize| {
+        let n: Vec<f64> = v.iter().map(|&a| stats.normalize(s, a)).collect();
+        (
+            n.iter().cloned().fold(f64::INFINITY, f64::min),
+            n.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+        )
+    };
+    let mut squashed = 0;
+    for name in ["bridge_orig", "droid"] {
+        let values = valid_values(&corpus.join(name));
+        let stats = opened.normalization.get(name).unwrap();
+        assert_eq!(stats.group, name);
+        for s in (0..14).filter(|&s| s != 6 && s != 13) {
+            let v = &values[s];
+            let distinct = v.iter().any(|&x| x != v[0]);
+            if v.is_empty() || !distinct {
+                continue;
+            }
+            let (lo, hi) = span(stats, v, s);
+            assert!(lo <= -0.99 && hi >= 0.99, "{name} slot {s}: [{lo}, {hi}]");
+            let (plo, phi) = span(pooled.normalization.get(name).unwrap(), v, s);
+            if phi - plo < 1.0 {
+                squashed += 1;
+            }
+        }
+    }
+    assert!(
+        squashed > 0,
+        "the fixture should show corpus-wide statistics squashing a dataset"
+    );
+    // VLAFlow's option: DROID and the MCAP recordings share the embodiment tag "franka", so
+    // they share the minimum of their q01s and the maximum of their q99s; RoboCOIN is min/max,
+    // unclipped.
+    let tagged = Corpus::open(options(&corpus, false, NormMode::Embodiment)).unwrap();
+    let (d, m) = (
+        opened.normalization.get("droid").unwrap(),
+        opened.normalization.get("mcap_example").unwrap(),
+    );
+    let t = tagged.normalization.get("droid").unwrap();
+    assert_eq!(t, tagged.normalization.get("mcap_example").unwrap());
+    assert_eq!(t.group, "franka");
+    for s in 0..14 {
+        if d.low[s].is_finite() && m.low[s].is_finite() {
+            assert_eq!(t.low[s], d.low[s].min(m.low[s]));
+            assert_eq!(t.high[s], d.high[s].max(m.high[s]));
+        }
+    }
+    let r = tagged.normalization.get("robocoin_cobot_magic").unwrap();
+    assert!(r.kind == "min/max" && !r.clip, "{r:?}");
+
+    // A run records the statistics; predictions come back in each dataset's units.
+    let run = dir.path().join("run");
+    let mut args = train_args(corpus.to_str().unwrap(), run.to_str().unwrap(), "pi", "3");
+    args.extend(["--eval-every", "3"]);
+    common::ok(common::run_oxemix(&args));
+    let policy = train::Policy::load(&run, &candle_core::Device::Cpu).unwrap();
+    let norm = policy.config.normalization.as_ref().unwrap();
+    assert_eq!(norm, &opened.normalization);
+    let sample = opened.frame_sample("bridge_orig", 0, 0).unwrap().unwrap();
+    let obs = |dataset| train::Observation {
+        image: &sample.image,
+        instruction: &sample.task,
+        latent: None,
+        dataset,
+    };
+    let raw = policy.predict(&obs(None), 7).unwrap();
+    for name in ["bridge_orig", "droid"] {
+        let stats = norm.get(name).unwrap();
+        let units = policy.predict(&obs(Some(name)), 7).unwrap();
+        for k in 0..16 {
+            for s in 0..14 {
+                let want = if stats.has(s) {
+                    stats.denormalize(s, raw[k][s] as f64) as f32
+                } else {
+                    raw[k][s]
+                };
+                assert_eq!(units[k][s], want, "{name} step {k} slot {s}");
+            }
+        }
+    }
+    let e = policy
+        .predict(&obs(Some("nowhere")), 7)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nowhere") && e.contains("bridge_orig"), "{e}");
+    // The held-out numbers come per dataset too.
+    let (_, evals) = metrics(&run);
+    let per = &evals.last().unwrap()["eval"]["per_dataset"];
+    assert!(per["bridge_orig"]["action_mse"].as_f64().is_some(), "{per}");
 }

@@ -83,15 +83,43 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
 
     // The integer form: the valid slots of the chunk, time-major, 1000 bins of the normalised
     // value; frame 9 has only its gripper (value 1, binary, bin 999).
+    // Normalised as the trainer normalises by default: with the dataset's own valid-slot
+    // q01/q99 (recorded in meta/oxemix.json, and checked here against the exact quantiles of
+    // the parquet's valid values to the histograms' bound, 1e-4 of the range).
     let ints = strings(&bridge, 0, "annotation.action_int");
     assert_eq!(ints[9], "999");
     let m: Value =
-        serde_json::from_str(&std::fs::read_to_string(corpus.join("oxemix.json")).unwrap())
+        serde_json::from_str(&std::fs::read_to_string(bridge.join("meta/oxemix.json")).unwrap())
             .unwrap();
     let ds = LeRobotDataset::open(&bridge).unwrap();
+    let mut valid = vec![Vec::new(); 14];
+    for e in 0..ds.num_episodes() {
+        let ep = ds.read_episode_data(e).unwrap();
+        let (a, mk) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+        for i in 0..ep.length * 14 {
+            if mk.values.get_f64(i) != 0.0 {
+                valid[i % 14].push(a.values.get_f64(i));
+            }
+        }
+    }
+    let q = |k: &str, s: usize| m["verbalize"][k][s].as_f64().unwrap();
+    for s in (0..13).filter(|&s| s != 6 && !valid[s].is_empty()) {
+        let mut v = valid[s].clone();
+        v.sort_by(f64::total_cmp);
+        let range = v[v.len() - 1] - v[0];
+        for (k, p) in [("q01", 0.01), ("q99", 0.99)] {
+            let h = (v.len() - 1) as f64 * p;
+            let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+            let exact = v[lo] + (h - lo as f64) * (v[hi] - v[lo]);
+            assert!(
+                (q(k, s) - exact).abs() <= 1e-4 * range.max(1e-12),
+                "slot {s} {k}: {} vs {exact}",
+                q(k, s)
+            );
+        }
+    }
     let ep = ds.read_episode_data(0).unwrap();
     let (a, mk) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
-    let q = |k: &str, s: usize| m["stats"]["action"][k][s].as_f64().unwrap();
     let mut want = Vec::new();
     for t in 8..10 {
         for s in 0..14 {
@@ -187,27 +215,34 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
         strings(&bridge, 0, "annotation.action_text")[9],
         "open gripper."
     );
-    // Each dataset's own statistics instead of the corpus's: recorded, and they are the
-    // dataset's valid-action quantiles.
+    // The corpus-wide statistics instead of each dataset's (`--stats corpus`): recorded, and
+    // they are oxemix.json's; the text form is clipped with those in both runs.
+    let dataset_q01 = m["verbalize"]["q01"][7].clone();
     oxemix(&[
         "verbalize",
         "--corpus",
         corpus.to_str().unwrap(),
         "--stats",
-        "dataset",
+        "corpus",
     ]);
     let prov: Value =
         serde_json::from_str(&std::fs::read_to_string(bridge.join("meta/oxemix.json")).unwrap())
             .unwrap();
-    assert_eq!(prov["verbalize"]["options"]["stats"], "dataset");
-    let acc = lerobot::stats::DatasetAccumulators::load(&bridge).unwrap();
-    let valid = &acc.numeric["action@valid"];
-    let (mm, h) = (&valid.moments[7], &valid.histograms[7]);
+    let global: Value =
+        serde_json::from_str(&std::fs::read_to_string(corpus.join("oxemix.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["verbalize"]["options"]["stats"], "corpus");
     assert_eq!(
-        prov["verbalize"]["q01"][7].as_f64().unwrap(),
-        h.quantile(0.01, mm.min, mm.max)
+        prov["verbalize"]["q01"][7],
+        global["stats"]["action"]["q01"][7]
     );
-    assert_ne!(prov["verbalize"]["q01"][7], m["stats"]["action"]["q01"][7]);
+    assert_ne!(prov["verbalize"]["q01"][7], dataset_q01);
+    for r in [&prov, &m] {
+        assert_eq!(
+            r["verbalize"]["text_clip"]["q99"],
+            global["stats"]["action"]["q99"]
+        );
+    }
     let report = lerobot::validate::validate(&bridge);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     // The videos were linked, never rewritten.

@@ -1,16 +1,20 @@
 //! What the trainer reads: samples from a built corpus (or any other [`Source`]) and the
 //! batches made of them.
 //!
-//! A corpus sample is one frame of one dataset: its task, the current V-JEPA latent, the latent
-//! `offset` frames later (from `latents/index.parquet`; none past the episode's end), the next 16
-//! actions normalised with the corpus's global q01/q99 (gripper slots stay 0..1, values clipped
-//! to [-1, 1], steps past the episode's end masked) with `mask.action`, and the frame's action
-//! description. Datasets are drawn by the corpus's sampling probabilities (`oxemix.json`), frames
-//! uniformly within a dataset (episodes in proportion to their length, SPEC section 7).
+//! A corpus sample is one frame of one dataset: its task, the frame of the dataset's primary
+//! camera (`observation.images.primary`) decoded from the corpus's video and scaled to the
+//! model's square image size, the next 16 actions normalised with the statistics of their
+//! dataset ([`Normalization`]; steps past the episode's end masked) with `mask.action`, the
+//! frame's action description, and, for models that read them, the current V-JEPA latent and the
+//! latent `offset` frames later (from `latents/index.parquet`; none past the episode's end),
+//! pooled as the paradigm wants. Datasets are drawn by the corpus's sampling probabilities
+//! (`oxemix.json`), frames uniformly within a dataset (episodes in proportion to their length,
+//! SPEC section 7).
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::Int64Type;
@@ -21,14 +25,21 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::model::{description_tokens, text_tokens, Batch, ModelConfig, ACTION_DIM, CHUNK};
+use crate::model::{
+    description_tokens, patchify, text_tokens, Batch, ModelConfig, ACTION_DIM, CHUNK,
+};
 use crate::rng::{flow_time, Rng, Stream};
 
 /// One training or evaluation sample, on the host.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
+    /// Which of the source's [`Source::datasets`] it comes from.
+    pub dataset: usize,
     pub task: String,
-    /// (latent_tokens * latent_dim) values.
+    /// The current frame: `image_size` x `image_size` RGB, row-major.
+    pub image: Vec<u8>,
+    /// (latent_tokens * latent_dim) values, as the model reads them; empty for a source opened
+    /// without latents.
     pub z_cur: Vec<f32>,
     pub z_fut: Option<Vec<f32>>,
     /// (CHUNK * ACTION_DIM) normalised actions and their 0/1 mask.
@@ -40,8 +51,13 @@ pub struct Sample {
 /// Where samples come from. Implementations must be deterministic: the same `rng` state gives
 /// the same sample.
 pub trait Source: Send + Sync {
-    /// (tokens, width) of one frame's latent.
-    fn latent_shape(&self) -> (usize, usize);
+    /// (tokens, width) of one frame's latent as samples carry it; `None` for a source without
+    /// latents.
+    fn latent_shape(&self) -> Option<(usize, usize)>;
+    /// The side of the square images samples carry.
+    fn image_size(&self) -> usize;
+    /// The datasets samples name by position.
+    fn datasets(&self) -> Vec<String>;
     fn train_sample(&self, rng: &mut Rng) -> Result<Sample, String>;
     /// The held-out samples, in a fixed order.
     fn eval_samples(&self) -> Result<Vec<Sample>, String>;
@@ -70,6 +86,34 @@ impl Language {
     }
 }
 
+/// Which statistics normalise a dataset's actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum NormMode {
+    /// Each dataset's own valid-slot q01/q99, clipped (oxemix's default, the finest grouping).
+    #[default]
+    Dataset,
+    /// VLAFlow's: the datasets of one embodiment tag share merged statistics, the minimum of
+    /// their lows and the maximum of their highs; q01/q99 clipped for OXE and DROID, min/max
+    /// unclipped for OXE-AugE and RoboCOIN.
+    Embodiment,
+    /// The corpus-wide q01/q99 of `oxemix.json` for every dataset (what the text form clips with).
+    Corpus,
+}
+
+impl NormMode {
+    pub fn parse(s: &str) -> Result<NormMode, String> {
+        match s {
+            "dataset" => Ok(NormMode::Dataset),
+            "embodiment" => Ok(NormMode::Embodiment),
+            "corpus" => Ok(NormMode::Corpus),
+            _ => Err(format!(
+                "unknown normalisation '{s}': use dataset, embodiment or corpus"
+            )),
+        }
+    }
+}
+
 /// How a corpus is split and read.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CorpusOptions {
@@ -81,11 +125,23 @@ pub struct CorpusOptions {
     pub eval_samples: usize,
     pub language: Language,
     pub seed: u64,
+    /// The side of the square frame samples carry.
+    pub image_size: usize,
+    /// Read the V-JEPA latents (`latents/` of every dataset): models whose expert reads them.
+    pub latents: bool,
+    /// Tokens averaged into one, counted on the encoder's tokens (1: none, 4: VLAFlow's
+    /// AvgPool-k4); latents pooled at extraction count towards it.
+    pub latent_pool: usize,
+    pub normalization: NormMode,
 }
 
 const GRIPPER_SLOTS: [usize; 2] = [6, 13];
 const TEXT_KEY: &str = "annotation.action_text";
 const INT_KEY: &str = "annotation.action_int";
+/// The camera the trainer shows the model.
+pub const PRIMARY_CAMERA: &str = "observation.images.primary";
+/// The valid-slot action statistics `oxemix build` keeps in `meta/oxemix_stats.json`.
+const VALID_ACTION: &str = "action@valid";
 
 fn err(path: &Path, reason: impl std::fmt::Display) -> String {
     format!("{}: {reason}", path.display())
@@ -162,7 +218,8 @@ impl Shard {
 struct FrameRef {
     episode: usize,
     frame: usize,
-    at: (usize, usize),
+    /// Its latent and its future's ((shard, row)), when the source reads latents.
+    at: Option<(usize, usize)>,
     future: Option<(usize, usize)>,
 }
 
@@ -172,26 +229,39 @@ struct EpisodeData {
     mask: Vec<f32>,
     tasks: Vec<String>,
     descriptions: Vec<String>,
+    /// The primary camera's file and the episode's first timestamp in it.
+    video: (PathBuf, f64),
 }
 
 struct DatasetData {
     name: String,
     probability: f64,
+    fps: f64,
     episodes: Vec<EpisodeData>,
     shards: Vec<Shard>,
     train: Vec<FrameRef>,
     held_out: Vec<FrameRef>,
 }
 
+/// Open video files, the most recently used last.
+struct Videos {
+    open: Vec<(PathBuf, video::Mp4Reader)>,
+}
+
+const OPEN_VIDEOS: usize = 16;
+
 /// A built corpus as a sample source.
 pub struct Corpus {
     pub options: CorpusOptions,
-    tokens: usize,
-    width: usize,
+    /// (tokens, width) of the latents as samples carry them (after pooling).
+    latent: Option<(usize, usize)>,
+    /// Encoder tokens averaged into one by the trainer (on top of any pooling at extraction).
+    pool: usize,
     datasets: Vec<DatasetData>,
+    videos: Mutex<Videos>,
     /// What `oxemix.json` says about the corpus (its manifest hash), for the run's config.
     pub manifest_hash: String,
-    /// The global q01/q99 the actions are normalised with.
+    /// The statistics each dataset's actions are normalised with.
     pub normalization: Normalization,
 }
 
@@ -200,52 +270,252 @@ fn read_json(path: &Path) -> Result<Value, String> {
     serde_json::from_str(&text).map_err(|e| err(path, format!("not JSON: {e}")))
 }
 
-fn slots(v: &Value) -> [f64; ACTION_DIM] {
-    let mut out = [f64::NAN; ACTION_DIM];
-    for (i, x) in out.iter_mut().enumerate() {
-        *x = v[i].as_f64().unwrap_or(f64::NAN);
-    }
-    out
+fn slots(v: &Value) -> Vec<f64> {
+    (0..ACTION_DIM)
+        .map(|i| v[i].as_f64().unwrap_or(f64::NAN))
+        .collect()
 }
 
-/// The corpus's normalisation: per-slot q01/q99 over valid values (`oxemix.json` stats).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Normalization {
-    pub q01: Vec<f64>,
-    pub q99: Vec<f64>,
+/// The statistics one dataset's actions are normalised with: per slot a low and a high (NaN
+/// where no value is valid), and whether values are clipped to them. Equal when every field is,
+/// NaN equal to NaN (a slot without statistics in both).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SlotStats {
+    /// The group the statistics were merged over (the dataset itself, its embodiment tag, or
+    /// the corpus).
+    pub group: String,
+    /// `q01/q99` or `min/max`.
+    pub kind: String,
+    /// NaN (JSON `null`) for a slot without valid values.
+    #[serde(with = "nan_as_null")]
+    pub low: Vec<f64>,
+    #[serde(with = "nan_as_null")]
+    pub high: Vec<f64>,
+    pub clip: bool,
 }
 
-impl Normalization {
-    /// From a corpus's `oxemix.json` (read from `path`).
-    pub fn from_manifest(v: &Value, path: &Path) -> Result<Normalization, String> {
-        let a = &v["stats"]["action"];
-        if !a["q01"].is_array() || !a["q99"].is_array() {
-            return Err(err(
-                path,
-                "no stats.action.q01/q99 (was it made by oxemix build?)",
-            ));
-        }
-        Ok(Normalization {
-            q01: slots(&a["q01"]).to_vec(),
-            q99: slots(&a["q99"]).to_vec(),
-        })
+/// JSON has no NaN: a slot without statistics is written `null` and read back as NaN.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        let o: Vec<Option<f64>> = v.iter().map(|x| x.is_finite().then_some(*x)).collect();
+        o.serialize(s)
     }
 
-    /// 2 (a - q01) / (q99 - q01 + 1e-6) - 1 clipped to [-1, 1]; gripper slots as they are.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        let o: Vec<Option<f64>> = Vec::deserialize(d)?;
+        Ok(o.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+    }
+}
+
+impl PartialEq for SlotStats {
+    fn eq(&self, o: &SlotStats) -> bool {
+        let same = |a: &[f64], b: &[f64]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+        };
+        self.group == o.group
+            && self.kind == o.kind
+            && self.clip == o.clip
+            && same(&self.low, &o.low)
+            && same(&self.high, &o.high)
+    }
+}
+
+impl SlotStats {
+    /// 2 (a - low) / (high - low + 1e-6) - 1, clipped to [-1, 1] where the statistics clip;
+    /// gripper slots thresholded at 0.5 to 0 or 1.
     pub fn normalize(&self, slot: usize, a: f64) -> f64 {
         if GRIPPER_SLOTS.contains(&slot) {
-            return a;
+            return if a >= 0.5 { 1.0 } else { 0.0 };
         }
-        (2.0 * (a - self.q01[slot]) / (self.q99[slot] - self.q01[slot] + 1e-6) - 1.0)
-            .clamp(-1.0, 1.0)
+        let v = 2.0 * (a - self.low[slot]) / (self.high[slot] - self.low[slot] + 1e-6) - 1.0;
+        if self.clip {
+            v.clamp(-1.0, 1.0)
+        } else {
+            v
+        }
     }
 
+    /// The inverse of [`SlotStats::normalize`] (gripper slots as the model gives them).
     pub fn denormalize(&self, slot: usize, a_n: f64) -> f64 {
         if GRIPPER_SLOTS.contains(&slot) {
             return a_n;
         }
-        0.5 * (a_n + 1.0) * (self.q99[slot] - self.q01[slot] + 1e-6) + self.q01[slot]
+        0.5 * (a_n + 1.0) * (self.high[slot] - self.low[slot] + 1e-6) + self.low[slot]
     }
+
+    /// Whether `slot` has statistics (some value of it was valid).
+    pub fn has(&self, slot: usize) -> bool {
+        GRIPPER_SLOTS.contains(&slot) || (self.low[slot].is_finite() && self.high[slot].is_finite())
+    }
+}
+
+/// The normalisation of a run: how it was chosen and each dataset's statistics (what
+/// `config.json` records, so predictions go back into each dataset's units).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalization {
+    pub mode: NormMode,
+    pub datasets: BTreeMap<String, SlotStats>,
+}
+
+/// One dataset's valid-slot statistics from its `meta/oxemix_stats.json`: (q01, q99, min, max).
+type ValidStats = [Vec<f64>; 4];
+
+fn valid_stats(root: &Path) -> Result<ValidStats, String> {
+    let acc = lerobot::stats::DatasetAccumulators::load(root)?;
+    let a = acc.numeric.get(VALID_ACTION).ok_or_else(|| {
+        err(
+            &root.join("meta/oxemix_stats.json"),
+            format!("no '{VALID_ACTION}' (was it made by oxemix build?)"),
+        )
+    })?;
+    let mut out: ValidStats = std::array::from_fn(|_| vec![f64::NAN; ACTION_DIM]);
+    for (d, m) in a.moments.iter().enumerate().take(ACTION_DIM) {
+        if m.count > 0 {
+            out[0][d] = a.histograms[d].quantile(0.01, m.min, m.max);
+            out[1][d] = a.histograms[d].quantile(0.99, m.min, m.max);
+            out[2][d] = m.min;
+            out[3][d] = m.max;
+        }
+    }
+    Ok(out)
+}
+
+/// Whether VLAFlow normalises a source group with min/max, unclipped (OXE-AugE and RoboCOIN),
+/// rather than q01/q99, clipped.
+fn min_max_group(group: &str) -> bool {
+    let g = group.to_ascii_lowercase();
+    g.contains("aug") || g.contains("robocoin")
+}
+
+impl Normalization {
+    /// The statistics of every listed dataset (name, root, corpus manifest entry) under `mode`.
+    fn of(
+        mode: NormMode,
+        manifest: &Value,
+        manifest_path: &Path,
+        listed: &[(String, PathBuf, Value)],
+    ) -> Result<Normalization, String> {
+        let mut datasets = BTreeMap::new();
+        match mode {
+            NormMode::Corpus => {
+                let a = &manifest["stats"]["action"];
+                if !a["q01"].is_array() || !a["q99"].is_array() {
+                    return Err(err(
+                        manifest_path,
+                        "no stats.action.q01/q99 (was it made by oxemix build?)",
+                    ));
+                }
+                for (name, _, _) in listed {
+                    datasets.insert(
+                        name.clone(),
+                        SlotStats {
+                            group: "corpus".into(),
+                            kind: "q01/q99".into(),
+                            low: slots(&a["q01"]),
+                            high: slots(&a["q99"]),
+                            clip: true,
+                        },
+                    );
+                }
+            }
+            NormMode::Dataset => {
+                for (name, root, _) in listed {
+                    let [q01, q99, _, _] = valid_stats(root)?;
+                    datasets.insert(
+                        name.clone(),
+                        SlotStats {
+                            group: name.clone(),
+                            kind: "q01/q99".into(),
+                            low: q01,
+                            high: q99,
+                            clip: true,
+                        },
+                    );
+                }
+            }
+            NormMode::Embodiment => {
+                // Merge within each tag: the minimum of the lows, the maximum of the highs.
+                let mut tags: BTreeMap<String, (bool, Vec<f64>, Vec<f64>)> = BTreeMap::new();
+                let mut tag_of = Vec::new();
+                for (name, root, entry) in listed {
+                    let tag = entry["embodiment"]
+                        .as_str()
+                        .or(entry["robot_type"].as_str())
+                        .unwrap_or(name)
+                        .to_string();
+                    let min_max = min_max_group(entry["group"].as_str().unwrap_or_default());
+                    let [q01, q99, lo, hi] = valid_stats(root)?;
+                    let (low, high) = if min_max { (lo, hi) } else { (q01, q99) };
+                    let slot = tags.entry(tag.clone()).or_insert_with(|| {
+                        (
+                            min_max,
+                            vec![f64::NAN; ACTION_DIM],
+                            vec![f64::NAN; ACTION_DIM],
+                        )
+                    });
+                    if slot.0 != min_max {
+                        return Err(err(manifest_path, format!("embodiment '{tag}' holds datasets VLAFlow normalises with q01/q99 and others it normalises with min/max ({name}): give them distinct tags")));
+                    }
+                    for d in 0..ACTION_DIM {
+                        slot.1[d] = slot.1[d].min(low[d]);
+                        slot.2[d] = slot.2[d].max(high[d]);
+                    }
+                    tag_of.push((name.clone(), tag));
+                }
+                for (name, tag) in tag_of {
+                    let (min_max, low, high) = tags[&tag].clone();
+                    datasets.insert(
+                        name,
+                        SlotStats {
+                            group: tag,
+                            kind: if min_max { "min/max" } else { "q01/q99" }.into(),
+                            low,
+                            high,
+                            clip: !min_max,
+                        },
+                    );
+                }
+            }
+        }
+        Ok(Normalization { mode, datasets })
+    }
+
+    /// The statistics `mode` gives every dataset of a built corpus (what a run on it would
+    /// normalise with; `oxemix verbalize` writes the integer form with the same).
+    pub fn open(corpus: &Path, mode: NormMode) -> Result<Normalization, String> {
+        let (manifest, manifest_path, listed) = listed_datasets(corpus)?;
+        Normalization::of(mode, &manifest, &manifest_path, &listed)
+    }
+
+    /// The statistics of dataset `name`.
+    pub fn get(&self, name: &str) -> Option<&SlotStats> {
+        self.datasets.get(name)
+    }
+}
+
+/// Averages every `k` consecutive tokens of one frame's (tokens, width) latent, in token order:
+/// VLAFlow's AvgPool-k4 (`LatentCompressor`) for `k = 4`, as `oxemix latents --pool avg4` does.
+pub fn pool_tokens(z: &[f32], tokens: usize, width: usize, k: usize) -> Vec<f32> {
+    if k <= 1 {
+        return z.to_vec();
+    }
+    let mut out = vec![0f32; tokens / k * width];
+    for (o, group) in out.chunks_exact_mut(width).zip(z.chunks_exact(k * width)) {
+        for tok in group.chunks_exact(width) {
+            for (a, &v) in o.iter_mut().zip(tok) {
+                *a += v;
+            }
+        }
+        for a in o.iter_mut() {
+            *a /= k as f32;
+        }
+    }
+    out
 }
 
 /// Reads `latents/index.parquet`: (episode, frame) -> ((shard, row), future (shard, row)).
@@ -307,76 +577,117 @@ fn held_out_episodes(seed: u64, name: &str, n: usize, fraction: f64) -> Vec<bool
     out
 }
 
+/// A corpus's manifest, its path, and its datasets with episodes: (name, root, manifest entry).
+type Listed = (Value, PathBuf, Vec<(String, PathBuf, Value)>);
+
+fn listed_datasets(corpus: &Path) -> Result<Listed, String> {
+    let manifest_path = corpus.join("oxemix.json");
+    let manifest = read_json(&manifest_path)?;
+    let entries = manifest["datasets"]
+        .as_array()
+        .ok_or_else(|| err(&manifest_path, "no datasets list"))?;
+    let mut listed = Vec::new();
+    for (i, entry) in entries.iter().enumerate() {
+        // oxemix.json is read back from disk: its names must be plain directory entries.
+        let plain = |key: &str| -> Result<String, String> {
+            let v = entry[key].as_str().unwrap_or_default();
+            lerobot::files::EntryName::new(v)
+                .map(|n| n.as_str().to_string())
+                .map_err(|e| err(&manifest_path, format!("datasets[{i}].{key}: {e}")))
+        };
+        let name = plain("name")?;
+        if entry["path"].is_null() {
+            continue;
+        }
+        let root = corpus.join(plain("path")?);
+        listed.push((name, root, entry.clone()));
+    }
+    if listed.is_empty() {
+        return Err(err(&manifest_path, "the corpus has no datasets"));
+    }
+    Ok((manifest, manifest_path, listed))
+}
+
 impl Corpus {
-    /// Opens every dataset of a corpus with its latents. Every dataset needs `latents/` (run
-    /// `oxemix latents`), all with the same tokens and width.
+    /// Opens every dataset of a corpus: its actions, tasks, descriptions and the primary
+    /// camera's files, and with `options.latents` its latents (every dataset needs `latents/`,
+    /// run `oxemix latents`, all with the same tokens and width).
     pub fn open(options: CorpusOptions) -> Result<Corpus, String> {
-        let manifest_path = options.corpus.join("oxemix.json");
-        let manifest = read_json(&manifest_path)?;
-        let norm = Normalization::from_manifest(&manifest, &manifest_path)?;
-        let listed = manifest["datasets"]
-            .as_array()
-            .ok_or_else(|| err(&manifest_path, "no datasets list"))?;
-        let mut datasets = Vec::new();
-        let mut shape: Option<(usize, usize, PathBuf)> = None;
-        let mut missing = Vec::new();
-        for (i, entry) in listed.iter().enumerate() {
-            // oxemix.json is read back from disk: its names must be plain directory entries.
-            let plain = |key: &str| -> Result<String, String> {
-                let v = entry[key].as_str().unwrap_or_default();
-                lerobot::files::EntryName::new(v)
-                    .map(|n| n.as_str().to_string())
-                    .map_err(|e| err(&manifest_path, format!("datasets[{i}].{key}: {e}")))
-            };
-            let name = plain("name")?;
-            if entry["path"].is_null() {
-                continue;
-            }
-            let root = options.corpus.join(plain("path")?);
-            let lat = root.join("latents");
-            if !lat.join("meta.json").is_file() {
-                missing.push(name);
-                continue;
-            }
-            let meta = read_json(&lat.join("meta.json"))?;
-            let tokens = meta["tokens_per_frame"].as_u64().unwrap_or(0) as usize;
-            let width = meta["hidden"].as_u64().unwrap_or(0) as usize;
-            if tokens == 0 || width == 0 {
-                return Err(err(&lat.join("meta.json"), "no tokens_per_frame/hidden"));
-            }
-            match &shape {
-                Some((t, w, first)) if (*t, *w) != (tokens, width) => {
-                    return Err(err(
-                        &lat,
-                        format!("latents are ({tokens}, {width}) a frame but {} has ({t}, {w}): compute all with the same model and pooling", first.display()),
-                    ))
+        let (manifest, manifest_path, listed) = listed_datasets(&options.corpus)?;
+        let norm = Normalization::of(options.normalization, &manifest, &manifest_path, &listed)?;
+        // Latent shape, from every dataset's latents/meta.json.
+        let mut latent: Option<(usize, usize, usize, PathBuf)> = None;
+        if options.latents {
+            let mut missing = Vec::new();
+            for (name, root, _) in &listed {
+                let lat = root.join("latents");
+                if !lat.join("meta.json").is_file() {
+                    missing.push(name.clone());
+                    continue;
                 }
-                None => shape = Some((tokens, width, lat.clone())),
-                _ => {}
+                let meta = read_json(&lat.join("meta.json"))?;
+                let tokens = meta["tokens_per_frame"].as_u64().unwrap_or(0) as usize;
+                let width = meta["hidden"].as_u64().unwrap_or(0) as usize;
+                if tokens == 0 || width == 0 {
+                    return Err(err(&lat.join("meta.json"), "no tokens_per_frame/hidden"));
+                }
+                let pooled = match meta["pool"].as_str().unwrap_or("none") {
+                    "none" => 1,
+                    "avg4" => 4,
+                    "avg16" => 16,
+                    other => {
+                        return Err(err(
+                            &lat.join("meta.json"),
+                            format!("unknown pool '{other}'"),
+                        ))
+                    }
+                };
+                match &latent {
+                    Some((t, w, p, first)) if (*t, *w, *p) != (tokens, width, pooled) => {
+                        return Err(err(
+                            &lat,
+                            format!("latents are ({tokens}, {width}) a frame pooled {pooled} but {} has ({t}, {w}) pooled {p}: compute all with the same model and pooling", first.display()),
+                        ))
+                    }
+                    None => latent = Some((tokens, width, pooled, lat.clone())),
+                    _ => {}
+                }
             }
+            if !missing.is_empty() {
+                return Err(err(
+                    &options.corpus,
+                    format!(
+                        "no latents for {} (run `oxemix latents --corpus {}` first; only wpi, lwpi and --current-latent read them)",
+                        missing.join(", "),
+                        options.corpus.display()
+                    ),
+                ));
+            }
+        }
+        let (shape, pool) = match &latent {
+            Some((tokens, width, pooled, lat)) => {
+                let want = options.latent_pool.max(1);
+                if !want.is_multiple_of(*pooled) || !(tokens * pooled).is_multiple_of(want) {
+                    return Err(err(lat, format!("the latents were pooled {pooled} at extraction ({tokens} tokens a frame); the run wants {want} encoder tokens a token: recompute them with `oxemix latents --pool none`, or pick a pooling they allow")));
+                }
+                let k = want / pooled;
+                (Some((tokens / k, *width)), k)
+            }
+            None => (None, 1),
+        };
+        let mut datasets = Vec::new();
+        for (name, root, entry) in &listed {
             let probability = entry["probability"].as_f64().unwrap_or(0.0);
+            let stats = norm.get(name).expect("statistics for every listed dataset");
             datasets.push(Corpus::open_dataset(
                 &options,
-                &norm,
-                &name,
-                &root,
+                stats,
+                name,
+                root,
                 probability,
-                tokens,
-                width,
+                latent.as_ref().map(|l| (l.0, l.1)),
             )?);
         }
-        if !missing.is_empty() {
-            return Err(err(
-                &options.corpus,
-                format!(
-                    "no latents for {} (run `oxemix latents --corpus {}` first)",
-                    missing.join(", "),
-                    options.corpus.display()
-                ),
-            ));
-        }
-        let (tokens, width, _) =
-            shape.ok_or_else(|| err(&manifest_path, "the corpus has no datasets"))?;
         if datasets.iter().all(|d| d.train.is_empty()) {
             return Err(err(&options.corpus, "no training frames"));
         }
@@ -387,36 +698,47 @@ impl Corpus {
                 .to_string(),
             normalization: norm,
             options,
-            tokens,
-            width,
+            latent: shape,
+            pool,
             datasets,
+            videos: Mutex::new(Videos { open: Vec::new() }),
         })
     }
 
     fn open_dataset(
         o: &CorpusOptions,
-        norm: &Normalization,
+        norm: &SlotStats,
         name: &str,
         root: &Path,
         probability: f64,
-        tokens: usize,
-        width: usize,
+        latent: Option<(usize, usize)>,
     ) -> Result<DatasetData, String> {
         let ds = LeRobotDataset::open(root).map_err(|e| e.to_string())?;
         let lat = root.join("latents");
-        let index = read_index(&lat.join("index.parquet"))?;
         let mut shards = Vec::new();
-        loop {
-            let p = lat.join(format!("shard-{:05}.safetensors", shards.len()));
-            if !p.is_file() {
-                break;
+        let index = match latent {
+            Some((tokens, width)) => {
+                loop {
+                    let p = lat.join(format!("shard-{:05}.safetensors", shards.len()));
+                    if !p.is_file() {
+                        break;
+                    }
+                    shards.push(Shard::open(&p, tokens, width)?);
+                }
+                Some(read_index(&lat.join("index.parquet"))?)
             }
-            shards.push(Shard::open(&p, tokens, width)?);
-        }
+            None => None,
+        };
         let held = held_out_episodes(o.seed, name, ds.num_episodes(), o.holdout);
         let mut episodes = Vec::new();
         let (mut train, mut held_out) = (Vec::new(), Vec::new());
         for (e, rec) in ds.episodes.iter().enumerate() {
+            let span = rec.videos.get(PRIMARY_CAMERA).ok_or_else(|| {
+                err(
+                    &root.join("meta/info.json"),
+                    format!("no video feature '{PRIMARY_CAMERA}': the trainer shows the model the primary camera's current frame"),
+                )
+            })?;
             let ep = ds.read_episode_data(e).map_err(|e| e.to_string())?;
             let col = |key: &str| {
                 ep.numeric
@@ -431,8 +753,7 @@ impl Corpus {
             for i in 0..n * ACTION_DIM {
                 let slot = i % ACTION_DIM;
                 let a = action.values.get_f64(i);
-                if mask_col.values.get_f64(i) != 0.0 && a.is_finite() && norm.q01[slot].is_finite()
-                {
+                if mask_col.values.get_f64(i) != 0.0 && a.is_finite() && norm.has(slot) {
                     mask[i] = 1.0;
                     actions[i] = norm.normalize(slot, a) as f32;
                 }
@@ -454,14 +775,21 @@ impl Corpus {
                 .collect();
             let tasks = (0..n).map(|i| ep.task(i).to_string()).collect();
             for f in 0..n {
-                let Some(&(at, future)) = index.get(&(rec.episode_index as i64, f as i64)) else {
-                    continue;
-                };
-                for (s, r) in std::iter::once(at).chain(future) {
-                    if s >= shards.len() || r >= shards[s].rows {
-                        return Err(err(&lat.join("index.parquet"), format!("episode {} frame {f} points at shard {s} row {r}, which does not exist", rec.episode_index)));
+                let (at, future) = match &index {
+                    Some(index) => {
+                        let Some(&(at, future)) = index.get(&(rec.episode_index as i64, f as i64))
+                        else {
+                            continue;
+                        };
+                        for (s, r) in std::iter::once(at).chain(future) {
+                            if s >= shards.len() || r >= shards[s].rows {
+                                return Err(err(&lat.join("index.parquet"), format!("episode {} frame {f} points at shard {s} row {r}, which does not exist", rec.episode_index)));
+                            }
+                        }
+                        (Some(at), future)
                     }
-                }
+                    None => (None, None),
+                };
                 let fr = FrameRef {
                     episode: e,
                     frame: f,
@@ -479,11 +807,13 @@ impl Corpus {
                 mask,
                 tasks,
                 descriptions,
+                video: (span.path.clone(), span.from_timestamp),
             });
         }
         Ok(DatasetData {
             name: name.to_string(),
             probability,
+            fps: ds.fps().as_f64(),
             episodes,
             shards,
             train,
@@ -491,8 +821,47 @@ impl Corpus {
         })
     }
 
-    fn sample(&self, d: &DatasetData, fr: &FrameRef) -> Sample {
-        let n = self.tokens * self.width;
+    /// Frame `frame` of an episode's primary camera, scaled to the image size.
+    fn image(&self, d: &DatasetData, ep: &EpisodeData, frame: usize) -> Result<Vec<u8>, String> {
+        let size = self.options.image_size;
+        let (path, from) = &ep.video;
+        let t = from + frame as f64 / d.fps;
+        let mut videos = self.videos.lock().unwrap_or_else(|p| p.into_inner());
+        let at = match videos.open.iter().position(|(p, _)| p == path) {
+            Some(i) => i,
+            None => {
+                let mut reader = video::Mp4Reader::open(path).map_err(|e| e.to_string())?;
+                reader.set_output_size(size as u32, size as u32);
+                if videos.open.len() >= OPEN_VIDEOS {
+                    videos.open.remove(0);
+                }
+                videos.open.push((path.clone(), reader));
+                videos.open.len() - 1
+            }
+        };
+        let entry = videos.open.remove(at);
+        videos.open.push(entry);
+        let reader = &mut videos.open.last_mut().expect("pushed above").1;
+        let frames = reader
+            .decode_range_at_most(t, t + 0.5 / d.fps, 1)
+            .map_err(|e| e.to_string())?;
+        let frame_rgb = frames.into_iter().next().ok_or_else(|| {
+            err(
+                path,
+                format!("no frame at {t:.4} s ({} frame {frame})", d.name),
+            )
+        })?;
+        Ok(frame_rgb.rgb)
+    }
+
+    fn latent_row(&self, d: &DatasetData, (s, r): (usize, usize)) -> Vec<f32> {
+        let (tokens, width) = self.latent.expect("latents were read");
+        let raw = d.shards[s].row(r, tokens * self.pool * width);
+        pool_tokens(&raw, tokens * self.pool, width, self.pool)
+    }
+
+    fn sample(&self, di: usize, fr: &FrameRef) -> Result<Sample, String> {
+        let d = &self.datasets[di];
         let ep = &d.episodes[fr.episode];
         let len = ep.tasks.len();
         let mut actions = vec![0f32; CHUNK * ACTION_DIM];
@@ -504,26 +873,34 @@ impl Corpus {
             mask[k * ACTION_DIM..(k + 1) * ACTION_DIM]
                 .copy_from_slice(&ep.mask[src..src + ACTION_DIM]);
         }
-        Sample {
+        Ok(Sample {
+            dataset: di,
             task: ep.tasks[fr.frame].clone(),
-            z_cur: d.shards[fr.at.0].row(fr.at.1, n),
-            z_fut: fr.future.map(|(s, r)| d.shards[s].row(r, n)),
+            image: self.image(d, ep, fr.frame)?,
+            z_cur: fr.at.map(|at| self.latent_row(d, at)).unwrap_or_default(),
+            z_fut: fr.future.map(|at| self.latent_row(d, at)),
             actions,
             mask,
             description: ep.descriptions[fr.frame].clone(),
-        }
+        })
     }
 
     /// The sample of one frame (dataset by name, episode by position, frame), whichever split it
-    /// is in; `None` where the frame has no latent.
-    pub fn frame_sample(&self, dataset: &str, episode: usize, frame: usize) -> Option<Sample> {
-        let d = self.datasets.iter().find(|d| d.name == dataset)?;
+    /// is in; `None` where the frame has no sample (no latent, for a corpus read with latents).
+    pub fn frame_sample(
+        &self,
+        dataset: &str,
+        episode: usize,
+        frame: usize,
+    ) -> Option<Result<Sample, String>> {
+        let di = self.datasets.iter().position(|d| d.name == dataset)?;
+        let d = &self.datasets[di];
         let fr = d
             .train
             .iter()
             .chain(&d.held_out)
             .find(|f| f.episode == episode && f.frame == frame)?;
-        Some(self.sample(d, fr))
+        Some(self.sample(di, fr))
     }
 
     /// The datasets none of whose frames has a description (a corpus not run through
@@ -550,8 +927,16 @@ impl Corpus {
 }
 
 impl Source for Corpus {
-    fn latent_shape(&self) -> (usize, usize) {
-        (self.tokens, self.width)
+    fn latent_shape(&self) -> Option<(usize, usize)> {
+        self.latent
+    }
+
+    fn image_size(&self) -> usize {
+        self.options.image_size
+    }
+
+    fn datasets(&self) -> Vec<String> {
+        self.datasets.iter().map(|d| d.name.clone()).collect()
     }
 
     fn train_sample(&self, rng: &mut Rng) -> Result<Sample, String> {
@@ -571,9 +956,10 @@ impl Source for Corpus {
         } else {
             self.datasets.iter().map(|d| d.train.len() as f64).collect()
         };
-        let d = &self.datasets[rng.weighted(&weights)];
+        let di = rng.weighted(&weights);
+        let d = &self.datasets[di];
         let fr = d.train[rng.below(d.train.len())];
-        Ok(self.sample(d, &fr))
+        self.sample(di, &fr)
     }
 
     fn eval_samples(&self) -> Result<Vec<Sample>, String> {
@@ -584,12 +970,12 @@ impl Source for Corpus {
             .flat_map(|(i, d)| d.held_out.iter().map(move |f| (i, *f)))
             .collect();
         let k = all.len().min(self.options.eval_samples);
-        Ok((0..k)
+        (0..k)
             .map(|j| {
                 let (i, fr) = all[j * all.len() / k];
-                self.sample(&self.datasets[i], &fr)
+                self.sample(i, &fr)
             })
-            .collect())
+            .collect()
     }
 }
 
@@ -603,12 +989,14 @@ pub fn make_batch(
 ) -> Batch {
     let b = samples.len();
     let zn = cfg.latent_tokens * cfg.latent_dim;
+    let (latents, future) = (cfg.reads_latents(), cfg.paradigm.latent());
     let mut batch = Batch {
         b,
         replicas,
         text: Vec::with_capacity(b * cfg.text_len),
-        z_cur: Vec::with_capacity(b * zn),
-        z_fut: Vec::with_capacity(b * zn),
+        image: Vec::with_capacity(b * cfg.image_tokens() * cfg.patch_dim()),
+        z_cur: Vec::with_capacity(if latents { b * zn } else { 0 }),
+        z_fut: Vec::with_capacity(if future { b * zn } else { 0 }),
         has_future: Vec::with_capacity(b),
         actions: Vec::with_capacity(b * CHUNK * ACTION_DIM),
         mask: Vec::with_capacity(b * CHUNK * ACTION_DIM),
@@ -618,14 +1006,19 @@ pub fn make_batch(
     };
     for s in samples {
         text_tokens(&s.task, cfg.text_len, &mut batch.text);
-        batch.z_cur.extend_from_slice(&s.z_cur);
+        patchify(&s.image, cfg.image_size, cfg.patch, &mut batch.image);
+        if latents {
+            batch.z_cur.extend_from_slice(&s.z_cur);
+        }
         match &s.z_fut {
-            Some(z) => {
+            Some(z) if future => {
                 batch.z_fut.extend_from_slice(z);
                 batch.has_future.push(1.0);
             }
-            None => {
-                batch.z_fut.extend(std::iter::repeat_n(0.0, zn));
+            _ => {
+                if future {
+                    batch.z_fut.extend(std::iter::repeat_n(0.0, zn));
+                }
                 batch.has_future.push(0.0);
             }
         }
@@ -664,16 +1057,30 @@ pub fn training_batch(
     ))
 }
 
-/// Checks that a source's latents fit a model.
+/// Checks that a source's samples fit a model: its image size, and its latents where the model
+/// reads them.
 pub fn check_shape(source: &dyn Source, cfg: &ModelConfig) -> Result<(), String> {
-    let (t, w) = source.latent_shape();
-    if (t, w) != (cfg.latent_tokens, cfg.latent_dim) {
+    if source.image_size() != cfg.image_size {
         return Err(format!(
-            "the data's latents are ({t}, {w}) a frame, the model's ({}, {})",
-            cfg.latent_tokens, cfg.latent_dim
+            "the data's images are {0}x{0}, the model's {1}x{1}",
+            source.image_size(),
+            cfg.image_size
         ));
     }
-    Ok(())
+    if !cfg.reads_latents() {
+        return Ok(());
+    }
+    match source.latent_shape() {
+        None => Err(format!(
+            "the {} model reads the current V-JEPA latents, and the data has none",
+            cfg.paradigm.name()
+        )),
+        Some((t, w)) if (t, w) != (cfg.latent_tokens, cfg.latent_dim) => Err(format!(
+            "the data's latents are ({t}, {w}) a frame, the model's ({}, {})",
+            cfg.latent_tokens, cfg.latent_dim
+        )),
+        Some(_) => Ok(()),
+    }
 }
 
 /// The top-level keys whose values differ between two JSON objects.

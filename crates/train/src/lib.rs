@@ -15,9 +15,12 @@ pub mod optim;
 pub mod rng;
 pub mod run;
 
-pub use data::{Corpus, CorpusOptions, Language, Sample, Source};
+pub use data::{Corpus, CorpusOptions, Language, NormMode, Normalization, Sample, Source};
 pub use model::{Model, ModelConfig, Paradigm};
-pub use run::{evaluate, train, EvalMetrics, Policy, RunConfig, Stage, StepMetrics, TrainError};
+pub use run::{
+    evaluate, train, EvalMetrics, Init, Observation, Policy, RunConfig, Stage, StepMetrics,
+    TrainError,
+};
 
 /// Keeps freed tensor buffers in the process instead of handing them back to the kernel.
 ///

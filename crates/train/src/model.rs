@@ -1,23 +1,29 @@
-//! The model: a small context encoder (task text and current V-JEPA latents, in the VLM's place)
-//! and a flow-matching DiT action expert with AdaLN timestep conditioning.
+//! The model: a small context encoder (task text and the current camera frame, in the VLM's
+//! place) and a flow-matching DiT action expert with AdaLN timestep conditioning.
 //!
-//! Sequence, per sample: `[context | latent tokens | action tokens]`.
-//! - Context: the task's UTF-8 bytes (embedded, learned positions) and the current latent tokens
-//!   (a linear projection, learned positions), through `context_depth` bidirectional pre-LN
-//!   blocks; text padding is masked as a key. For `lpi`/`lwpi` the action description's bytes
-//!   follow in the same pass as a prefix-LM: description queries see the context and earlier
-//!   description bytes, context queries never see the description, so the context the expert
-//!   reads is the same with or without it. The language loss is next-byte cross-entropy through
-//!   the tied byte embedding: the paper's autoregressive VLM head, scaled down.
-//! - Expert: every DiT block attends over `[context ; its own tokens]` (keys and values of the
-//!   context made by the block's own projections: the paper's layer-wise KV sharing). Latent
-//!   tokens (`wpi`/`lwpi`: an MLP of the current latents plus positions) see the context and each
-//!   other, never the action tokens; action tokens see everything. AdaLN: the continuous time
-//!   through a 256-frequency sinusoid (max period 10,000) and an MLP gives shift, scale and gate
-//!   for attention and MLP of every block. Action tokens embed the noisy chunk together with the
+//! - Context: the task's UTF-8 bytes (embedded, learned positions) and the current frame of the
+//!   dataset's primary camera (`image_size` square RGB in patches of `patch`, each patch a linear
+//!   embedding plus a learned position: the VLM's vision tower, scaled down and trained end to
+//!   end), through `context_depth` bidirectional pre-LN blocks; text padding is masked as a key.
+//!   For `lpi`/`lwpi` the action description's bytes follow in the same pass as a prefix-LM:
+//!   description queries see the context and earlier description bytes, context queries never
+//!   see the description, so the context the expert reads is the same with or without it. The
+//!   language loss is next-byte cross-entropy through the tied byte embedding: the paper's
+//!   autoregressive VLM head, scaled down.
+//! - Expert: DiT block i attends over `[context block i's keys and values ; its own]`: the
+//!   paper's layer-wise KV-cache sharing (appendix, "Key-Value Cache Sharing"), layers aligned
+//!   from the first. Latent tokens (`wpi`/`lwpi`, and the "action-only + current V-JEPA" control:
+//!   an MLP of the current V-JEPA latents plus positions) see the context and each other, never
+//!   the action tokens; action tokens see everything. AdaLN: the continuous time through a
+//!   256-frequency sinusoid (max period 10,000) and an MLP gives shift, scale and gate for
+//!   attention and MLP of every block. Action tokens embed the noisy chunk together with the
 //!   discrete time `floor(1000 t)` (VLAFlow's action encoder), plus learned positions.
 //! - Heads: an action decoder MLP (ReLU, VLAFlow's) to 14 values per step; for `wpi`/`lwpi` a latent
 //!   decoder MLP from the latent tokens to the future latent tokens.
+//!
+//! Only what a paradigm trains exists: without the language head nothing reads the context
+//! encoder's output past the last shared layer's keys and values, so that block is keys and
+//! values only and there is no final norm.
 
 use candle_core::{Device, Result, Tensor, D};
 use serde::{Deserialize, Serialize};
@@ -87,10 +93,18 @@ pub struct ModelConfig {
     pub heads: usize,
     /// DiT blocks of the action expert.
     pub depth: usize,
-    /// Blocks of the context encoder.
+    /// Blocks of the context encoder: at least `depth` (expert block i reads context block i).
     pub context_depth: usize,
     pub mlp_ratio: usize,
-    /// Latent tokens per frame and their width (from the corpus's latents).
+    /// The current frame's side in pixels (square RGB) and the patch side.
+    pub image_size: usize,
+    pub patch: usize,
+    /// The "action-only + current V-JEPA" control: `pi`/`lpi` with the current latents as the
+    /// expert's prefix (as `wpi` has them) and no future-latent head.
+    #[serde(default)]
+    pub current_latent: bool,
+    /// Latent tokens per frame and their width, as the model reads them (after the trainer's
+    /// pooling); unused by paradigms that read no latents.
     pub latent_tokens: usize,
     pub latent_dim: usize,
     /// Task bytes kept (longer tasks are cut).
@@ -116,6 +130,24 @@ impl ModelConfig {
         if self.depth == 0 || self.context_depth == 0 || self.mlp_ratio == 0 {
             return Err("depth, context depth and MLP ratio must be at least 1".into());
         }
+        if self.context_depth < self.depth {
+            return Err(format!(
+                "the context encoder has {} blocks and the expert {}: expert block i reads context block i, so the context needs at least as many",
+                self.context_depth, self.depth
+            ));
+        }
+        if self.patch == 0 || self.image_size == 0 || !self.image_size.is_multiple_of(self.patch) {
+            return Err(format!(
+                "the image side {} must be a positive multiple of the patch side {}",
+                self.image_size, self.patch
+            ));
+        }
+        if self.current_latent && self.paradigm.latent() {
+            return Err(format!(
+                "--current-latent is the control for pi and lpi; {} reads the current latents already",
+                self.paradigm.name()
+            ));
+        }
         if self.latent_tokens == 0
             || self.latent_dim == 0
             || self.text_len == 0
@@ -129,12 +161,27 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// Whether the expert reads the current V-JEPA latents (its prefix).
+    pub fn reads_latents(&self) -> bool {
+        self.paradigm.latent() || self.current_latent
+    }
+
     fn expert_latents(&self) -> usize {
-        if self.paradigm.latent() {
+        if self.reads_latents() {
             self.latent_tokens
         } else {
             0
         }
+    }
+
+    /// Image tokens of the context.
+    pub fn image_tokens(&self) -> usize {
+        (self.image_size / self.patch).pow(2)
+    }
+
+    /// Values of one patch (RGB).
+    pub fn patch_dim(&self) -> usize {
+        3 * self.patch * self.patch
     }
 }
 
@@ -145,9 +192,13 @@ pub struct Batch {
     pub replicas: usize,
     /// (b, text_len) byte tokens, PAD after the text.
     pub text: Vec<u32>,
-    /// (b, latent_tokens, latent_dim) current latents.
+    /// (b, image_tokens, patch_dim) the current frame's patches, pixels scaled to [-1, 1]
+    /// ([`patchify`]).
+    pub image: Vec<f32>,
+    /// (b, latent_tokens, latent_dim) current latents (models that read them; empty otherwise).
     pub z_cur: Vec<f32>,
-    /// (b, latent_tokens, latent_dim) future latents (zeros where there is none).
+    /// (b, latent_tokens, latent_dim) future latents (zeros where there is none; empty for
+    /// models without the latent head).
     pub z_fut: Vec<f32>,
     /// (b) 1 where the future latent exists.
     pub has_future: Vec<f32>,
@@ -169,16 +220,28 @@ pub struct Losses {
     pub language: Option<Tensor>,
 }
 
-/// Loss weights.
+/// Loss weights: L = action * L_act + latent * L_lat + language * L_lang.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Weights {
+    #[serde(default = "one")]
+    pub action: f64,
     pub latent: f64,
     pub language: f64,
 }
 
+fn one() -> f64 {
+    1.0
+}
+
+/// A context block; the last shared one of a model without the language head is keys and
+/// values only (`rest` is `None`).
 struct ContextBlock {
     norm1: LayerNorm,
     qkv: Linear,
+    rest: Option<ContextRest>,
+}
+
+struct ContextRest {
     proj: Linear,
     norm2: LayerNorm,
     mlp: Mlp,
@@ -200,10 +263,10 @@ pub struct Model {
     byte_embed: Tensor,
     text_pos: Tensor,
     desc_pos: Option<Tensor>,
-    vis_proj: Linear,
-    vis_pos: Tensor,
+    image_in: Linear,
+    image_pos: Tensor,
     context: Vec<ContextBlock>,
-    context_norm: LayerNorm,
+    context_norm: Option<LayerNorm>,
     time_mlp: Mlp,
     action_in: Linear,
     action_mix: Mlp,
@@ -215,10 +278,11 @@ pub struct Model {
     latent_out: Option<Mlp>,
 }
 
-/// The context the expert reads: (b, context_len, dim) tokens and the additive key mask
-/// (b, 1, 1, context_len) that hides text padding.
+/// The context the expert reads: the keys and values of the context positions at every shared
+/// layer, (b, context_len, dim) each, and the additive key mask (b, 1, 1, context_len) that hides
+/// text padding.
 pub struct Context {
-    pub tokens: Tensor,
+    pub layers: Vec<(Tensor, Tensor)>,
     pub key_mask: Tensor,
     /// (b, description_len, dim) description states (language paradigms, when given).
     pub description: Option<Tensor>,
@@ -233,6 +297,23 @@ fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
     layer_norm(x)?
         .broadcast_mul(&(scale + 1.0)?)?
         .broadcast_add(shift)
+}
+
+/// Appends the patches of a `size` x `size` RGB image (row-major, 3 bytes a pixel) in patches of
+/// `patch`: tokens row-major over the patch grid, each patch's values in (row, column, channel)
+/// order, pixels scaled to [-1, 1] (`v / 127.5 - 1`).
+pub fn patchify(rgb: &[u8], size: usize, patch: usize, out: &mut Vec<f32>) {
+    let grid = size / patch;
+    for py in 0..grid {
+        for px in 0..grid {
+            for y in 0..patch {
+                let row = (py * patch + y) * size + px * patch;
+                for &v in &rgb[row * 3..(row + patch) * 3] {
+                    out.push(v as f32 / 127.5 - 1.0);
+                }
+            }
+        }
+    }
 }
 
 impl Model {
@@ -250,9 +331,10 @@ impl Model {
         let d = config.dim;
         let hidden = d * config.mlp_ratio;
         let (c, e) = (Group::Context, Group::Expert);
+        let language = config.paradigm.language();
         let byte_embed = p.normal("context.byte_embed", c, &[VOCAB, d], 0.02)?;
         let text_pos = p.normal("context.text_pos", c, &[config.text_len, d], 0.02)?;
-        let desc_pos = if config.paradigm.language() {
+        let desc_pos = if language {
             Some(p.normal(
                 "context.description_pos",
                 c,
@@ -262,25 +344,40 @@ impl Model {
         } else {
             None
         };
-        let vis_proj = Linear::new(&mut p, "context.latent_proj", c, config.latent_dim, d, true)?;
-        let vis_pos = p.normal("context.latent_pos", c, &[config.latent_tokens, d], 0.02)?;
+        let image_in = Linear::new(&mut p, "context.image_in", c, config.patch_dim(), d, true)?;
+        let image_pos = p.normal("context.image_pos", c, &[config.image_tokens(), d], 0.02)?;
+        // Without the language head, blocks past the last shared one would train nothing.
+        let blocks_kept = if language {
+            config.context_depth
+        } else {
+            config.depth
+        };
         let mut context = Vec::new();
-        for i in 0..config.context_depth {
+        for i in 0..blocks_kept {
             let n = format!("context.block{i}");
-            context.push(ContextBlock {
-                norm1: LayerNorm::new(&mut p, &format!("{n}.norm1"), c, d)?,
-                qkv: Linear::new(&mut p, &format!("{n}.qkv"), c, d, 3 * d, true)?,
-                proj: Linear::new(&mut p, &format!("{n}.proj"), c, d, d, true)?,
-                norm2: LayerNorm::new(&mut p, &format!("{n}.norm2"), c, d)?,
-                mlp: Mlp::new(&mut p, &format!("{n}.mlp"), c, (d, hidden, d))?,
-            });
+            let norm1 = LayerNorm::new(&mut p, &format!("{n}.norm1"), c, d)?;
+            let qkv = Linear::new(&mut p, &format!("{n}.qkv"), c, d, 3 * d, true)?;
+            let rest = if language || i + 1 < blocks_kept {
+                Some(ContextRest {
+                    proj: Linear::new(&mut p, &format!("{n}.proj"), c, d, d, true)?,
+                    norm2: LayerNorm::new(&mut p, &format!("{n}.norm2"), c, d)?,
+                    mlp: Mlp::new(&mut p, &format!("{n}.mlp"), c, (d, hidden, d))?,
+                })
+            } else {
+                None
+            };
+            context.push(ContextBlock { norm1, qkv, rest });
         }
-        let context_norm = LayerNorm::new(&mut p, "context.norm", c, d)?;
+        let context_norm = if language {
+            Some(LayerNorm::new(&mut p, "context.norm", c, d)?)
+        } else {
+            None
+        };
         let time_mlp = Mlp::new(&mut p, "expert.time_mlp", e, (256, d, d))?;
         let action_in = Linear::new(&mut p, "expert.action_in", e, ACTION_DIM, d, true)?;
         let action_mix = Mlp::new(&mut p, "expert.action_mix", e, (2 * d, d, d))?;
         let action_pos = p.normal("expert.action_pos", e, &[CHUNK, d], 0.02)?;
-        let latent_in = if config.paradigm.latent() {
+        let latent_in = if config.reads_latents() {
             let mlp = Mlp::new(&mut p, "expert.latent_in", e, (config.latent_dim, d, d))?;
             let pos = p.normal("expert.latent_pos", e, &[config.latent_tokens, d], 0.02)?;
             Some((mlp, pos))
@@ -317,8 +414,8 @@ impl Model {
             byte_embed,
             text_pos,
             desc_pos,
-            vis_proj,
-            vis_pos,
+            image_in,
+            image_pos,
             context,
             context_norm,
             time_mlp,
@@ -337,27 +434,31 @@ impl Model {
         &self.device
     }
 
-    /// Encodes the context of `b` samples; with `description` (b, description_len) tokens the
-    /// description states too, in the same prefix-LM pass.
+    /// Encodes the context of `b` samples (their task bytes and image patches); with
+    /// `description` (b, description_len) tokens the description states too, in the same
+    /// prefix-LM pass.
     pub fn encode_context(
         &self,
         b: usize,
         text: &[u32],
-        z_cur: &[f32],
+        image: &[f32],
         description: Option<&[u32]>,
     ) -> Result<Context> {
         let cfg = &self.config;
         let dev = &self.device;
-        let (lt, nz, d) = (cfg.text_len, cfg.latent_tokens, cfg.dim);
-        let lc = lt + nz;
+        let (lt, ni, d) = (cfg.text_len, cfg.image_tokens(), cfg.dim);
+        let lc = lt + ni;
         let text_ids = ids(text, (b, lt), dev)?;
         let text_emb = self
             .byte_embed
             .index_select(&text_ids.flatten_all()?, 0)?
             .reshape((b, lt, d))?;
         let text_emb = text_emb.broadcast_add(&self.text_pos)?;
-        let z = Tensor::from_vec(z_cur.to_vec(), (b, nz, cfg.latent_dim), dev)?;
-        let vis = self.vis_proj.forward(&z)?.broadcast_add(&self.vis_pos)?;
+        let patches = Tensor::from_vec(image.to_vec(), (b, ni, cfg.patch_dim()), dev)?;
+        let vis = self
+            .image_in
+            .forward(&patches)?
+            .broadcast_add(&self.image_pos)?;
         let mut parts = vec![text_emb, vis];
         let (description, desc_pos) = match (description, &self.desc_pos) {
             (Some(d), Some(p)) => (Some(d), Some(p)),
@@ -389,19 +490,23 @@ impl Model {
             }
         }
         let mask = Tensor::from_vec(mask, (b, 1, l, l), dev)?;
-        for blk in &self.context {
+        let mut layers = Vec::new();
+        for (i, blk) in self.context.iter().enumerate() {
             let h = blk.norm1.forward(&x)?;
             let qkv = blk.qkv.forward(&h)?;
-            let q = qkv.narrow(D::Minus1, 0, d)?;
             let k = qkv.narrow(D::Minus1, d, d)?;
             let v = qkv.narrow(D::Minus1, 2 * d, d)?;
+            if i < cfg.depth {
+                layers.push((k.narrow(1, 0, lc)?, v.narrow(1, 0, lc)?));
+            }
+            let Some(rest) = &blk.rest else { break };
+            let q = qkv.narrow(D::Minus1, 0, d)?;
             x = (&x
-                + blk
+                + rest
                     .proj
                     .forward(&attention(&q, &k, &v, &mask, cfg.heads)?)?)?;
-            x = (&x + blk.mlp.forward(&blk.norm2.forward(&x)?)?)?;
+            x = (&x + rest.mlp.forward(&rest.norm2.forward(&x)?)?)?;
         }
-        let x = self.context_norm.forward(&x)?;
         let mut key_mask = vec![0f32; b * lc];
         for s in 0..b {
             for k in 0..lt {
@@ -410,21 +515,21 @@ impl Model {
                 }
             }
         }
+        let description = match &self.context_norm {
+            Some(norm) if ld > 0 => Some(norm.forward(&x.narrow(1, lc, ld)?)?),
+            _ => None,
+        };
         Ok(Context {
-            tokens: x.narrow(1, 0, lc)?,
+            layers,
             key_mask: Tensor::from_vec(key_mask, (b, 1, 1, lc), dev)?,
-            description: if ld > 0 {
-                Some(x.narrow(1, lc, ld)?)
-            } else {
-                None
-            },
+            description,
         })
     }
 
     /// Writes the action description for one sample (language paradigms): greedy next-byte
     /// decoding from BOS until EOS or `description_len - 1` bytes. Training never needs it (the
     /// paper generates no text at inference either); it shows what the language head learned.
-    pub fn describe(&self, text: &[u32], z_cur: &[f32]) -> Result<String> {
+    pub fn describe(&self, text: &[u32], image: &[f32]) -> Result<String> {
         let ld = self.config.description_len;
         if !self.config.paradigm.language() {
             candle_core::bail!(
@@ -438,7 +543,7 @@ impl Model {
             desc.extend(out.iter().map(|&b| b as u32));
             let pos = desc.len() - 1;
             desc.resize(ld, PAD);
-            let ctx = self.encode_context(1, text, z_cur, Some(&desc))?;
+            let ctx = self.encode_context(1, text, image, Some(&desc))?;
             let states = ctx
                 .description
                 .expect("a language paradigm encodes the description");
@@ -467,7 +572,7 @@ impl Model {
             return Ok(None);
         }
         let ctx =
-            self.encode_context(batch.b, &batch.text, &batch.z_cur, Some(&batch.description))?;
+            self.encode_context(batch.b, &batch.text, &batch.image, Some(&batch.description))?;
         match &ctx.description {
             Some(states) => Ok(Some(self.language_loss(
                 states,
@@ -557,7 +662,7 @@ impl Model {
         let le = nl + CHUNK;
         // Expert queries over [context ; expert tokens]: the context's padding stays hidden,
         // latent queries do not see action tokens, action queries see everything.
-        let lc = ctx.tokens.dim(1)?;
+        let lc = ctx.key_mask.dim(3)?;
         let mut own = vec![0f32; le * le];
         for q in 0..nl {
             for k in nl..le {
@@ -569,16 +674,27 @@ impl Model {
             .replicate(&ctx.key_mask, replicas)?
             .broadcast_as((n, 1, le, lc))?;
         let mask = Tensor::cat(&[ctx_mask.contiguous()?, own.contiguous()?], 3)?;
-        for blk in &self.blocks {
+        for (blk, (k_ctx, v_ctx)) in self.blocks.iter().zip(&ctx.layers) {
             let m = blk.modulation.forward(&c)?.unsqueeze(1)?;
             let chunk = |i: usize| m.narrow(2, i * d, d);
             let h = modulate(&x, &chunk(0)?, &chunk(1)?)?;
             // The context's keys and values are the same for every replica of a sample: made
-            // once per sample, then repeated.
-            let kv_ctx = self.replicate(&blk.kv.forward(&ctx.tokens)?, replicas)?;
-            let kv = Tensor::cat(&[&kv_ctx, &blk.kv.forward(&h)?], 1)?;
-            let k = kv.narrow(D::Minus1, 0, d)?;
-            let v = kv.narrow(D::Minus1, d, d)?;
+            // once per sample by the context block, then repeated.
+            let kv = blk.kv.forward(&h)?;
+            let k = Tensor::cat(
+                &[
+                    &self.replicate(k_ctx, replicas)?,
+                    &kv.narrow(D::Minus1, 0, d)?,
+                ],
+                1,
+            )?;
+            let v = Tensor::cat(
+                &[
+                    &self.replicate(v_ctx, replicas)?,
+                    &kv.narrow(D::Minus1, d, d)?,
+                ],
+                1,
+            )?;
             let att = attention(&blk.q.forward(&h)?, &k, &v, &mask, cfg.heads)?;
             x = (&x + blk.proj.forward(&att)?.broadcast_mul(&chunk(2)?)?)?;
             let h = modulate(&x, &chunk(3)?, &chunk(4)?)?;
@@ -607,6 +723,24 @@ impl Model {
             .index_select(&Tensor::from_vec(idx, b * replicas, &self.device)?, 0)
     }
 
+    /// The current latents of a batch as the expert reads them (`None` for models without).
+    fn current_latents(&self, b: usize, z_cur: &[f32]) -> Result<Option<Tensor>> {
+        let cfg = &self.config;
+        if !cfg.reads_latents() {
+            return Ok(None);
+        }
+        let shape = (b, cfg.latent_tokens, cfg.latent_dim);
+        if z_cur.len() != b * cfg.latent_tokens * cfg.latent_dim {
+            candle_core::bail!(
+                "the batch has {} current-latent values, the model reads {b} x {} x {}",
+                z_cur.len(),
+                cfg.latent_tokens,
+                cfg.latent_dim
+            );
+        }
+        Ok(Some(Tensor::from_vec(z_cur.to_vec(), shape, &self.device)?))
+    }
+
     /// The training losses of a batch (the objective exactly as the paper).
     pub fn losses(&self, batch: &Batch, weights: Weights) -> Result<Losses> {
         let cfg = &self.config;
@@ -617,7 +751,7 @@ impl Model {
         let ctx = self.encode_context(
             b,
             &batch.text,
-            &batch.z_cur,
+            &batch.image,
             lang.then_some(&batch.description[..]),
         )?;
         let language = match &ctx.description {
@@ -632,18 +766,14 @@ impl Model {
         // x_t = (1 - t) eps + t a; the target velocity is a - eps.
         let x_t = (eps.broadcast_mul(&(1.0 - &t)?)? + a.broadcast_mul(&t)?)?;
         let target = (&a - &eps)?;
-        let z_shape = (b, cfg.latent_tokens, cfg.latent_dim);
-        let z_cur = if cfg.paradigm.latent() {
-            Some(Tensor::from_vec(batch.z_cur.clone(), z_shape, dev)?)
-        } else {
-            None
-        };
+        let z_cur = self.current_latents(b, &batch.z_cur)?;
         let (v, z_pred) = self.expert(&ctx, r, z_cur.as_ref(), &x_t, &batch.t)?;
         let valid = mask.sum_all()?.to_scalar::<f32>()?;
         let action = ((v - target)?.sqr()? * &mask)?.sum_all()? / (valid.max(1.0) as f64);
         let action = action?;
         let latent = match z_pred {
             Some(z_pred) => {
+                let z_shape = (b, cfg.latent_tokens, cfg.latent_dim);
                 let fut =
                     self.replicate(&Tensor::from_vec(batch.z_fut.clone(), z_shape, dev)?, r)?;
                 let has = self.replicate(
@@ -657,7 +787,7 @@ impl Model {
             }
             None => None,
         };
-        let mut total = action.clone();
+        let mut total = (&action * weights.action)?;
         if let Some(l) = &latent {
             total = (total + (l * weights.latent)?)?;
         }
@@ -677,23 +807,13 @@ impl Model {
     /// prediction (latent paradigms).
     pub fn sample(
         &self,
-        b: usize,
-        text: &[u32],
-        z_cur: &[f32],
+        batch: &Batch,
         noise: Vec<f32>,
         steps: usize,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let cfg = &self.config;
-        let ctx = self.encode_context(b, text, z_cur, None)?;
-        let z = if cfg.paradigm.latent() {
-            Some(Tensor::from_vec(
-                z_cur.to_vec(),
-                (b, cfg.latent_tokens, cfg.latent_dim),
-                &self.device,
-            )?)
-        } else {
-            None
-        };
+        let b = batch.b;
+        let ctx = self.encode_context(b, &batch.text, &batch.image, None)?;
+        let z = self.current_latents(b, &batch.z_cur)?;
         let mut x = Tensor::from_vec(noise, (b, CHUNK, ACTION_DIM), &self.device)?;
         let mut z_pred = None;
         for k in 0..steps {

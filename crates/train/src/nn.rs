@@ -97,7 +97,7 @@ impl Params {
         for (name, (_, var)) in &self.vars {
             let t = loaded
                 .get(name)
-                .ok_or_else(|| format!("{what}: no tensor '{name}'"))?;
+                .ok_or_else(|| format!("{what}: no tensor '{name}', which this model needs"))?;
             if t.dims() != var.dims() {
                 return Err(format!(
                     "{what}: '{name}' is {:?}, the model needs {:?}",
@@ -114,6 +114,29 @@ impl Params {
             ));
         }
         Ok(())
+    }
+
+    /// Sets every parameter from `loaded`, which may hold more (a checkpoint of a model with
+    /// heads this one drops): returns those extra names, sorted. A parameter `loaded` lacks, or
+    /// holds in another shape, is an error naming it.
+    pub fn load_subset(
+        &self,
+        loaded: &std::collections::HashMap<String, Tensor>,
+        what: &str,
+    ) -> std::result::Result<Vec<String>, String> {
+        let mut dropped: Vec<String> = loaded
+            .keys()
+            .filter(|k| !self.vars.contains_key(*k))
+            .cloned()
+            .collect();
+        dropped.sort();
+        let kept: std::collections::HashMap<String, Tensor> = loaded
+            .iter()
+            .filter(|(k, _)| self.vars.contains_key(*k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        self.load(&kept, what)?;
+        Ok(dropped)
     }
 
     pub fn count(&self) -> usize {

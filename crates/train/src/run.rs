@@ -13,7 +13,7 @@
 //! whole, and checkpoints are written under `.partial` and renamed, so `--resume` continues
 //! bit for bit from the newest complete checkpoint whatever killed the run.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
@@ -54,10 +54,12 @@ impl Stage {
     pub fn weights(self) -> Weights {
         match self {
             Stage::Pretrain => Weights {
+                action: 1.0,
                 latent: 1.0,
                 language: 0.1,
             },
             Stage::Finetune => Weights {
+                action: 1.0,
                 latent: 0.1,
                 language: 0.0,
             },
@@ -87,8 +89,56 @@ pub struct RunConfig {
     pub keep: usize,
     /// The corpus and its split (absent for other sources).
     pub data: Option<CorpusOptions>,
-    /// The action normalisation (to turn predictions back into the corpus's units).
+    /// The action normalisation (to turn predictions back into each dataset's units).
     pub normalization: Option<Normalization>,
+    /// The run whose weights this one started from (`--init`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<Init>,
+}
+
+/// Where a run's starting weights came from: another run's checkpoint, weights only (the
+/// optimiser state and the schedule start anew).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Init {
+    pub run: PathBuf,
+    /// Its checkpoint read, and that checkpoint's step.
+    pub checkpoint: String,
+    pub step: u64,
+    /// Its parameters this model has no use for (heads the new paradigm drops).
+    pub dropped: Vec<String>,
+}
+
+impl Init {
+    /// The newest checkpoint of `run`, checked against a model of `config`: every parameter the
+    /// model needs must be there in its shape; the others are listed as dropped.
+    pub fn resolve(run: &Path, config: &ModelConfig) -> Result<Init, TrainError> {
+        let (dir, step) = latest_checkpoint(run)?;
+        let path = dir.join("model.safetensors");
+        let model = Model::new(config.clone(), 0, &Device::Cpu)?;
+        let dropped = model.params.load_subset(
+            &load_tensors(&path, &Device::Cpu)?,
+            &path.display().to_string(),
+        )?;
+        Ok(Init {
+            run: std::fs::canonicalize(run).map_err(|e| io(run, e))?,
+            checkpoint: dir
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            step,
+            dropped,
+        })
+    }
+
+    fn model_path(&self) -> Result<PathBuf, TrainError> {
+        let name = lerobot::files::EntryName::new(&self.checkpoint)
+            .map_err(|e| TrainError(format!("init checkpoint: {e}")))?;
+        Ok(self
+            .run
+            .join("checkpoints")
+            .join(name.as_str())
+            .join("model.safetensors"))
+    }
 }
 
 /// A run failure, naming the file or the step.
@@ -128,7 +178,7 @@ pub struct StepMetrics {
     pub samples_per_s: f64,
 }
 
-/// Held-out numbers.
+/// Held-out numbers, overall and per dataset.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct EvalMetrics {
     pub samples: usize,
@@ -137,9 +187,64 @@ pub struct EvalMetrics {
     /// Mean over tokens of 1 - cos(predicted, true future latent), samples with a future only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub latent_cosine_distance: Option<f64>,
+    /// Element-wise mean squared error of the predicted future latent (the training loss's
+    /// measure), samples with a future only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latent_mse: Option<f64>,
     /// Teacher-forced next-byte cross-entropy of the description (nats).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub language_ce: Option<f64>,
+    /// The same numbers for each dataset's held-out samples.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub per_dataset: BTreeMap<String, EvalMetrics>,
+}
+
+#[derive(Default)]
+struct EvalSums {
+    samples: usize,
+    se: f64,
+    valid: f64,
+    cos: f64,
+    cos_n: usize,
+    lat_se: f64,
+    lat_n: usize,
+    ce: f64,
+    ce_n: usize,
+}
+
+impl EvalSums {
+    fn add(&mut self, o: &EvalSums) {
+        self.samples += o.samples;
+        self.se += o.se;
+        self.valid += o.valid;
+        self.cos += o.cos;
+        self.cos_n += o.cos_n;
+        self.lat_se += o.lat_se;
+        self.lat_n += o.lat_n;
+        self.ce += o.ce;
+        self.ce_n += o.ce_n;
+    }
+
+    fn metrics(&self, m: &ModelConfig) -> EvalMetrics {
+        let mean = |s: f64, n: f64| if n > 0.0 { s / n } else { f64::NAN };
+        EvalMetrics {
+            samples: self.samples,
+            action_mse: mean(self.se, self.valid),
+            latent_cosine_distance: m
+                .paradigm
+                .latent()
+                .then(|| mean(self.cos, self.cos_n as f64)),
+            latent_mse: m
+                .paradigm
+                .latent()
+                .then(|| mean(self.lat_se, self.lat_n as f64)),
+            language_ce: m
+                .paradigm
+                .language()
+                .then(|| mean(self.ce, self.ce_n as f64)),
+            per_dataset: BTreeMap::new(),
+        }
+    }
 }
 
 /// What a run ended with.
@@ -277,6 +382,14 @@ pub fn open_run(
     let config_path = run.join("config.json");
     let model = Model::new(cfg.model.clone(), cfg.seed, device)?;
     let mut opt = AdamW::new(&model.params, cfg.optim.clone())?;
+    // A fine-tuning run starts from its --init weights (a resumed one then loads its own
+    // checkpoint over them, when it has one).
+    if let Some(init) = &cfg.init {
+        let path = init.model_path()?;
+        model
+            .params
+            .load_subset(&load_tensors(&path, device)?, &path.display().to_string())?;
+    }
     if resume {
         let text = std::fs::read_to_string(&config_path)
             .map_err(|e| io(&config_path, format!("{e} (nothing to resume)")))?;
@@ -351,71 +464,74 @@ pub fn load_run(run: &Path, device: &Device) -> Result<(RunConfig, Model, u64), 
 }
 
 /// Held-out evaluation: `euler_steps` Euler steps from noise fixed by the seed and the sample's
-/// position, so every evaluation of a run sees the same noise.
+/// place, so every evaluation of a run sees the same noise; per dataset (`names`, by
+/// [`Sample::dataset`]) and overall.
 pub fn evaluate(
     model: &Model,
     cfg: &RunConfig,
+    names: &[String],
     samples: &[Sample],
 ) -> Result<EvalMetrics, TrainError> {
     let m = &model.config;
-    let (mut se, mut valid) = (0f64, 0f64);
-    let (mut cos_sum, mut cos_n) = (0f64, 0usize);
-    let (mut ce_sum, mut ce_n) = (0f64, 0usize);
     let bs = cfg.batch.max(1);
-    for (c, chunk) in samples.chunks(bs).enumerate() {
-        let mut noise = Rng::keyed(cfg.seed, c as u64, Stream::Eval);
-        let batch = make_batch(m, chunk, 1, &mut noise);
-        let (x, z_pred) = model.sample(
-            batch.b,
-            &batch.text,
-            &batch.z_cur,
-            batch.noise.clone(),
-            cfg.euler_steps,
-        )?;
-        let x = x.flatten_all()?.to_vec1::<f32>()?;
-        for ((p, a), w) in x.iter().zip(&batch.actions).zip(&batch.mask) {
-            se += *w as f64 * (*p as f64 - *a as f64).powi(2);
-            valid += *w as f64;
-        }
-        if let Some(z) = z_pred {
-            let z = z.flatten_all()?.to_vec1::<f32>()?;
-            let w = m.latent_dim;
-            for (s, sample) in chunk.iter().enumerate() {
-                let Some(fut) = &sample.z_fut else { continue };
-                for tok in 0..m.latent_tokens {
-                    let off = (s * m.latent_tokens + tok) * w;
-                    let (p, q) = (&z[off..off + w], &fut[tok * w..(tok + 1) * w]);
-                    let dot: f64 = p.iter().zip(q).map(|(a, b)| *a as f64 * *b as f64).sum();
-                    let np: f64 = p.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
-                    let nq: f64 = q.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
-                    cos_sum += 1.0 - dot / (np * nq).max(1e-12);
-                    cos_n += 1;
+    let mut by_dataset: BTreeMap<usize, Vec<&Sample>> = BTreeMap::new();
+    for s in samples {
+        by_dataset.entry(s.dataset).or_default().push(s);
+    }
+    let mut total = EvalSums::default();
+    let mut per_dataset = BTreeMap::new();
+    let mut c = 0u64;
+    for (di, group) in by_dataset {
+        let mut sums = EvalSums::default();
+        for chunk in group.chunks(bs) {
+            let chunk: Vec<Sample> = chunk.iter().map(|s| (*s).clone()).collect();
+            let mut noise = Rng::keyed(cfg.seed, c, Stream::Eval);
+            c += 1;
+            let batch = make_batch(m, &chunk, 1, &mut noise);
+            let (x, z_pred) = model.sample(&batch, batch.noise.clone(), cfg.euler_steps)?;
+            let x = x.flatten_all()?.to_vec1::<f32>()?;
+            sums.samples += chunk.len();
+            for ((p, a), w) in x.iter().zip(&batch.actions).zip(&batch.mask) {
+                sums.se += *w as f64 * (*p as f64 - *a as f64).powi(2);
+                sums.valid += *w as f64;
+            }
+            if let Some(z) = z_pred {
+                let z = z.flatten_all()?.to_vec1::<f32>()?;
+                let w = m.latent_dim;
+                for (s, sample) in chunk.iter().enumerate() {
+                    let Some(fut) = &sample.z_fut else { continue };
+                    for tok in 0..m.latent_tokens {
+                        let off = (s * m.latent_tokens + tok) * w;
+                        let (p, q) = (&z[off..off + w], &fut[tok * w..(tok + 1) * w]);
+                        let dot: f64 = p.iter().zip(q).map(|(a, b)| *a as f64 * *b as f64).sum();
+                        let np: f64 = p.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+                        let nq: f64 = q.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+                        sums.cos += 1.0 - dot / (np * nq).max(1e-12);
+                        sums.cos_n += 1;
+                        sums.lat_se += p
+                            .iter()
+                            .zip(q)
+                            .map(|(a, b)| (*a as f64 - *b as f64).powi(2))
+                            .sum::<f64>();
+                        sums.lat_n += w;
+                    }
                 }
             }
+            if let Some(l) = model.language_loss_of(&batch)? {
+                sums.ce += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+                sums.ce_n += chunk.len();
+            }
         }
-        if let Some(l) = model.language_loss_of(&batch)? {
-            ce_sum += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
-            ce_n += chunk.len();
-        }
+        total.add(&sums);
+        let name = names
+            .get(di)
+            .cloned()
+            .unwrap_or_else(|| format!("dataset {di}"));
+        per_dataset.insert(name, sums.metrics(m));
     }
-    Ok(EvalMetrics {
-        samples: samples.len(),
-        action_mse: if valid > 0.0 { se / valid } else { f64::NAN },
-        latent_cosine_distance: m.paradigm.latent().then(|| {
-            if cos_n > 0 {
-                cos_sum / cos_n as f64
-            } else {
-                f64::NAN
-            }
-        }),
-        language_ce: m.paradigm.language().then(|| {
-            if ce_n > 0 {
-                ce_sum / ce_n as f64
-            } else {
-                f64::NAN
-            }
-        }),
-    })
+    let mut out = total.metrics(m);
+    out.per_dataset = per_dataset;
+    Ok(out)
 }
 
 fn append_line(path: &Path, v: &Value) -> Result<(), TrainError> {
@@ -449,6 +565,7 @@ pub fn train(
     let (model, mut opt) = open_run(run, cfg, resume, device)?;
     let first = opt.step;
     let eval_set = source.eval_samples()?;
+    let names = source.datasets();
     let metrics = run.join("metrics.jsonl");
     // The loader makes the batches of the coming steps on its own thread.
     let (tx, rx) = mpsc::sync_channel::<Result<crate::model::Batch, String>>(4);
@@ -505,7 +622,7 @@ pub fn train(
         if ((cfg.eval_every > 0 && (step + 1) % cfg.eval_every == 0) || done)
             && !eval_set.is_empty()
         {
-            let e = evaluate(&model, cfg, &eval_set)?;
+            let e = evaluate(&model, cfg, &names, &eval_set)?;
             append_line(&metrics, &json!({"step": step + 1, "eval": e}))?;
             last_eval = Some(e);
         }
@@ -548,70 +665,112 @@ impl Policy {
         })
     }
 
-    fn check_latent(&self, latent: &[f32]) -> Result<(), TrainError> {
+    /// The observation as one sample (actions zero), checked against the model.
+    fn sample_of(&self, obs: &Observation) -> Result<Sample, TrainError> {
         let m = &self.model.config;
-        let n = m.latent_tokens * m.latent_dim;
-        if latent.len() != n {
+        let px = m.image_size * m.image_size * 3;
+        if obs.image.len() != px {
+            let side = m.image_size;
             return Err(TrainError(format!(
-                "the latent has {} values; this model reads {} x {} = {n}",
-                latent.len(),
-                m.latent_tokens,
-                m.latent_dim
+                "the image has {} bytes; this model reads {side}x{side} RGB = {px}",
+                obs.image.len()
             )));
         }
-        Ok(())
-    }
-
-    /// The action description the language head writes for an observation and instruction
-    /// (`lpi`/`lwpi`; an error for the others).
-    pub fn describe(&self, latent: &[f32], instruction: &str) -> Result<String, TrainError> {
-        self.check_latent(latent)?;
-        let m = &self.model.config;
-        let mut text = Vec::new();
-        crate::model::text_tokens(instruction, m.text_len, &mut text);
-        Ok(self.model.describe(&text, latent)?)
-    }
-
-    /// 16 x 14 actions for one observation (its current V-JEPA latent, tokens x width, as
-    /// `oxemix latents` stores them) and instruction: `euler_steps` Euler steps from noise drawn
-    /// with `seed`, then back into the corpus's units (normalised values where the run has no
-    /// normalisation). Slots the target robot lacks are whatever the model says: apply your
-    /// robot's mask.
-    pub fn predict(
-        &self,
-        latent: &[f32],
-        instruction: &str,
-        seed: u64,
-    ) -> Result<[[f32; ACTION_DIM]; CHUNK], TrainError> {
-        self.check_latent(latent)?;
-        let m = &self.model.config;
-        let sample = Sample {
-            task: instruction.to_string(),
-            z_cur: latent.to_vec(),
+        let z_cur = match (m.reads_latents(), obs.latent) {
+            (false, _) => Vec::new(),
+            (true, None) => {
+                return Err(TrainError(format!(
+                    "the {} model reads the current V-JEPA latent: give one",
+                    m.paradigm.name()
+                )))
+            }
+            (true, Some(z)) => {
+                let n = m.latent_tokens * m.latent_dim;
+                if z.len() != n {
+                    return Err(TrainError(format!(
+                        "the latent has {} values; this model reads {} x {} = {n}",
+                        z.len(),
+                        m.latent_tokens,
+                        m.latent_dim
+                    )));
+                }
+                z.to_vec()
+            }
+        };
+        Ok(Sample {
+            dataset: 0,
+            task: obs.instruction.to_string(),
+            image: obs.image.to_vec(),
+            z_cur,
             z_fut: None,
             actions: vec![0.0; CHUNK * ACTION_DIM],
             mask: vec![0.0; CHUNK * ACTION_DIM],
             description: String::new(),
+        })
+    }
+
+    /// The action description the language head writes for an observation (`lpi`/`lwpi`; an
+    /// error for the others).
+    pub fn describe(&self, obs: &Observation) -> Result<String, TrainError> {
+        let sample = self.sample_of(obs)?;
+        let batch = make_batch(&self.model.config, &[sample], 1, &mut Rng::new(0));
+        Ok(self.model.describe(&batch.text, &batch.image)?)
+    }
+
+    /// 16 x 14 actions for one observation: `euler_steps` Euler steps from noise drawn with
+    /// `seed`, then back into the units of `obs.dataset` with the statistics the run normalised
+    /// that dataset with (normalised values where no dataset is named). Slots the target robot
+    /// lacks are whatever the model says: apply your robot's mask.
+    pub fn predict(
+        &self,
+        obs: &Observation,
+        seed: u64,
+    ) -> Result<[[f32; ACTION_DIM]; CHUNK], TrainError> {
+        let stats = match obs.dataset {
+            None => None,
+            Some(name) => {
+                let norm = self.config.normalization.as_ref().ok_or_else(|| {
+                    TrainError(
+                        "the run has no normalisation (it was not trained on a corpus)".into(),
+                    )
+                })?;
+                Some(norm.get(name).ok_or_else(|| {
+                    TrainError(format!(
+                        "the run normalised no dataset '{name}' (it knows {})",
+                        norm.datasets.keys().cloned().collect::<Vec<_>>().join(", ")
+                    ))
+                })?)
+            }
         };
-        let batch = make_batch(m, &[sample], 1, &mut Rng::new(seed));
-        let (x, _) = self.model.sample(
-            1,
-            &batch.text,
-            &batch.z_cur,
-            batch.noise,
-            self.config.euler_steps,
-        )?;
+        let sample = self.sample_of(obs)?;
+        let batch = make_batch(&self.model.config, &[sample], 1, &mut Rng::new(seed));
+        let (x, _) = self
+            .model
+            .sample(&batch, batch.noise.clone(), self.config.euler_steps)?;
         let x = x.flatten_all()?.to_vec1::<f32>()?;
         let mut out = [[0f32; ACTION_DIM]; CHUNK];
         for (k, row) in out.iter_mut().enumerate() {
             for (s, v) in row.iter_mut().enumerate() {
                 let a = x[k * ACTION_DIM + s];
-                *v = match &self.config.normalization {
-                    Some(norm) if norm.q01[s].is_finite() => norm.denormalize(s, a as f64) as f32,
+                *v = match stats {
+                    Some(st) if st.has(s) => st.denormalize(s, a as f64) as f32,
                     _ => a,
                 };
             }
         }
         Ok(out)
     }
+}
+
+/// What a policy sees at one step.
+pub struct Observation<'a> {
+    /// The primary camera's frame, `image_size` x `image_size` RGB, row-major (the run's
+    /// `config.json` says the size).
+    pub image: &'a [u8],
+    pub instruction: &'a str,
+    /// The current V-JEPA latent, (tokens x width) as the model reads it (pooled as the run
+    /// pools), for models that read one.
+    pub latent: Option<&'a [f32]>,
+    /// The dataset whose units the actions come back in; `None`: the normalised values.
+    pub dataset: Option<&'a str>,
 }

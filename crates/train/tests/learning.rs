@@ -11,7 +11,7 @@ use std::sync::Arc;
 use candle_core::Device;
 use train::data::Source;
 use train::model::Paradigm;
-use train::run::{train, Policy};
+use train::run::{train, Observation, Policy};
 
 fn run(dir: &Path, cfg: &train::RunConfig, resume: bool) -> train::run::Summary {
     let src = Arc::new(common::Synthetic::new(64));
@@ -58,7 +58,7 @@ fn learns_a_known_function_of_the_latent() {
     let policy = Policy::load(&dir.path().join("run"), &Device::Cpu).unwrap();
     assert_eq!(policy.step, 300);
     let sample = &eval[0];
-    let chunk = policy.predict(&sample.z_cur, &sample.task, 1).unwrap();
+    let chunk = policy.predict(&observe(sample), 1).unwrap();
     let err: f64 = (0..16)
         .flat_map(|k| (7..14).map(move |s| (k, s)))
         .map(|(k, s)| (chunk[k][s] as f64 - sample.actions[k * 14 + s] as f64).powi(2))
@@ -66,7 +66,15 @@ fn learns_a_known_function_of_the_latent() {
         / (16.0 * 7.0);
     assert!(err < 0.1, "predict() error {err}");
     assert!(
-        policy.predict(&sample.z_cur[1..], "x", 1).is_err(),
+        policy
+            .predict(
+                &Observation {
+                    latent: Some(&sample.z_cur[1..]),
+                    ..observe(sample)
+                },
+                1
+            )
+            .is_err(),
         "a latent of the wrong size is refused"
     );
 }
@@ -145,9 +153,19 @@ fn a_resumed_run_equals_an_uninterrupted_one_bit_for_bit() {
     }
 }
 
+fn observe(s: &train::Sample) -> Observation<'_> {
+    Observation {
+        image: &s.image,
+        instruction: &s.task,
+        latent: Some(&s.z_cur),
+        dataset: None,
+    }
+}
+
 /// The language head learns what it is taught: the synthetic description ("move forward." or
 /// "move back.", by the sign the latent gives the first action slot) is written back, byte for
-/// byte by greedy decoding, for held-out latents it never saw.
+/// byte by greedy decoding, for held-out images it never saw (`lpi` sees the image, not the
+/// latent).
 #[test]
 fn the_language_head_writes_the_description_a_latent_calls_for() {
     let dir = tempfile::tempdir().unwrap();
@@ -160,10 +178,10 @@ fn the_language_head_writes_the_description_a_latent_calls_for() {
     let eval = common::Synthetic::new(40).eval_samples().unwrap();
     let right = eval
         .iter()
-        .filter(|s| policy.describe(&s.z_cur, &s.task).unwrap() == s.description)
+        .filter(|s| policy.describe(&observe(s)).unwrap() == s.description)
         .count();
     for s in &eval {
-        let got = policy.describe(&s.z_cur, &s.task).unwrap();
+        let got = policy.describe(&observe(s)).unwrap();
         if got != s.description {
             // The ones it misses have small deciding values (the sign is what it must learn).
             eprintln!(
@@ -180,7 +198,7 @@ fn the_language_head_writes_the_description_a_latent_calls_for() {
     run(&dir.path().join("wpi"), &wpi, false);
     let p = Policy::load(&dir.path().join("wpi"), &Device::Cpu).unwrap();
     assert!(
-        p.describe(&eval[0].z_cur, "x").is_err(),
+        p.describe(&observe(&eval[0])).is_err(),
         "wpi has no language head"
     );
 }

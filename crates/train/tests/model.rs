@@ -27,12 +27,31 @@ fn batch(paradigm: Paradigm, b: usize) -> train::model::Batch {
     )
 }
 
+/// The four paradigms and the "action-only + current V-JEPA" control.
+fn configs() -> Vec<train::model::ModelConfig> {
+    let mut all: Vec<_> = ALL.iter().map(|&p| common::model_config(p)).collect();
+    let mut control = common::model_config(Paradigm::Pi);
+    control.current_latent = true;
+    all.push(control);
+    all
+}
+
+fn batch_for(cfg: &train::model::ModelConfig, b: usize) -> train::model::Batch {
+    let src = common::Synthetic::new(0);
+    let mut rng = Rng::new(3);
+    let samples: Vec<_> = (0..b)
+        .map(|_| src.train_sample(&mut rng).unwrap())
+        .collect();
+    make_batch(cfg, &samples, 4, &mut Rng::new(4))
+}
+
 #[test]
 fn after_one_backward_pass_every_parameter_has_a_finite_nonzero_gradient() {
-    for paradigm in ALL {
-        let model = Model::new(common::model_config(paradigm), 1, &Device::Cpu).unwrap();
+    for cfg in configs() {
+        let paradigm = cfg.paradigm;
+        let model = Model::new(cfg.clone(), 1, &Device::Cpu).unwrap();
         let losses = model
-            .losses(&batch(paradigm, 3), Stage::Pretrain.weights())
+            .losses(&batch_for(&cfg, 3), Stage::Pretrain.weights())
             .unwrap();
         assert_eq!(losses.latent.is_some(), paradigm.latent());
         assert_eq!(losses.language.is_some(), paradigm.language());
@@ -62,9 +81,21 @@ fn after_one_backward_pass_every_parameter_has_a_finite_nonzero_gradient() {
             .keys()
             .filter(|k| k.starts_with("expert.latent"))
             .count();
-        assert_eq!(latent_params > 0, paradigm.latent(), "{}", paradigm.name());
+        assert_eq!(
+            latent_params > 0,
+            cfg.reads_latents(),
+            "{}",
+            paradigm.name()
+        );
+        assert_eq!(
+            model
+                .params
+                .vars
+                .contains_key("expert.latent_out.fc1.weight"),
+            paradigm.latent()
+        );
         assert!(
-            checked > 40,
+            checked > 30,
             "{}: only {checked} parameters",
             paradigm.name()
         );
@@ -75,13 +106,73 @@ fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
 
+/// Every shared layer's context keys and values, one after the other.
+fn shared(ctx: &train::model::Context) -> Vec<f32> {
+    ctx.layers
+        .iter()
+        .flat_map(|(k, v)| values(k).into_iter().chain(values(v)))
+        .collect()
+}
+
+/// Expert block i reads context block i: the expert has one layer of keys and values per block,
+/// and changing only the second context block's key projection changes the actions (the old
+/// design read the context's final output alone).
+#[test]
+fn each_expert_block_reads_its_own_context_layer() {
+    for cfg in configs() {
+        let model = Model::new(cfg.clone(), 6, &Device::Cpu).unwrap();
+        let b = batch_for(&cfg, 2);
+        let ctx = model.encode_context(b.b, &b.text, &b.image, None).unwrap();
+        assert_eq!(ctx.layers.len(), cfg.depth);
+        let z = cfg.reads_latents().then(|| {
+            Tensor::from_vec(
+                b.z_cur.clone(),
+                (2, cfg.latent_tokens, cfg.latent_dim),
+                &Device::Cpu,
+            )
+            .unwrap()
+        });
+        let x = Tensor::from_vec(
+            b.noise[..2 * CHUNK * ACTION_DIM].to_vec(),
+            (2, CHUNK, ACTION_DIM),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let t = [0.2f32, 0.9];
+        let (v1, _) = model.expert(&ctx, 1, z.as_ref(), &x, &t).unwrap();
+        let (_, w) = &model.params.vars["context.block1.qkv.weight"];
+        let mut table = values(w.as_tensor());
+        let d = cfg.dim;
+        // Scaled, not shifted: a layer-normed input sums to zero, so a constant shift of every
+        // weight would change nothing.
+        for v in &mut table[d * d..2 * d * d] {
+            *v *= 3.0;
+        }
+        w.set(&Tensor::from_vec(table, w.shape(), &Device::Cpu).unwrap())
+            .unwrap();
+        let ctx2 = model.encode_context(b.b, &b.text, &b.image, None).unwrap();
+        assert_eq!(values(&ctx.layers[0].0), values(&ctx2.layers[0].0));
+        let (v2, _) = model.expert(&ctx2, 1, z.as_ref(), &x, &t).unwrap();
+        let dv: f32 = values(&v1)
+            .iter()
+            .zip(values(&v2))
+            .map(|(a, b)| (a - b).abs())
+            .sum();
+        assert!(
+            dv > 1e-4,
+            "{}: block 1 ignores context block 1",
+            cfg.paradigm.name()
+        );
+    }
+}
+
 #[test]
 fn latent_predictions_do_not_see_the_action_tokens_and_actions_do() {
     for paradigm in [Paradigm::Wpi, Paradigm::Lwpi] {
         let cfg = common::model_config(paradigm);
         let model = Model::new(cfg.clone(), 2, &Device::Cpu).unwrap();
         let b = batch(paradigm, 2);
-        let ctx = model.encode_context(b.b, &b.text, &b.z_cur, None).unwrap();
+        let ctx = model.encode_context(b.b, &b.text, &b.image, None).unwrap();
         let z = Tensor::from_vec(
             b.z_cur.clone(),
             (2, cfg.latent_tokens, cfg.latent_dim),
@@ -127,11 +218,11 @@ fn the_context_never_sees_the_description_and_descriptions_are_causal() {
     let cfg = common::model_config(Paradigm::Lpi);
     let model = Model::new(cfg.clone(), 3, &Device::Cpu).unwrap();
     let b = batch(Paradigm::Lpi, 2);
-    let plain = model.encode_context(b.b, &b.text, &b.z_cur, None).unwrap();
+    let plain = model.encode_context(b.b, &b.text, &b.image, None).unwrap();
     let with = model
-        .encode_context(b.b, &b.text, &b.z_cur, Some(&b.description))
+        .encode_context(b.b, &b.text, &b.image, Some(&b.description))
         .unwrap();
-    let (p, w) = (values(&plain.tokens), values(&with.tokens));
+    let (p, w) = (shared(&plain), shared(&with));
     let worst = p
         .iter()
         .zip(&w)
@@ -145,7 +236,7 @@ fn the_context_never_sees_the_description_and_descriptions_are_causal() {
     let mut d2 = b.description.clone();
     d2[cfg.description_len - 1] = b'z' as u32;
     let other = model
-        .encode_context(b.b, &b.text, &b.z_cur, Some(&d2))
+        .encode_context(b.b, &b.text, &b.image, Some(&d2))
         .unwrap();
     let (da, dc) = (
         values(with.description.as_ref().unwrap()),
@@ -182,7 +273,7 @@ fn text_padding_is_never_attended() {
     let cfg = common::model_config(Paradigm::Pi);
     let model = Model::new(cfg.clone(), 4, &Device::Cpu).unwrap();
     let b = batch(Paradigm::Pi, 1);
-    let before = model.encode_context(1, &b.text, &b.z_cur, None).unwrap();
+    let before = model.encode_context(1, &b.text, &b.image, None).unwrap();
     let (_, emb) = &model.params.vars["context.byte_embed"];
     let mut table = values(emb.as_tensor());
     for v in
@@ -192,17 +283,23 @@ fn text_padding_is_never_attended() {
     }
     emb.set(&Tensor::from_vec(table, emb.shape(), &Device::Cpu).unwrap())
         .unwrap();
-    let after = model.encode_context(1, &b.text, &b.z_cur, None).unwrap();
+    let after = model.encode_context(1, &b.text, &b.image, None).unwrap();
     let lt = cfg.text_len;
     let real = b.text.iter().position(|&c| c == train::model::PAD).unwrap();
-    // Non-padding rows (the text and the latents) are unchanged.
-    let (x, y) = (values(&before.tokens), values(&after.tokens));
-    for row in (0..real).chain(lt..lt + cfg.latent_tokens) {
-        for j in 0..cfg.dim {
-            assert!(
-                (x[row * cfg.dim + j] - y[row * cfg.dim + j]).abs() < 1e-5,
-                "row {row} changed"
-            );
+    // At every shared layer, the keys and values of the non-padding rows (the text and the
+    // image) are unchanged.
+    let lc = lt + cfg.image_tokens();
+    for (layer, ((k0, v0), (k1, v1))) in before.layers.iter().zip(&after.layers).enumerate() {
+        for (x, y) in [(values(k0), values(k1)), (values(v0), values(v1))] {
+            assert_eq!(x.len(), lc * cfg.dim);
+            for row in (0..real).chain(lt..lc) {
+                for j in 0..cfg.dim {
+                    assert!(
+                        (x[row * cfg.dim + j] - y[row * cfg.dim + j]).abs() < 1e-5,
+                        "layer {layer} row {row} changed"
+                    );
+                }
+            }
         }
     }
 }

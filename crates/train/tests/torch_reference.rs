@@ -47,10 +47,24 @@ fn losses_and_gradients_equal_torch_autograd() {
     };
     let script =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/check_train_torch.py");
-    for paradigm in [Paradigm::Pi, Paradigm::Lpi, Paradigm::Wpi, Paradigm::Lwpi] {
+    let control = (Paradigm::Pi, true, "pi + current latent");
+    let all = [
+        (Paradigm::Pi, false, "pi"),
+        (Paradigm::Lpi, false, "lpi"),
+        (Paradigm::Wpi, false, "wpi"),
+        (Paradigm::Lwpi, false, "lwpi"),
+        control,
+    ];
+    for (paradigm, current_latent, label) in all {
         let dir = tempfile::tempdir().unwrap();
         let mut cfg = common::model_config(paradigm);
         cfg.heads = 4;
+        cfg.current_latent = current_latent;
+        if paradigm.language() {
+            // A context deeper than the expert: the blocks past the shared ones serve the
+            // language head alone.
+            cfg.context_depth = cfg.depth + 1;
+        }
         let model = Model::new(cfg.clone(), 11, &Device::Cpu).unwrap();
         let src = common::Synthetic::new(0);
         let mut rng = Rng::new(8);
@@ -60,7 +74,8 @@ fn losses_and_gradients_equal_torch_autograd() {
         samples[1].z_fut = None; // one sample without a future latent
         samples[2].task = "a much longer task than the text length holds".into();
         let batch = make_batch(&cfg, &samples, 4, &mut Rng::new(9));
-        let weights = Stage::Pretrain.weights();
+        let mut weights = Stage::Pretrain.weights();
+        weights.action = 0.7;
         let losses = model.losses(&batch, weights).unwrap();
         let grads = losses.total.backward().unwrap();
 
@@ -75,20 +90,29 @@ fn losses_and_gradients_equal_torch_autograd() {
         candle_core::safetensors::save(&g, dir.path().join("grads.safetensors")).unwrap();
         let (b, n) = (batch.b, batch.b * batch.replicas);
         let z = [b, cfg.latent_tokens, cfg.latent_dim];
-        let t: HashMap<String, Tensor> = [
+        let mut tensors = vec![
             ("text", ids(&batch.text, b)),
             ("description", ids(&batch.description, b)),
-            ("z_cur", f32s(&batch.z_cur, &z)),
-            ("z_fut", f32s(&batch.z_fut, &z)),
+            (
+                "image",
+                f32s(&batch.image, &[b, cfg.image_tokens(), cfg.patch_dim()]),
+            ),
             ("has_future", f32s(&batch.has_future, &[b])),
             ("actions", f32s(&batch.actions, &[b, CHUNK, 14])),
             ("mask", f32s(&batch.mask, &[b, CHUNK, 14])),
             ("t", f32s(&batch.t, &[n])),
             ("noise", f32s(&batch.noise, &[n, CHUNK, 14])),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
+        ];
+        if cfg.reads_latents() {
+            tensors.push(("z_cur", f32s(&batch.z_cur, &z)));
+        }
+        if paradigm.latent() {
+            tensors.push(("z_fut", f32s(&batch.z_fut, &z)));
+        }
+        let t: HashMap<String, Tensor> = tensors
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
         candle_core::safetensors::save(&t, dir.path().join("batch.safetensors")).unwrap();
         let scalar = |t: &Option<Tensor>| t.as_ref().map(|t| t.to_scalar::<f32>().unwrap() as f64);
         let config = json!({
@@ -112,9 +136,9 @@ fn losses_and_gradients_equal_torch_autograd() {
         assert!(
             out.status.success(),
             "{}: {stdout}{}",
-            paradigm.name(),
+            label,
             String::from_utf8_lossy(&out.stderr)
         );
-        eprintln!("{}: {stdout}", paradigm.name());
+        eprintln!("{label}: {stdout}");
     }
 }

@@ -519,8 +519,15 @@ pub struct Mp4Reader {
     time_base: f64,
     decoder: ffmpeg::decoder::Video,
     scaler: Option<scaling::Context>,
+    /// Frames come out at this size (area-averaged) instead of the stream's.
+    out_size: Option<(u32, u32)>,
     info: StreamInfo,
 }
+
+// SAFETY: the only member that is not `Send` is swscale's context, a plain heap object with no
+// tie to the thread that made it (FFmpeg keeps no thread-local state for it). The reader owns it
+// alone and `&mut self` serialises its use, so moving the reader to another thread is sound.
+unsafe impl Send for Mp4Reader {}
 
 impl Mp4Reader {
     pub fn open(path: &Path) -> Result<Mp4Reader, VideoError> {
@@ -561,12 +568,20 @@ impl Mp4Reader {
             time_base: tb.numerator() as f64 / tb.denominator() as f64,
             decoder,
             scaler: None,
+            out_size: None,
             info,
         })
     }
 
     pub fn info(&self) -> &StreamInfo {
         &self.info
+    }
+
+    /// Decoded frames come out `width` x `height` (swscale's area filter: each output pixel
+    /// averages the pixels it covers, aspect ratio not kept) instead of the stream's size.
+    pub fn set_output_size(&mut self, width: u32, height: u32) {
+        self.out_size = Some((width, height));
+        self.scaler = None;
     }
 
     /// Why frames `from_frame..from_frame + frames` of this file (frame `i` at time `i / fps`)
@@ -738,7 +753,7 @@ impl Mp4Reader {
                 }
                 out.push(DecodedFrame {
                     time_s: t,
-                    rgb: to_rgb(&self.path, &mut self.scaler, &decoded)?,
+                    rgb: to_rgb(&self.path, &mut self.scaler, &decoded, self.out_size)?,
                 });
             }
             if done || next.is_none() {
@@ -1029,24 +1044,23 @@ fn to_rgb(
     path: &Path,
     scaler: &mut Option<scaling::Context>,
     frame: &ffmpeg::frame::Video,
+    out_size: Option<(u32, u32)>,
 ) -> Result<Vec<u8>, VideoError> {
-    let (w, h) = (frame.width(), frame.height());
+    let (iw, ih) = (frame.width(), frame.height());
+    let (w, h) = out_size.unwrap_or((iw, ih));
     let stale = scaler.as_ref().is_none_or(|s| {
         let i = s.input();
-        i.width != w || i.height != h || i.format != frame.format()
+        i.width != iw || i.height != ih || i.format != frame.format()
     });
     if stale {
+        let flags = if out_size.is_some() {
+            scaling::Flags::AREA
+        } else {
+            scaling::Flags::BILINEAR
+        };
         *scaler = Some(
-            scaling::Context::get(
-                frame.format(),
-                w,
-                h,
-                Pixel::RGB24,
-                w,
-                h,
-                scaling::Flags::BILINEAR,
-            )
-            .map_err(VideoError::ff(path, "create YUV->RGB converter"))?,
+            scaling::Context::get(frame.format(), iw, ih, Pixel::RGB24, w, h, flags)
+                .map_err(VideoError::ff(path, "create YUV->RGB converter"))?,
         );
     }
     let mut rgb = ffmpeg::frame::Video::empty();

@@ -17,15 +17,11 @@ pub const INT_KEY: &str = "annotation.action_int";
 /// The normalisation epsilon of SPEC section 7.
 pub const NORM_EPS: f64 = 1e-6;
 
-/// Which statistics normalise the actions (and so bound the values the text describes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StatsSource {
-    /// The corpus-wide q01/q99 of `oxemix.json` (what the trainer normalises with).
-    Corpus,
-    /// The dataset's own q01/q99 of its valid action values.
-    Dataset,
-}
+/// Which statistics normalise the actions of the integer form: the trainer's choices
+/// ([`train::NormMode`]), so `lpi`/`lwpi` learn integers that describe the actions they are
+/// trained on. The text form is always clipped with the corpus-wide q01/q99 (the paper's
+/// appendix B).
+pub use train::NormMode as StatsSource;
 
 /// How descriptions are made.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -45,7 +41,7 @@ impl Default for Options {
             int_levels: 1000,
             rot_step: 5.0,
             bimanual: false,
-            stats: StatsSource::Corpus,
+            stats: StatsSource::Dataset,
         }
     }
 }

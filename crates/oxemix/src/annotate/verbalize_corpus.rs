@@ -29,10 +29,9 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use crate::annotate::verbalize::{
-    int_form, text_form, Chunk, Norm, Options, StatsSource, CHUNK, INT_KEY, TEXT_KEY,
+    int_form, text_form, Chunk, Norm, Options, CHUNK, INT_KEY, TEXT_KEY,
 };
-use crate::corpus::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST, VALID_ACTION};
-use lerobot::stats::DatasetAccumulators;
+use crate::corpus::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST};
 use lerobot::writer::{huggingface_features, write_atomic, LeRobotWriter};
 
 const WORK_DIR: &str = ".oxemix-verbalize";
@@ -70,42 +69,35 @@ fn slots(v: &Value) -> [f64; 14] {
     out
 }
 
-/// The statistics a dataset's actions are normalised with.
-fn norm_for(corpus_stats: &Value, root: &Path, source: StatsSource) -> Result<Norm, BuildError> {
-    match source {
-        StatsSource::Corpus => Ok(Norm {
-            q01: slots(&corpus_stats["q01"]),
-            q99: slots(&corpus_stats["q99"]),
-        }),
-        StatsSource::Dataset => {
-            let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
-            let a = acc.numeric.get(VALID_ACTION).ok_or_else(|| {
-                io_err(root, format!("meta/oxemix_stats.json has no '{VALID_ACTION}' (was it made by oxemix build?)"))
-            })?;
-            let mut norm = Norm {
-                q01: [f64::NAN; 14],
-                q99: [f64::NAN; 14],
-            };
-            for d in 0..a.moments.len().min(14) {
-                let m = &a.moments[d];
-                if m.count > 0 {
-                    norm.q01[d] = a.histograms[d].quantile(0.01, m.min, m.max);
-                    norm.q99[d] = a.histograms[d].quantile(0.99, m.min, m.max);
-                }
-            }
-            Ok(norm)
-        }
+/// What a dataset's descriptions are made with: the corpus-wide q01/q99 the text form is
+/// clipped with, and the statistics the integer form is normalised with (the trainer's).
+pub struct Norms {
+    pub text: Norm,
+    pub int: Norm,
+}
+
+fn norm_of(low: &[f64], high: &[f64]) -> Norm {
+    let mut norm = Norm {
+        q01: [f64::NAN; 14],
+        q99: [f64::NAN; 14],
+    };
+    for d in 0..14 {
+        norm.q01[d] = low.get(d).copied().unwrap_or(f64::NAN);
+        norm.q99[d] = high.get(d).copied().unwrap_or(f64::NAN);
     }
+    norm
 }
 
 /// What `meta/oxemix.json` records about the descriptions (and what makes a re-run a no-op).
-fn record(opts: &Options, norm: &Norm, text: bool) -> Value {
+fn record(opts: &Options, norms: &Norms, text: bool) -> Value {
     let opt = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
+    let list = |v: &[f64; 14]| v.iter().map(|&v| opt(v)).collect::<Vec<_>>();
     json!({
         "chunk": CHUNK,
         "options": opts,
-        "q01": norm.q01.iter().map(|&v| opt(v)).collect::<Vec<_>>(),
-        "q99": norm.q99.iter().map(|&v| opt(v)).collect::<Vec<_>>(),
+        "q01": list(&norms.int.q01),
+        "q99": list(&norms.int.q99),
+        "text_clip": {"q01": list(&norms.text.q01), "q99": list(&norms.text.q99)},
         "features": {"text": TEXT_KEY, "int": INT_KEY},
         "action_text": if text {
             "right arm (both with bimanual), physical units: cm and degrees"
@@ -119,7 +111,7 @@ fn record(opts: &Options, norm: &Norm, text: bool) -> Value {
 fn rewrite_data_file(
     src: &Path,
     dst: &Path,
-    norm: &Norm,
+    norms: &Norms,
     opts: &Options,
     text: bool,
 ) -> Result<u64, BuildError> {
@@ -199,11 +191,11 @@ fn rewrite_data_file(
                     mask: &mask[t * 14..stop * 14],
                 };
                 texts.push(if text {
-                    text_form(&chunk, norm, opts)
+                    text_form(&chunk, &norms.text, opts)
                 } else {
                     String::new()
                 });
-                ints.push(int_form(&chunk, norm, opts.int_levels));
+                ints.push(int_form(&chunk, &norms.int, opts.int_levels));
             }
             start = end;
         }
@@ -273,7 +265,7 @@ fn verbalize_dataset(
     name: &str,
     root: &Path,
     work: &Path,
-    norm: &Norm,
+    norms: &Norms,
     opts: &Options,
     bar: &ProgressBar,
 ) -> Result<DatasetVerbalized, BuildError> {
@@ -281,7 +273,7 @@ fn verbalize_dataset(
     let prov_path = root.join("meta/oxemix.json");
     let mut prov = read_json(&prov_path)?;
     let text = prov["physical_units"].as_bool().unwrap_or(false);
-    let rec = record(opts, norm, text);
+    let rec = record(opts, norms, text);
     let info_path = root.join("meta/info.json");
     let mut info = read_json(&info_path)?;
     if prov.get("verbalize") == Some(&rec) {
@@ -300,7 +292,7 @@ fn verbalize_dataset(
     let mut frames = 0;
     for f in &files {
         let dst = new.join(f.strip_prefix(root).expect("under the dataset"));
-        frames += rewrite_data_file(f, &dst, norm, opts, text)?;
+        frames += rewrite_data_file(f, &dst, norms, opts, text)?;
         bar.inc(1);
     }
     for key in [TEXT_KEY, INT_KEY] {
@@ -355,6 +347,7 @@ pub fn verbalize_corpus(
     let manifest_path = corpus.join(CORPUS_MANIFEST);
     let manifest = read_json(&manifest_path)?;
     let stats = &manifest["stats"]["action"];
+    let text_norm = norm_of(&slots(&stats["q01"]), &slots(&stats["q99"]));
     let datasets: Vec<(String, PathBuf)> = listed_datasets(corpus, &manifest)?
         .into_iter()
         .filter_map(|d| Some((d.name, d.root?)))
@@ -383,11 +376,23 @@ pub fn verbalize_corpus(
         .progress_chars("=> "),
     );
     let work = corpus.join(WORK_DIR);
+    // A run killed mid-swap is finished first: the statistics are read from the datasets.
+    for (name, root) in &datasets {
+        finish_swap(corpus, root, &work.join(name))?;
+    }
+    let int_stats =
+        train::Normalization::open(corpus, opts.stats).map_err(|e| io_err(&manifest_path, e))?;
     let results: Vec<DatasetVerbalized> = datasets
         .par_iter()
         .map(|(name, root)| {
-            let norm = norm_for(stats, root, opts.stats)?;
-            verbalize_dataset(corpus, name, root, &work.join(name), &norm, opts, &bar)
+            let int = int_stats
+                .get(name)
+                .ok_or_else(|| io_err(root, "no action statistics for this dataset"))?;
+            let norms = Norms {
+                text: text_norm.clone(),
+                int: norm_of(&int.low, &int.high),
+            };
+            verbalize_dataset(corpus, name, root, &work.join(name), &norms, opts, &bar)
         })
         .collect::<Result<_, _>>()?;
     bar.finish_and_clear();

@@ -362,8 +362,8 @@ pub struct TrainBench {
     pub last_loss: f64,
 }
 
-/// The random batch both benchmarks use: text of 30 bytes, a 60-byte description, normal
-/// latents, uniform actions with the right arm valid.
+/// The random batch both benchmarks use: text of 30 bytes, a 60-byte description, uniform
+/// random pixels, normal latents, uniform actions with the right arm valid.
 pub fn bench_batch(cfg: &train::ModelConfig, b: usize, replicas: usize) -> train::model::Batch {
     use train::rng::Rng;
     let mut r = Rng::new(1);
@@ -379,7 +379,11 @@ pub fn bench_batch(cfg: &train::ModelConfig, b: usize, replicas: usize) -> train
                 (0..n).map(|_| (b'a' + r.below(26) as u8) as char).collect()
             };
             train::Sample {
+                dataset: 0,
                 task: word(&mut r, 30),
+                image: (0..cfg.image_size * cfg.image_size * 3)
+                    .map(|_| r.below(256) as u8)
+                    .collect(),
                 z_cur: (0..cfg.latent_tokens * cfg.latent_dim)
                     .map(|_| r.normal() as f32)
                     .collect(),

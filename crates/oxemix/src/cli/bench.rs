@@ -57,6 +57,9 @@ pub(crate) enum BenchCommand {
     Train {
         #[arg(long, default_value = "lwpi", value_parser = train::Paradigm::parse)]
         paradigm: train::Paradigm,
+        /// The "action-only + current V-JEPA" control (pi or lpi reading the latents).
+        #[arg(long)]
+        current_latent: bool,
         #[command(flatten)]
         size: super::train::ModelSize,
         /// Latent tokens and width a frame (64 x 1024: ViT-L with AvgPool-k4).
@@ -196,6 +199,7 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         }
         BenchCommand::Train {
             paradigm,
+            current_latent,
             size,
             latent_tokens,
             latent_dim,
@@ -205,7 +209,7 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
             plain_allocator,
             json,
         } => {
-            let cfg = size.config(paradigm, latent_tokens, latent_dim);
+            let cfg = size.config(paradigm, current_latent, (latent_tokens, latent_dim));
             let r = oxemix::bench::train_bench(cfg, batch, replicas, steps, plain_allocator)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

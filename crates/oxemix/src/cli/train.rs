@@ -7,10 +7,10 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use train::data::{Corpus, CorpusOptions, Language, Source};
-use train::model::{ModelConfig, Paradigm};
+use train::data::{Corpus, CorpusOptions, Language, NormMode, Source};
+use train::model::{ModelConfig, Paradigm, Weights};
 use train::optim::OptimConfig;
-use train::run::{evaluate, load_run, RunConfig, Stage};
+use train::run::{evaluate, load_run, Init, RunConfig, Stage};
 
 /// `cpu` or `cuda:N`.
 pub fn parse_device(d: &str) -> anyhow::Result<candle_core::Device> {
@@ -35,10 +35,18 @@ pub struct ModelSize {
     pub heads: usize,
     #[arg(long, default_value_t = 6)]
     pub depth: usize,
-    #[arg(long, default_value_t = 2)]
-    pub context_depth: usize,
+    /// Context blocks (default: --depth; expert block i reads context block i, so at least
+    /// --depth; more serve the language head alone).
+    #[arg(long)]
+    pub context_depth: Option<usize>,
     #[arg(long, default_value_t = 4)]
     pub mlp_ratio: usize,
+    /// The current frame's side in pixels (the primary camera, scaled to a square) and the patch
+    /// side of the image encoder.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: usize,
+    #[arg(long, default_value_t = 8)]
+    pub patch: usize,
     /// Task bytes read (longer tasks are cut).
     #[arg(long, default_value_t = 64)]
     pub text_len: usize,
@@ -51,16 +59,19 @@ impl ModelSize {
     pub fn config(
         &self,
         paradigm: Paradigm,
-        latent_tokens: usize,
-        latent_dim: usize,
+        current_latent: bool,
+        (latent_tokens, latent_dim): (usize, usize),
     ) -> ModelConfig {
         ModelConfig {
             paradigm,
             dim: self.dim,
             heads: self.heads,
             depth: self.depth,
-            context_depth: self.context_depth,
+            context_depth: self.context_depth.unwrap_or(self.depth),
             mlp_ratio: self.mlp_ratio,
+            image_size: self.image_size,
+            patch: self.patch,
+            current_latent,
             latent_tokens,
             latent_dim,
             text_len: self.text_len,
@@ -71,12 +82,31 @@ impl ModelSize {
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// A built corpus whose datasets have latents (`oxemix latents`).
+    /// A built corpus (with latents, `oxemix latents`, for wpi, lwpi and --current-latent).
     #[arg(long, required_unless_present = "eval")]
     corpus: Option<PathBuf>,
     /// pi (MindPI: actions only), lpi (+ action descriptions), wpi (+ future latents), lwpi (both).
+    /// Every paradigm sees the primary camera's current frame and the task.
     #[arg(long, default_value = "lwpi", value_parser = Paradigm::parse)]
     paradigm: Paradigm,
+    /// The paper's "action-only + current V-JEPA" control: pi (or lpi) with the current latents
+    /// as the action expert's prefix, as wpi has them, and no future-latent loss.
+    #[arg(long)]
+    current_latent: bool,
+    /// V-JEPA tokens averaged into one, counted on the encoder's tokens: auto (avg4 for lwpi,
+    /// VLAFlow's AvgPool-k4; none otherwise), none, avg4, avg16. Latents pooled at extraction
+    /// count towards it.
+    #[arg(long, default_value = "auto")]
+    latent_pool: String,
+    /// Action statistics: dataset (each dataset's own q01/q99), embodiment (VLAFlow's: merged
+    /// per embodiment tag, q01/q99 for OXE, min/max for OXE-AugE and RoboCOIN) or corpus (the
+    /// corpus-wide q01/q99).
+    #[arg(long, default_value = "dataset", value_parser = NormMode::parse)]
+    normalization: NormMode,
+    /// Start from this run's newest checkpoint: its model weights only (a new optimiser and
+    /// schedule), on this --corpus; heads this paradigm lacks are dropped.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// The run directory (config.json, metrics.jsonl, checkpoints/).
     #[arg(long, required_unless_present = "eval")]
     out: Option<PathBuf>,
@@ -86,9 +116,17 @@ pub struct TrainArgs {
     /// Continue the run in --out from its newest checkpoint (the same settings are required).
     #[arg(long)]
     resume: bool,
-    /// pretrain (lambda_lat 1, lambda_lang 0.1) or finetune (lambda_lat 0.1, no language loss).
+    /// pretrain (lambda_act 1, lambda_lat 1, lambda_lang 0.1) or finetune (1, 0.1, 0): the loss
+    /// weights' presets.
     #[arg(long, default_value = "pretrain", value_parser = Stage::parse)]
     stage: Stage,
+    /// Loss weights, each replacing the --stage preset's.
+    #[arg(long)]
+    lambda_act: Option<f64>,
+    #[arg(long)]
+    lambda_lat: Option<f64>,
+    #[arg(long)]
+    lambda_lang: Option<f64>,
     #[arg(long, default_value_t = 2000)]
     steps: u64,
     /// Samples per step (each replicated --replicas times with its own t and noise).
@@ -105,7 +143,8 @@ pub struct TrainArgs {
     /// The cosine schedule's floor (5e-7).
     #[arg(long, default_value_t = 5e-7)]
     min_lr: f64,
-    /// Linear warmup steps (default: 5000, or a tenth of --steps when that is less).
+    /// Linear warmup steps (default: pre-training 5000 or a tenth of --steps when that is
+    /// less; fine-tuning, --init or --stage finetune, 2% of --steps, the paper's 2k of 100k).
     #[arg(long)]
     warmup: Option<u64>,
     #[arg(long, default_value_t = 1e-8)]
@@ -144,15 +183,67 @@ pub struct TrainArgs {
     json: bool,
 }
 
-fn config(a: &TrainArgs, corpus: &Corpus) -> RunConfig {
-    let (latent_tokens, latent_dim) = corpus.latent_shape();
-    RunConfig {
-        model: a.size.config(a.paradigm, latent_tokens, latent_dim),
+/// The held-out numbers overall on one line, then one line per dataset.
+fn eval_lines(e: &train::EvalMetrics) -> anyhow::Result<String> {
+    let line = |e: &train::EvalMetrics| -> anyhow::Result<String> {
+        let mut v = serde_json::to_value(e)?;
+        v.as_object_mut().map(|o| o.remove("per_dataset"));
+        Ok(v.to_string())
+    };
+    let mut out = line(e)?;
+    for (name, d) in &e.per_dataset {
+        out.push_str(&format!("\n  {name}: {}", line(d)?));
+    }
+    Ok(out)
+}
+
+/// The pooling `--latent-pool` asks for, as encoder tokens a token.
+fn latent_pool(a: &TrainArgs) -> anyhow::Result<usize> {
+    Ok(match a.latent_pool.as_str() {
+        "auto" if a.paradigm == Paradigm::Lwpi => 4,
+        "auto" | "none" => 1,
+        "avg4" => 4,
+        "avg16" => 16,
+        other => anyhow::bail!("--latent-pool '{other}': use auto, none, avg4 or avg16"),
+    })
+}
+
+fn weights(a: &TrainArgs) -> Weights {
+    let preset = a.stage.weights();
+    Weights {
+        action: a.lambda_act.unwrap_or(preset.action),
+        latent: a.lambda_lat.unwrap_or(preset.latent),
+        language: a.lambda_lang.unwrap_or(preset.language),
+    }
+}
+
+fn config(a: &TrainArgs, corpus: &Corpus) -> anyhow::Result<RunConfig> {
+    // Models without latents get a placeholder shape; nothing reads it.
+    let latent = corpus.latent_shape().unwrap_or((1, 1));
+    let model = a.size.config(a.paradigm, a.current_latent, latent);
+    model.check().map_err(anyhow::Error::msg)?;
+    let init = match &a.init {
+        Some(run) => Some(Init::resolve(run, &model).with_context(|| {
+            format!(
+                "--init {}: the checkpoint does not fit this model",
+                run.display()
+            )
+        })?),
+        None => None,
+    };
+    let finetune = init.is_some() || a.stage == Stage::Finetune;
+    let warmup = a.warmup.unwrap_or(if finetune {
+        a.steps / 50
+    } else {
+        (a.steps / 10).min(5000)
+    });
+    Ok(RunConfig {
+        model,
         optim: OptimConfig {
             lr_context: a.lr_context,
             lr_expert: a.lr_expert,
             min_lr: a.min_lr,
-            warmup: a.warmup.unwrap_or((a.steps / 10).min(5000)),
+            warmup,
             steps: a.steps,
             beta1: 0.9,
             beta2: 0.95,
@@ -161,7 +252,7 @@ fn config(a: &TrainArgs, corpus: &Corpus) -> RunConfig {
             clip_norm: a.clip_norm,
         },
         stage: a.stage,
-        weights: a.stage.weights(),
+        weights: weights(a),
         batch: a.batch,
         replicas: a.replicas,
         seed: a.seed,
@@ -171,7 +262,8 @@ fn config(a: &TrainArgs, corpus: &Corpus) -> RunConfig {
         keep: a.keep,
         data: Some(corpus.options.clone()),
         normalization: Some(corpus.normalization.clone()),
-    }
+        init,
+    })
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
@@ -187,6 +279,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         let e = evaluate(
             &model,
             &cfg,
+            &corpus.datasets(),
             &corpus.eval_samples().map_err(anyhow::Error::msg)?,
         )?;
         if a.json {
@@ -195,11 +288,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 serde_json::json!({"run": run, "step": step, "eval": e})
             );
         } else {
-            println!(
-                "{} at step {step}: {}",
-                run.display(),
-                serde_json::to_string(&e)?
-            );
+            println!("{} at step {step}: {}", run.display(), eval_lines(&e)?);
         }
         return Ok(ExitCode::SUCCESS);
     }
@@ -214,6 +303,10 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         eval_samples: a.eval_samples,
         language: a.language,
         seed: a.seed,
+        image_size: a.size.image_size,
+        latents: a.paradigm.latent() || a.current_latent,
+        latent_pool: latent_pool(&a)?,
+        normalization: a.normalization,
     };
     let corpus = Corpus::open(opts).map_err(anyhow::Error::msg)?;
     let bare = corpus.without_descriptions();
@@ -226,7 +319,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             corpus_dir.display()
         );
     }
-    let cfg = config(&a, &corpus);
+    let cfg = config(&a, &corpus)?;
     if !a.json {
         for (name, train, held) in corpus.split_summary() {
             eprintln!("  {name:<28} {train:>8} training frames {held:>7} held out");
@@ -273,7 +366,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             summary.checkpoint.display()
         );
         if let Some(e) = &summary.eval {
-            println!("held-out: {}", serde_json::to_string(e)?);
+            println!("held-out: {}", eval_lines(e)?);
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -29,9 +29,12 @@ pub(crate) struct VerbalizeArgs {
     /// Describe both arms ("Left arm: ... Right arm: ...") where the left arm has data.
     #[arg(long)]
     bimanual: bool,
-    /// Normalise with the corpus's q01/q99 (what the trainer uses) or each dataset's own.
-    #[arg(long, default_value = "corpus", value_parser = ["corpus", "dataset"])]
-    stats: String,
+    /// The integer form's normalisation, the trainer's --normalization: dataset (each
+    /// dataset's own q01/q99, the default), embodiment (VLAFlow's per-tag merge) or corpus (the
+    /// corpus-wide q01/q99). The text form is clipped with the corpus-wide q01/q99 whatever this
+    /// says.
+    #[arg(long, default_value = "dataset", value_parser = train::NormMode::parse)]
+    stats: train::NormMode,
     #[arg(long)]
     jobs: Option<usize>,
     #[arg(long)]
@@ -72,11 +75,7 @@ pub(crate) fn run(args: VerbalizeArgs) -> anyhow::Result<ExitCode> {
                 int_levels,
                 rot_step,
                 bimanual,
-                stats: if stats == "dataset" {
-                    oxemix::annotate::verbalize::StatsSource::Dataset
-                } else {
-                    oxemix::annotate::verbalize::StatsSource::Corpus
-                },
+                stats,
             };
             let summary = pool(jobs)?.install(|| {
                 oxemix::annotate::verbalize_corpus::verbalize_corpus(&corpus, &opts, !json)

@@ -1,6 +1,7 @@
-//! A synthetic source with a known answer: each sample's latent is random, and its 16 x 14
-//! actions are a fixed function of that latent, so a model that learns the function predicts
-//! them exactly.
+//! A synthetic source with a known answer: each sample's latent is random, its image shows that
+//! latent (each pixel an affine function of one component of the mean latent token), and its
+//! 16 x 14 actions are a fixed function of that latent, so a model that learns the function
+//! predicts them, from the image (every paradigm) or the latent (those that read it).
 
 #![allow(dead_code)]
 
@@ -12,6 +13,8 @@ use train::run::{RunConfig, Stage};
 
 pub const TOKENS: usize = 2;
 pub const WIDTH: usize = 8;
+pub const IMAGE: usize = 16;
+pub const PATCH: usize = 8;
 
 /// a[k][s] = tanh(sum_j W[s][j] zbar[j]) * (k + 1) / 16 for the right arm (slots 7..13), the
 /// left arm masked; zbar = the mean latent token; the future latent is the current one
@@ -43,8 +46,13 @@ fn sample(w: &[f32], rng: &mut Rng) -> Sample {
     } else {
         "move back."
     };
+    let image = (0..IMAGE * IMAGE * 3)
+        .map(|i| (128.0 + 48.0 * zbar[i % WIDTH]).round().clamp(0.0, 255.0) as u8)
+        .collect();
     Sample {
+        dataset: 0,
         task: "do the thing".into(),
+        image,
         z_fut: Some(z.iter().map(|v| -v).collect()),
         z_cur: z,
         actions,
@@ -66,8 +74,14 @@ impl Synthetic {
 }
 
 impl Source for Synthetic {
-    fn latent_shape(&self) -> (usize, usize) {
-        (TOKENS, WIDTH)
+    fn latent_shape(&self) -> Option<(usize, usize)> {
+        Some((TOKENS, WIDTH))
+    }
+    fn image_size(&self) -> usize {
+        IMAGE
+    }
+    fn datasets(&self) -> Vec<String> {
+        vec!["synthetic".into()]
     }
     fn train_sample(&self, rng: &mut Rng) -> Result<Sample, String> {
         Ok(sample(&self.w, rng))
@@ -83,8 +97,11 @@ pub fn model_config(paradigm: Paradigm) -> ModelConfig {
         dim: 32,
         heads: 2,
         depth: 2,
-        context_depth: 1,
+        context_depth: 2,
         mlp_ratio: 2,
+        image_size: IMAGE,
+        patch: PATCH,
+        current_latent: false,
         latent_tokens: TOKENS,
         latent_dim: WIDTH,
         text_len: 16,
@@ -118,5 +135,6 @@ pub fn run_config(paradigm: Paradigm, steps: u64, lr: f64) -> RunConfig {
         keep: 2,
         data: None,
         normalization: None,
+        init: None,
     }
 }
