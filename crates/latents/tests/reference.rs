@@ -147,6 +147,44 @@ fn presets_have_upstreams_shapes() {
     assert!(Config::preset("vitl").is_some() && Config::preset("vit-x").is_none());
 }
 
+/// `--preprocess hf` against transformers' `VJEPA2VideoProcessor` (crop 32) on three fixed images
+/// (downscaled 5.6x, 2x, and upscaled): within 0.05 of its normalised pixels, about 3 of 255
+/// levels (the processor resizes uint8 and rounds; this stays in f32).
+#[test]
+fn hf_preprocessing_matches_transformers_video_processor() {
+    let path = fixtures().join("hf_preprocess/images.safetensors");
+    let t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    for i in 0..3 {
+        let img = &t[&format!("image{i}")];
+        let (h, w, _) = img.dims3().unwrap();
+        let frame: Vec<u8> = img.flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = t[&format!("expected{i}")]
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got = preprocess(&frame, h, w, 32, Pipeline::Hf);
+        assert_eq!(got.len(), want.len());
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        eprintln!("image {i} ({w}x{h}): largest difference {worst}");
+        assert!(worst < 0.05, "image {i}: largest difference {worst}");
+        // The robot pipeline is another transform: it is not what the processor makes.
+        let robot = preprocess(&frame, h, w, 32, Pipeline::Robot);
+        let off = robot
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        if w != h {
+            assert!(off > 0.05, "image {i}: robot pipeline within {off}");
+        }
+    }
+}
+
 #[test]
 fn robot_preprocessing_matches_torch() {
     let t = candle_core::safetensors::load(fixtures().join("preprocess.safetensors"), &Device::Cpu)

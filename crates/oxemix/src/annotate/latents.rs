@@ -128,7 +128,7 @@ fn settings(o: &LatentsOptions, weights_hash: &str) -> Value {
         "stride": o.stride,
         "pool": o.pool,
         "dtype": dtype_name(o.dtype),
-        "preprocess": match o.pipeline { Pipeline::Robot => "robot", Pipeline::Eval => "eval" },
+        "preprocess": match o.pipeline { Pipeline::Robot => "robot", Pipeline::Eval => "eval", Pipeline::Hf => "hf" },
         "crop": o.config.crop_size,
         "tokens_per_frame": (o.config.crop_size / o.config.patch_size).pow(2) / o.pool.k(),
         "hidden": o.config.hidden_size,

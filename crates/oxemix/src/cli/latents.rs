@@ -38,7 +38,9 @@ pub(crate) struct LatentsArgs {
     /// cpu or cuda:N (cuda needs a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// robot (largest centred square, V-JEPA 2-AC) or eval (short side, centre crop).
+    /// robot (largest centred square, V-JEPA 2-AC's), eval (short side, centre crop, no
+    /// antialiasing) or hf (transformers' VJEPA2VideoProcessor: antialiased short-side resize,
+    /// centre crop; what VLAFlow's latent extractor runs).
     #[arg(long, default_value = "robot")]
     preprocess: String,
     /// Rows per safetensors shard.
@@ -92,7 +94,8 @@ pub(crate) fn run(args: LatentsArgs) -> anyhow::Result<ExitCode> {
         pipeline: match preprocess.as_str() {
             "robot" => latents::preprocess::Pipeline::Robot,
             "eval" => latents::preprocess::Pipeline::Eval,
-            p => anyhow::bail!("--preprocess '{p}': use robot or eval"),
+            "hf" => latents::preprocess::Pipeline::Hf,
+            p => anyhow::bail!("--preprocess '{p}': use robot, eval or hf"),
         },
         shard_rows,
         progress: !json,
