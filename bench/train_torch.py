@@ -3,7 +3,7 @@ clipping at 1.0, AdamW betas (0.9, 0.95)) of the same model (tests/python/traine
 checked against the Rust one to 1e-7) on a fixed random batch of the same shapes, with the same
 number of threads.
 
-usage: python bench/train_torch.py [--paradigm lwpi] [--current-latent] [--dim 256] [--heads 8]
+usage: python bench/train_torch.py [--paradigm lwpi] [--current-latent] [--dim 256] [--context-dim 128] [--heads 8]
        [--depth 6] [--context-depth DEPTH] [--image-size 64] [--patch 8] [--latent-tokens 64]
        [--latent-dim 1024] [--batch 8] [--replicas 4] [--steps 10] [--threads N]
 """
@@ -22,7 +22,7 @@ from trainer_torch import ACTION_DIM, CHUNK, PAD, BOS, Model  # noqa: E402
 ap = argparse.ArgumentParser()
 ap.add_argument("--paradigm", default="lwpi")
 ap.add_argument("--current-latent", action="store_true")
-for k, v in [("dim", 256), ("heads", 8), ("depth", 6), ("context-depth", None), ("image-size", 64),
+for k, v in [("dim", 256), ("context-dim", 128), ("heads", 8), ("depth", 6), ("context-depth", None), ("image-size", 64),
              ("patch", 8), ("latent-tokens", 64), ("latent-dim", 1024), ("batch", 8), ("replicas", 4),
              ("steps", 10), ("threads", os.cpu_count())]:
     ap.add_argument(f"--{k}", type=int, default=v)
@@ -31,7 +31,7 @@ if a.context_depth is None:
     a.context_depth = a.depth
 torch.set_num_threads(a.threads)
 torch.manual_seed(0)
-cfg = dict(paradigm=a.paradigm, dim=a.dim, heads=a.heads, depth=a.depth, context_depth=a.context_depth,
+cfg = dict(paradigm=a.paradigm, dim=a.dim, context_dim=a.context_dim, heads=a.heads, depth=a.depth, context_depth=a.context_depth,
            mlp_ratio=4, image_size=a.image_size, patch=a.patch, current_latent=a.current_latent,
            latent_tokens=a.latent_tokens, latent_dim=a.latent_dim, text_len=64, description_len=128)
 model = Model(cfg)

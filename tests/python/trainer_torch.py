@@ -31,6 +31,9 @@ class Model(torch.nn.Module):
         super().__init__()
         self.cfg = cfg
         d, hidden = cfg["dim"], cfg["dim"] * cfg["mlp_ratio"]
+        # The context's own width; its attention runs at the expert's width d.
+        dc = cfg.get("context_dim", d)
+        chidden = dc * cfg["mlp_ratio"]
         P = {}
 
         def lin(name, fan_in, fan_out, bias=True):
@@ -43,31 +46,31 @@ class Model(torch.nn.Module):
             lin(f"{name}.fc1", i, h)
             lin(f"{name}.fc2", h, o)
 
-        def ln(name):
-            P[f"{name}.weight"] = torch.ones(d)
-            P[f"{name}.bias"] = torch.zeros(d)
+        def ln(name, width=d):
+            P[f"{name}.weight"] = torch.ones(width)
+            P[f"{name}.bias"] = torch.zeros(width)
 
         lang, lat = cfg["paradigm"] in ("lpi", "lwpi"), cfg["paradigm"] in ("wpi", "lwpi")
         reads = lat or cfg.get("current_latent", False)
         self.n_image = (cfg["image_size"] // cfg["patch"]) ** 2
-        P["context.byte_embed"] = torch.randn(VOCAB, d) * 0.02
-        P["context.text_pos"] = torch.randn(cfg["text_len"], d) * 0.02
+        P["context.byte_embed"] = torch.randn(VOCAB, dc) * 0.02
+        P["context.text_pos"] = torch.randn(cfg["text_len"], dc) * 0.02
         if lang:
-            P["context.description_pos"] = torch.randn(cfg["description_len"], d) * 0.02
-        lin("context.image_in", 3 * cfg["patch"] ** 2, d)
-        P["context.image_pos"] = torch.randn(self.n_image, d) * 0.02
+            P["context.description_pos"] = torch.randn(cfg["description_len"], dc) * 0.02
+        lin("context.image_in", 3 * cfg["patch"] ** 2, dc)
+        P["context.image_pos"] = torch.randn(self.n_image, dc) * 0.02
         # Without the language head the last shared block is keys and values only.
         self.n_context = cfg["context_depth"] if lang else cfg["depth"]
         for i in range(self.n_context):
             n = f"context.block{i}"
-            ln(f"{n}.norm1")
-            lin(f"{n}.qkv", d, 3 * d)
+            ln(f"{n}.norm1", dc)
+            lin(f"{n}.qkv", dc, 3 * d)
             if lang or i + 1 < self.n_context:
-                lin(f"{n}.proj", d, d)
-                ln(f"{n}.norm2")
-                mlp(f"{n}.mlp", d, hidden, d)
+                lin(f"{n}.proj", d, dc)
+                ln(f"{n}.norm2", dc)
+                mlp(f"{n}.mlp", dc, chidden, dc)
         if lang:
-            ln("context.norm")
+            ln("context.norm", dc)
         mlp("expert.time_mlp", 256, d, d)
         lin("expert.action_in", ACTION_DIM, d)
         mlp("expert.action_mix", 2 * d, d, d)

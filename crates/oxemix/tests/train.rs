@@ -28,6 +28,8 @@ const SMALL: &[&str] = &[
     "4",
     "--depth",
     "2",
+    "--context-dim",
+    "32",
     "--image-size",
     "16",
     "--batch",

@@ -88,8 +88,11 @@ pub const VOCAB: usize = 259;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
     pub paradigm: Paradigm,
-    /// Width of every token.
+    /// Width of the expert's tokens and of every attention (the context's keys and values the
+    /// expert reads are this wide).
     pub dim: usize,
+    /// Width of the context encoder's tokens (its embeddings, norms and MLPs).
+    pub context_dim: usize,
     pub heads: usize,
     /// DiT blocks of the action expert.
     pub depth: usize,
@@ -120,6 +123,9 @@ impl ModelConfig {
                 "dim {} must be a positive multiple of heads {}",
                 self.dim, self.heads
             ));
+        }
+        if self.context_dim == 0 {
+            return Err("the context width must be positive".into());
         }
         if !self.dim.is_multiple_of(2) {
             return Err(format!(
@@ -284,7 +290,7 @@ pub struct Model {
 pub struct Context {
     pub layers: Vec<(Tensor, Tensor)>,
     pub key_mask: Tensor,
-    /// (b, description_len, dim) description states (language paradigms, when given).
+    /// (b, description_len, context_dim) description states (language paradigms, when given).
     pub description: Option<Tensor>,
 }
 
@@ -330,22 +336,26 @@ impl Model {
         let mut p = Params::new(seed, device);
         let d = config.dim;
         let hidden = d * config.mlp_ratio;
+        // The context's own width; its attention runs at the expert's width `d` (the keys and
+        // values the expert shares), as the paper aligns the expert's heads with the VLM's.
+        let dc = config.context_dim;
+        let context_hidden = dc * config.mlp_ratio;
         let (c, e) = (Group::Context, Group::Expert);
         let language = config.paradigm.language();
-        let byte_embed = p.normal("context.byte_embed", c, &[VOCAB, d], 0.02)?;
-        let text_pos = p.normal("context.text_pos", c, &[config.text_len, d], 0.02)?;
+        let byte_embed = p.normal("context.byte_embed", c, &[VOCAB, dc], 0.02)?;
+        let text_pos = p.normal("context.text_pos", c, &[config.text_len, dc], 0.02)?;
         let desc_pos = if language {
             Some(p.normal(
                 "context.description_pos",
                 c,
-                &[config.description_len, d],
+                &[config.description_len, dc],
                 0.02,
             )?)
         } else {
             None
         };
-        let image_in = Linear::new(&mut p, "context.image_in", c, config.patch_dim(), d, true)?;
-        let image_pos = p.normal("context.image_pos", c, &[config.image_tokens(), d], 0.02)?;
+        let image_in = Linear::new(&mut p, "context.image_in", c, config.patch_dim(), dc, true)?;
+        let image_pos = p.normal("context.image_pos", c, &[config.image_tokens(), dc], 0.02)?;
         // Without the language head, blocks past the last shared one would train nothing.
         let blocks_kept = if language {
             config.context_depth
@@ -355,13 +365,13 @@ impl Model {
         let mut context = Vec::new();
         for i in 0..blocks_kept {
             let n = format!("context.block{i}");
-            let norm1 = LayerNorm::new(&mut p, &format!("{n}.norm1"), c, d)?;
-            let qkv = Linear::new(&mut p, &format!("{n}.qkv"), c, d, 3 * d, true)?;
+            let norm1 = LayerNorm::new(&mut p, &format!("{n}.norm1"), c, dc)?;
+            let qkv = Linear::new(&mut p, &format!("{n}.qkv"), c, dc, 3 * d, true)?;
             let rest = if language || i + 1 < blocks_kept {
                 Some(ContextRest {
-                    proj: Linear::new(&mut p, &format!("{n}.proj"), c, d, d, true)?,
-                    norm2: LayerNorm::new(&mut p, &format!("{n}.norm2"), c, d)?,
-                    mlp: Mlp::new(&mut p, &format!("{n}.mlp"), c, (d, hidden, d))?,
+                    proj: Linear::new(&mut p, &format!("{n}.proj"), c, d, dc, true)?,
+                    norm2: LayerNorm::new(&mut p, &format!("{n}.norm2"), c, dc)?,
+                    mlp: Mlp::new(&mut p, &format!("{n}.mlp"), c, (dc, context_hidden, dc))?,
                 })
             } else {
                 None
@@ -369,7 +379,7 @@ impl Model {
             context.push(ContextBlock { norm1, qkv, rest });
         }
         let context_norm = if language {
-            Some(LayerNorm::new(&mut p, "context.norm", c, d)?)
+            Some(LayerNorm::new(&mut p, "context.norm", c, dc)?)
         } else {
             None
         };
@@ -446,13 +456,13 @@ impl Model {
     ) -> Result<Context> {
         let cfg = &self.config;
         let dev = &self.device;
-        let (lt, ni, d) = (cfg.text_len, cfg.image_tokens(), cfg.dim);
+        let (lt, ni, d, dc) = (cfg.text_len, cfg.image_tokens(), cfg.dim, cfg.context_dim);
         let lc = lt + ni;
         let text_ids = ids(text, (b, lt), dev)?;
         let text_emb = self
             .byte_embed
             .index_select(&text_ids.flatten_all()?, 0)?
-            .reshape((b, lt, d))?;
+            .reshape((b, lt, dc))?;
         let text_emb = text_emb.broadcast_add(&self.text_pos)?;
         let patches = Tensor::from_vec(image.to_vec(), (b, ni, cfg.patch_dim()), dev)?;
         let vis = self
@@ -470,7 +480,7 @@ impl Model {
             let emb = self
                 .byte_embed
                 .index_select(&desc_ids.flatten_all()?, 0)?
-                .reshape((b, ld, d))?;
+                .reshape((b, ld, dc))?;
             parts.push(emb.broadcast_add(desc_pos)?);
         }
         let mut x = Tensor::cat(&parts, 1)?;
@@ -587,7 +597,7 @@ impl Model {
     fn language_loss(&self, states: &Tensor, description: &[u32], b: usize) -> Result<Tensor> {
         let ld = self.config.description_len;
         let logits = states
-            .reshape((b * ld, self.config.dim))?
+            .reshape((b * ld, self.config.context_dim))?
             .matmul(&self.byte_embed.t()?)?;
         let logp = log_softmax(&logits)?;
         // Target of position i is token i + 1 (EOS after the last byte), PAD ignored.

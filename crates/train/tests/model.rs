@@ -242,7 +242,7 @@ fn the_context_never_sees_the_description_and_descriptions_are_causal() {
         values(with.description.as_ref().unwrap()),
         values(other.description.as_ref().unwrap()),
     );
-    let (ld, d) = (cfg.description_len, cfg.dim);
+    let (ld, d) = (cfg.description_len, cfg.context_dim);
     for s in 0..2 {
         for pos in 0..ld {
             let (x, y) = (
@@ -276,8 +276,8 @@ fn text_padding_is_never_attended() {
     let before = model.encode_context(1, &b.text, &b.image, None).unwrap();
     let (_, emb) = &model.params.vars["context.byte_embed"];
     let mut table = values(emb.as_tensor());
-    for v in
-        &mut table[train::model::PAD as usize * cfg.dim..(train::model::PAD as usize + 1) * cfg.dim]
+    for v in &mut table[train::model::PAD as usize * cfg.context_dim
+        ..(train::model::PAD as usize + 1) * cfg.context_dim]
     {
         *v += 5.0;
     }

@@ -461,3 +461,120 @@ pub fn train_bench(
         last_loss,
     })
 }
+
+/// What `oxemix bench train --corpus` measures: the trainer's data path on real samples, and
+/// whether it keeps a training step waiting.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainCorpusBench {
+    pub corpus: String,
+    pub config: train::ModelConfig,
+    pub parameters: usize,
+    pub batch: usize,
+    pub replicas: usize,
+    pub steps: usize,
+    pub threads: usize,
+    /// Batches made by `training_batch` alone, one after the other (frames decoded and scaled,
+    /// latents read and pooled, actions normalised, tokens and noise).
+    pub loader_samples_per_s: f64,
+    /// Training steps fed by the loader thread, as `oxemix train` runs them (the first step
+    /// left out).
+    pub real_samples_per_s: f64,
+    /// The same steps on one fixed batch.
+    pub fixed_samples_per_s: f64,
+}
+
+/// Times the data path of `oxemix train` on a corpus (see [`TrainCorpusBench`]).
+/// `model` gives the model for the corpus's latent shape; the training run goes to `out` (a
+/// new or empty directory).
+pub fn train_corpus_bench(
+    corpus: &Path,
+    out: &Path,
+    model: &dyn Fn((usize, usize)) -> train::ModelConfig,
+    batch: usize,
+    replicas: usize,
+    steps: usize,
+) -> anyhow::Result<TrainCorpusBench> {
+    use anyhow::Context;
+    use std::sync::Arc;
+    use train::data::{training_batch, Corpus, CorpusOptions, Language, NormMode, Source};
+    train::tune_allocator();
+    let probe = model((1, 1));
+    let (paradigm, current_latent) = (probe.paradigm, probe.current_latent);
+    let opts = CorpusOptions {
+        corpus: std::fs::canonicalize(corpus).with_context(|| format!("{}", corpus.display()))?,
+        holdout: 0.0,
+        eval_samples: 0,
+        language: Language::Auto,
+        seed: 0,
+        image_size: probe.image_size,
+        latents: paradigm.latent() || current_latent,
+        latent_pool: if paradigm == train::Paradigm::Lwpi {
+            4
+        } else {
+            1
+        },
+        normalization: NormMode::Dataset,
+    };
+    let source = Corpus::open(opts.clone()).map_err(anyhow::Error::msg)?;
+    let latent = source.latent_shape().unwrap_or((1, 1));
+    let cfg = model(latent);
+    cfg.check().map_err(anyhow::Error::msg)?;
+    let t0 = Instant::now();
+    for step in 0..steps as u64 {
+        training_batch(&source, &cfg, batch, replicas, 0, step).map_err(anyhow::Error::msg)?;
+    }
+    let loader = (steps * batch) as f64 / t0.elapsed().as_secs_f64();
+    let run_cfg = train::RunConfig {
+        model: cfg.clone(),
+        optim: train::optim::OptimConfig {
+            lr_context: 1e-4,
+            lr_expert: 1e-4,
+            min_lr: 1e-4,
+            warmup: 0,
+            steps: steps as u64 + 1,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 1e-8,
+            clip_norm: 1.0,
+        },
+        stage: train::Stage::Pretrain,
+        weights: train::Stage::Pretrain.weights(),
+        batch,
+        replicas,
+        seed: 0,
+        euler_steps: 4,
+        eval_every: 0,
+        save_every: 0,
+        keep: 1,
+        data: Some(opts),
+        normalization: Some(source.normalization.clone()),
+        init: None,
+    };
+    let mut per_step = Vec::new();
+    let source: Arc<dyn Source> = Arc::new(source);
+    let summary = train::run::train(
+        out,
+        &run_cfg,
+        source,
+        false,
+        &candle_core::Device::Cpu,
+        &mut |m| per_step.push(m.samples_per_s),
+    )?;
+    // Mean rate over the steps after the first: total samples over total time.
+    let times: f64 = per_step[1..].iter().map(|r| batch as f64 / r).sum();
+    let real = (per_step.len() - 1) as f64 * batch as f64 / times.max(1e-9);
+    let fixed = train_bench(cfg.clone(), batch, replicas, steps, false)?;
+    Ok(TrainCorpusBench {
+        corpus: corpus.display().to_string(),
+        config: cfg,
+        parameters: summary.parameters,
+        batch,
+        replicas,
+        steps,
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        loader_samples_per_s: loader,
+        real_samples_per_s: real,
+        fixed_samples_per_s: fixed.samples_per_s,
+    })
+}

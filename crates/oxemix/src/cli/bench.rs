@@ -53,8 +53,18 @@ pub(crate) enum BenchCommand {
         json: bool,
     },
     /// Time full training steps (forward, backward, clipping, AdamW) of the trainer's model on a
-    /// fixed random batch, for comparing with the same model in PyTorch (bench/train_torch.py).
+    /// fixed random batch, for comparing with the same model in PyTorch (bench/train_torch.py);
+    /// with --corpus, on real samples: the data loader alone (frames decoded, latents read,
+    /// actions normalised), then training steps fed by the loader thread beside the same steps
+    /// on one fixed batch.
     Train {
+        /// Draw real samples from this built corpus (latents needed for wpi, lwpi and
+        /// --current-latent; their shape replaces --latent-tokens/--latent-dim).
+        #[arg(long, requires = "out")]
+        corpus: Option<PathBuf>,
+        /// With --corpus: the directory (new or empty) the timed training run writes to.
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long, default_value = "lwpi", value_parser = train::Paradigm::parse)]
         paradigm: train::Paradigm,
         /// The "action-only + current V-JEPA" control (pi or lpi reading the latents).
@@ -198,6 +208,34 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         BenchCommand::Train {
+            corpus: Some(corpus),
+            out,
+            paradigm,
+            current_latent,
+            size,
+            batch,
+            replicas,
+            steps,
+            json,
+            ..
+        } => {
+            let out = out.context("--corpus needs --out")?;
+            let model = |latent| size.config(paradigm, current_latent, latent);
+            let r =
+                oxemix::bench::train_corpus_bench(&corpus, &out, &model, batch, replicas, steps)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} ({} parameters), batch {} x {} replicas: loader {:.1} samples/s alone; training {:.2} samples/s on real samples, {:.2} on one fixed batch",
+                    r.corpus, r.parameters, r.batch, r.replicas, r.loader_samples_per_s, r.real_samples_per_s, r.fixed_samples_per_s
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Train {
+            corpus: None,
+            out: _,
             paradigm,
             current_latent,
             size,

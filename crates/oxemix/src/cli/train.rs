@@ -35,6 +35,10 @@ pub struct ModelSize {
     pub heads: usize,
     #[arg(long, default_value_t = 6)]
     pub depth: usize,
+    /// Width of the context encoder's tokens (its attention runs at --dim, the keys and values
+    /// the expert shares).
+    #[arg(long, default_value_t = 128)]
+    pub context_dim: usize,
     /// Context blocks (default: --depth; expert block i reads context block i, so at least
     /// --depth; more serve the language head alone).
     #[arg(long)]
@@ -65,6 +69,7 @@ impl ModelSize {
         ModelConfig {
             paradigm,
             dim: self.dim,
+            context_dim: self.context_dim,
             heads: self.heads,
             depth: self.depth,
             context_depth: self.context_depth.unwrap_or(self.depth),

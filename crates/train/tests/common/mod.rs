@@ -95,6 +95,7 @@ pub fn model_config(paradigm: Paradigm) -> ModelConfig {
     ModelConfig {
         paradigm,
         dim: 32,
+        context_dim: 24,
         heads: 2,
         depth: 2,
         context_depth: 2,
