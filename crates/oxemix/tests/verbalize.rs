@@ -126,7 +126,11 @@ fn the_sample_corpus_gets_both_forms_validates_and_a_second_run_changes_nothing(
             if mk.values.get_f64(t * 14 + s) != 0.0 {
                 let v = a.values.get_f64(t * 14 + s);
                 let n = if s == 13 {
-                    v
+                    if v >= 0.5 {
+                        1.0
+                    } else {
+                        0.0
+                    }
                 } else {
                     2.0 * (v - q("q01", s)) / (q("q99", s) - q("q01", s) + 1e-6) - 1.0
                 };

@@ -54,10 +54,12 @@ pub struct Norm {
 }
 
 impl Norm {
-    /// `a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1`; gripper slots stay as they are (binary).
+    /// `a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1`; gripper slots thresholded at 0.5 to 0 or
+    /// 1, as the trainer does (a continuous opening is described as the binary target the
+    /// trainer learns).
     pub fn normalize(&self, slot: usize, a: f64) -> f64 {
         if GRIPPER_SLOTS.contains(&slot) {
-            return a;
+            return if a >= 0.5 { 1.0 } else { 0.0 };
         }
         2.0 * (a - self.q01[slot]) / (self.q99[slot] - self.q01[slot] + NORM_EPS) - 1.0
     }
