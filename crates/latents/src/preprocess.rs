@@ -179,7 +179,10 @@ pub fn preprocess(
                 (width * short / height, short)
             };
             let (rw, rh) = (rw.max(size), rh.max(size));
-            let full = resize_antialiased(rgb, width, height, rw, rh);
+            // torchvision resizes the uint8 frames and returns uint8: rounded, as there.
+            let mut full = resize_antialiased(rgb, width, height, rw, rh);
+            full.iter_mut()
+                .for_each(|v| *v = v.round().clamp(0.0, 255.0));
             let (cx, cy) = (crop_offset(rw, size), crop_offset(rh, size));
             let mut crop = vec![0f32; 3 * size * size];
             for c in 0..3 {

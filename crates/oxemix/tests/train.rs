@@ -424,8 +424,8 @@ fn fine_tunes_from_a_pretrained_run_and_resumes_bit_for_bit() {
     // from a pi checkpoint, does not fit, and the error names the parameter.
     let wpi = dir.path().join("wpi");
     let mut args = train_args(b, wpi.to_str().unwrap(), "wpi", "2");
-    // (pooled as lwpi pools: the latent positions are per token)
-    args.extend(["--init", pre.to_str().unwrap(), "--latent-pool", "avg4"]);
+    // (`--latent-pool auto` pools as the lwpi run pooled: the latent positions are per token)
+    args.extend(["--init", pre.to_str().unwrap()]);
     common::ok(common::run_oxemix(&args));
     let w: Value =
         serde_json::from_str(&std::fs::read_to_string(wpi.join("config.json")).unwrap()).unwrap();
@@ -438,6 +438,17 @@ fn fine_tunes_from_a_pretrained_run_and_resumes_bit_for_bit() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("--init") && err.contains("the model needs"),
+        "{err}"
+    );
+    // A language run whose integer descriptions were verbalised with other statistics than its
+    // own normalisation is refused, naming both.
+    let other_stats = dir.path().join("other-stats");
+    let mut args = train_args(c, other_stats.to_str().unwrap(), "lpi", "2");
+    args.extend(["--normalization", "embodiment"]);
+    let out = common::run_oxemix(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--stats dataset") && err.contains("embodiment"),
         "{err}"
     );
     let pi = dir.path().join("pi");

@@ -613,8 +613,30 @@ impl Corpus {
     /// camera's files, and with `options.latents` its latents (every dataset needs `latents/`,
     /// run `oxemix latents`, all with the same tokens and width).
     pub fn open(options: CorpusOptions) -> Result<Corpus, String> {
+        Corpus::open_with(options, None)
+    }
+
+    /// [`Corpus::open`] normalising with `normalization` (a run's recorded statistics, so an
+    /// evaluation scales its targets as the run's training did) instead of computing it; every
+    /// dataset must be in it.
+    pub fn open_with(
+        options: CorpusOptions,
+        normalization: Option<&Normalization>,
+    ) -> Result<Corpus, String> {
         let (manifest, manifest_path, listed) = listed_datasets(&options.corpus)?;
-        let norm = Normalization::of(options.normalization, &manifest, &manifest_path, &listed)?;
+        let norm = match normalization {
+            Some(n) => {
+                if let Some((name, _, _)) = listed.iter().find(|(name, _, _)| n.get(name).is_none())
+                {
+                    return Err(err(
+                        &manifest_path,
+                        format!("the run's normalisation has no statistics for dataset '{name}' (was the corpus rebuilt with other datasets?)"),
+                    ));
+                }
+                n.clone()
+            }
+            None => Normalization::of(options.normalization, &manifest, &manifest_path, &listed)?,
+        };
         // Latent shape, from every dataset's latents/meta.json.
         let mut latent: Option<(usize, usize, usize, PathBuf)> = None;
         if options.latents {

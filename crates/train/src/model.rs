@@ -22,8 +22,8 @@
 //!   decoder MLP from the latent tokens to the future latent tokens.
 //!
 //! Only what a paradigm trains exists: without the language head nothing reads the context
-//! encoder's output past the last shared layer's keys and values, so that block is keys and
-//! values only and there is no final norm.
+//! encoder's output past the last shared layer's keys and values, so that block has no attention
+//! output or MLP (its query rows are computed and unused) and there is no final norm.
 
 use candle_core::{Device, Result, Tensor, D};
 use serde::{Deserialize, Serialize};

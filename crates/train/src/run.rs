@@ -382,9 +382,10 @@ pub fn open_run(
     let config_path = run.join("config.json");
     let model = Model::new(cfg.model.clone(), cfg.seed, device)?;
     let mut opt = AdamW::new(&model.params, cfg.optim.clone())?;
-    // A fine-tuning run starts from its --init weights (a resumed one then loads its own
-    // checkpoint over them, when it has one).
-    if let Some(init) = &cfg.init {
+    // A fine-tuning run starts from its --init weights; a resumed one with a checkpoint of its
+    // own loads that instead (the pre-trained run need not be there any more).
+    let own_checkpoint = resume && run.join("latest").is_file();
+    if let (Some(init), false) = (&cfg.init, own_checkpoint) {
         let path = init.model_path()?;
         model
             .params

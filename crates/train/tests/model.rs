@@ -142,10 +142,11 @@ fn each_expert_block_reads_its_own_context_layer() {
         let (v1, _) = model.expert(&ctx, 1, z.as_ref(), &x, &t).unwrap();
         let (_, w) = &model.params.vars["context.block1.qkv.weight"];
         let mut table = values(w.as_tensor());
-        let d = cfg.dim;
+        // The weight is (3 dim, context_dim): the key rows are dim..2 dim.
+        let (d, dc) = (cfg.dim, cfg.context_dim);
         // Scaled, not shifted: a layer-normed input sums to zero, so a constant shift of every
         // weight would change nothing.
-        for v in &mut table[d * d..2 * d * d] {
+        for v in &mut table[d * dc..2 * d * dc] {
             *v *= 3.0;
         }
         w.set(&Tensor::from_vec(table, w.shape(), &Device::Cpu).unwrap())

@@ -202,8 +202,64 @@ fn eval_lines(e: &train::EvalMetrics) -> anyhow::Result<String> {
     Ok(out)
 }
 
-/// The pooling `--latent-pool` asks for, as encoder tokens a token.
+/// A language paradigm learns the integer form, which must be normalised as the run
+/// normalises its actions: every dataset's `meta/oxemix.json` must record
+/// `verbalize --stats` equal to `--normalization`.
+fn check_verbalized_with(
+    corpus: &Corpus,
+    dir: &std::path::Path,
+    mode: NormMode,
+) -> anyhow::Result<()> {
+    let want = serde_json::to_value(mode)?;
+    let want = want.as_str().unwrap_or_default();
+    for (name, _, _) in corpus.split_summary() {
+        let path = dir.join(&name).join("meta/oxemix.json");
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        if let Some(got) = v["verbalize"]["options"]["stats"].as_str() {
+            if got != want {
+                anyhow::bail!(
+                    "{}: {name}'s integer descriptions were normalised with --stats {got}, and this run normalises its actions with --normalization {want}: re-run `oxemix verbalize --corpus {} --stats {want}`, or train with --normalization {got}",
+                    path.display(),
+                    dir.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// With `--resume`, the `init` the run's config.json records.
+fn stored_init(a: &TrainArgs) -> anyhow::Result<Option<Init>> {
+    let Some(out) = a.out.as_ref().filter(|_| a.resume) else {
+        return Ok(None);
+    };
+    let path = out.join("config.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    let cfg: RunConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a run config", path.display()))?;
+    Ok(cfg.init)
+}
+
+/// The pooling `--latent-pool` asks for, as encoder tokens a token: `auto` is the `--init`
+/// run's pooling when there is one (its latent positions are per token), else avg4 for `lwpi`
+/// and none otherwise.
 fn latent_pool(a: &TrainArgs) -> anyhow::Result<usize> {
+    if let (Some(run), "auto") = (&a.init, a.latent_pool.as_str()) {
+        let path = run.join("config.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("--init {}: no config.json", run.display()))?;
+        let cfg: RunConfig = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a run config", path.display()))?;
+        if let Some(d) = cfg.data.filter(|d| d.latents) {
+            return Ok(d.latent_pool);
+        }
+    }
     Ok(match a.latent_pool.as_str() {
         "auto" if a.paradigm == Paradigm::Lwpi => 4,
         "auto" | "none" => 1,
@@ -227,14 +283,21 @@ fn config(a: &TrainArgs, corpus: &Corpus) -> anyhow::Result<RunConfig> {
     let latent = corpus.latent_shape().unwrap_or((1, 1));
     let model = a.size.config(a.paradigm, a.current_latent, latent);
     model.check().map_err(anyhow::Error::msg)?;
-    let init = match &a.init {
-        Some(run) => Some(Init::resolve(run, &model).with_context(|| {
+    let init = match (&a.init, stored_init(a)?) {
+        // Resuming: the checkpoint the run started from, as its config.json records it (the
+        // pre-trained run may have saved newer ones since).
+        (Some(run), Some(stored))
+            if std::fs::canonicalize(run).ok().as_ref() == Some(&stored.run) =>
+        {
+            Some(stored)
+        }
+        (Some(run), _) => Some(Init::resolve(run, &model).with_context(|| {
             format!(
                 "--init {}: the checkpoint does not fit this model",
                 run.display()
             )
         })?),
-        None => None,
+        (None, _) => None,
     };
     let finetune = init.is_some() || a.stage == Stage::Finetune;
     let warmup = a.warmup.unwrap_or(if finetune {
@@ -280,7 +343,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             .data
             .clone()
             .with_context(|| format!("{}: the run was not trained on a corpus", run.display()))?;
-        let corpus = Corpus::open(data).map_err(anyhow::Error::msg)?;
+        // The run's own statistics: held-out targets scaled as its training scaled them.
+        let corpus =
+            Corpus::open_with(data, cfg.normalization.as_ref()).map_err(anyhow::Error::msg)?;
         let e = evaluate(
             &model,
             &cfg,
@@ -323,6 +388,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             bare.join(", "),
             corpus_dir.display()
         );
+    }
+    if a.paradigm.language() {
+        check_verbalized_with(&corpus, corpus_dir, a.normalization)?;
     }
     let cfg = config(&a, &corpus)?;
     if !a.json {
