@@ -129,6 +129,24 @@ fn resize_window(
     out
 }
 
+/// The `size` x `size` window at `(cx, cy)` of a channel-major (3, rh, rw) image.
+fn crop_window(
+    full: &[f32],
+    (rw, rh): (usize, usize),
+    (cx, cy): (usize, usize),
+    size: usize,
+) -> Vec<f32> {
+    let mut crop = vec![0f32; 3 * size * size];
+    for c in 0..3 {
+        for y in 0..size {
+            let src = (c * rh + cy + y) * rw + cx;
+            crop[(c * size + y) * size..(c * size + y + 1) * size]
+                .copy_from_slice(&full[src..src + size]);
+        }
+    }
+    crop
+}
+
 /// One RGB24 frame (`height` x `width`) to a normalised (3, size, size) tensor, channel-major.
 pub fn preprocess(
     rgb: &[u8],
@@ -161,15 +179,7 @@ pub fn preprocess(
             let (rw, rh) = (rw.max(size), (rh as usize).max(size));
             let full = resize_window(rgb, width, (0, 0, width, height), rw, rh);
             let (cx, cy) = ((rw - size) / 2, (rh - size) / 2);
-            let mut crop = vec![0f32; 3 * size * size];
-            for c in 0..3 {
-                for y in 0..size {
-                    let src = (c * rh + cy + y) * rw + cx;
-                    crop[(c * size + y) * size..(c * size + y + 1) * size]
-                        .copy_from_slice(&full[src..src + size]);
-                }
-            }
-            crop
+            crop_window(&full, (rw, rh), (cx, cy), size)
         }
         Pipeline::Hf => {
             let short = size * 256 / 224;
@@ -184,15 +194,7 @@ pub fn preprocess(
             full.iter_mut()
                 .for_each(|v| *v = v.round().clamp(0.0, 255.0));
             let (cx, cy) = (crop_offset(rw, size), crop_offset(rh, size));
-            let mut crop = vec![0f32; 3 * size * size];
-            for c in 0..3 {
-                for y in 0..size {
-                    let src = (c * rh + cy + y) * rw + cx;
-                    crop[(c * size + y) * size..(c * size + y + 1) * size]
-                        .copy_from_slice(&full[src..src + size]);
-                }
-            }
-            crop
+            crop_window(&full, (rw, rh), (cx, cy), size)
         }
     };
     for c in 0..3 {
