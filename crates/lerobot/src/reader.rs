@@ -141,6 +141,7 @@ pub fn nested_parquet_files(dir: &Path) -> Result<Vec<PathBuf>, ReadError> {
 
 /// Reads every record batch of a parquet file.
 pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, ReadError> {
+    store::ensure(path).map_err(|e| io_read_err(path, e))?;
     let file = File::open(path).map_err(|e| io_read_err(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(64 * 1024).build())
@@ -205,6 +206,7 @@ impl LeRobotDataset {
             return Ok(());
         };
         let path = first.data_path.clone();
+        store::ensure(&path).map_err(|e| io_read_err(&path, e))?;
         let file = File::open(&path).map_err(|e| io_read_err(&path, e))?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| parquet_read_err(&path, "not a readable parquet file", e))?;
@@ -495,6 +497,7 @@ impl LeRobotDataset {
         })?;
         let path = &rec.data_path;
         let want = rec.episode_index as i64;
+        store::ensure(path).map_err(|e| io_read_err(path, e))?;
         let file = File::open(path).map_err(|e| io_read_err(path, e))?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| parquet_read_err(path, "not a readable parquet file", e))?;
@@ -612,6 +615,7 @@ impl LeRobotDataset {
         let mut cache = self.video_cache.borrow_mut();
         let reopen = cache.get(key).is_none_or(|(p, _)| *p != span.path);
         if reopen {
+            store::ensure(&span.path).map_err(|e| io_read_err(&span.path, e))?;
             let reader = video::Mp4Reader::open(&span.path)
                 .map_err(|e| video_read_err(&span.path, e, ""))?;
             cache.insert(key.to_string(), (span.path.clone(), reader));

@@ -331,6 +331,10 @@ pub fn copy_or_encode_cameras(
             });
             continue;
         };
+        store::ensure(&src.path).map_err(|e| WriteError::File {
+            path: src.path.clone(),
+            reason: e.to_string(),
+        })?;
         let mut reader = Mp4Reader::open(&src.path)?;
         let info = reader.info().clone();
         let frames = ep.length as u64;

@@ -16,6 +16,14 @@ mod cli;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Where remote sources (gs://, s3://, hf://, https://) are cached, verified
+    /// [default: $XDG_CACHE_HOME/oxemix, else ~/.cache/oxemix].
+    #[arg(long, global = true, env = "OXEMIX_CACHE_DIR", value_name = "DIR")]
+    cache_dir: Option<std::path::PathBuf>,
+    /// The bound on the cache's size (bytes, or with K, M, G, T); the least recently used
+    /// objects go first.
+    #[arg(long, global = true, default_value = "200G", value_parser = cli::parse_size, value_name = "SIZE")]
+    cache_size: u64,
 }
 
 #[derive(Subcommand)]
@@ -56,6 +64,7 @@ fn main() -> ExitCode {
     // Before any thread: the codecs' environment is set once, here, and never again.
     video::init_process();
     let cli = Cli::parse();
+    store::configure(cli.cache_dir.clone(), Some(cli.cache_size));
     let result = match cli.command {
         Command::Validate(args) => cli::validate::run(args),
         Command::Convert(args) => cli::convert::run(args),

@@ -11,14 +11,15 @@ use std::collections::{BTreeMap, BTreeSet};
 
 /// The project crates each crate may depend on (normal and build dependencies).
 const ALLOWED: &[(&str, &[&str])] = &[
+    ("store", &[]),
     ("video", &[]),
-    ("lerobot", &["video"]),
-    ("ingest", &["lerobot", "video"]),
+    ("lerobot", &["video", "store"]),
+    ("ingest", &["lerobot", "video", "store"]),
     ("latents", &[]),
     ("train", &["lerobot", "latents", "video"]),
     (
         "oxemix",
-        &["video", "lerobot", "ingest", "latents", "train"],
+        &["store", "video", "lerobot", "ingest", "latents", "train"],
     ),
 ];
 

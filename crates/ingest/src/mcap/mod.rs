@@ -341,11 +341,13 @@ fn check_chunk_crcs(path: &Path, buf: &[u8]) -> Result<(), McapError> {
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, McapError> {
-    std::fs::read(path).map_err(|e| McapError {
-        path: path.to_path_buf(),
-        place: "file".into(),
-        reason: e.to_string(),
-    })
+    store::ensure(path)
+        .and_then(|()| std::fs::read(path))
+        .map_err(|e| McapError {
+            path: path.to_path_buf(),
+            place: "file".into(),
+            reason: e.to_string(),
+        })
 }
 
 /// Every message of a supported type, in file order; header stamps must not go backwards on a

@@ -164,7 +164,7 @@ impl RldsDataset {
             ));
         }
         let files: Vec<PathBuf> = names.into_iter().map(|f| self.dir.join(f)).collect();
-        if let Some(missing) = files.iter().find(|f| !f.is_file()) {
+        if let Some(missing) = files.iter().find(|f| !store::exists(f)) {
             return Err(meta_err(
                 missing,
                 "shard listed in dataset_info.json is missing",
@@ -177,9 +177,7 @@ impl RldsDataset {
     /// hold: every record takes at least [`tfrecord::RECORD_FRAMING_BYTES`]. Returns the file's
     /// size in bytes.
     pub fn check_shard_length(&self, shard: &Path, declared: u64) -> Result<u64, RldsError> {
-        let bytes = std::fs::metadata(shard)
-            .map_err(|e| meta_err(shard, e.to_string()))?
-            .len();
+        let bytes = store::size(shard).ok_or_else(|| meta_err(shard, "cannot read its size"))?;
         let most = tfrecord::max_records_in(bytes);
         if declared > most {
             return Err(meta_err(
@@ -198,6 +196,7 @@ impl RldsDataset {
         &'a self,
         shard: &Path,
     ) -> Result<impl Iterator<Item = Result<RldsEpisode, RldsError>> + 'a, RldsError> {
+        store::ensure(shard).map_err(|e| meta_err(shard, e.to_string()))?;
         let file = File::open(shard).map_err(|e| meta_err(shard, e.to_string()))?;
         Ok(self.episodes_from(shard.to_path_buf(), BufReader::with_capacity(1 << 20, file)))
     }

@@ -14,7 +14,8 @@ use super::Encoding;
 /// new LeRobot v3.0 dataset.
 #[derive(Args)]
 pub(crate) struct ConvertArgs {
-    /// The source: a LeRobot dataset directory, or a TFDS dataset version directory.
+    /// The source: a LeRobot dataset directory, or a TFDS dataset version directory, or its URL
+    /// (gs://, s3://, hf://datasets/..., https://; only the files read are fetched).
     source: PathBuf,
     /// The source manifest (manifests/*.toml), required for RLDS sources.
     #[arg(long)]
@@ -53,6 +54,10 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
     }
     let mode = super::progress_mode(&args.progress, args.json).to_string();
     let mut lines = super::ProgressLines::new("convert", &mode, args.progress_interval);
+    let args = ConvertArgs {
+        source: super::local_source(&args.source, false)?,
+        ..args
+    };
     match args {
         ConvertArgs {
             source,

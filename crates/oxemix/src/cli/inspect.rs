@@ -9,7 +9,9 @@ use clap::Args;
 /// episode, or a LeRobot dataset's features.
 #[derive(Args)]
 pub(crate) struct InspectArgs {
-    /// A TFDS dataset version directory (with features.json) or a LeRobot dataset directory.
+    /// A TFDS dataset version directory (with features.json), a LeRobot dataset directory, an
+    /// MCAP recording or a directory of them; or its URL (gs://, s3://, hf://datasets/...,
+    /// https://), of which only the metadata and what is shown are fetched.
     path: PathBuf,
     #[arg(long)]
     json: bool,
@@ -17,6 +19,7 @@ pub(crate) struct InspectArgs {
 
 pub(crate) fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
     let InspectArgs { path, json } = args;
+    let path = super::local_source(&path, false)?;
     let report = oxemix::manifest::inspect::inspect(&path)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);

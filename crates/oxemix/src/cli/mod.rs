@@ -54,6 +54,51 @@ impl Encoding {
     }
 }
 
+/// A size in bytes: `1048576`, `512M`, `200G`, `1.5T` (powers of 1024).
+pub(crate) fn parse_size(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (num, mult) = match t.char_indices().last() {
+        Some((i, c)) if c.is_ascii_alphabetic() => {
+            let m: u64 = match c.to_ascii_uppercase() {
+                'K' => 1 << 10,
+                'M' => 1 << 20,
+                'G' => 1 << 30,
+                'T' => 1 << 40,
+                'B' => 1,
+                _ => return Err(format!("'{s}': the unit is K, M, G or T")),
+            };
+            (&t[..i], m)
+        }
+        _ => (t, 1),
+    };
+    let n: f64 = num
+        .parse()
+        .map_err(|_| format!("'{s}' is not a size (bytes, or a number with K, M, G or T)"))?;
+    if !(n.is_finite() && n >= 0.0) {
+        return Err(format!("'{s}' is not a size"));
+    }
+    Ok((n * mult as f64) as u64)
+}
+
+/// A source given as a local path or a remote URL: the local path, or the local directory (or
+/// file) that stands for the URL, its metadata fetched; with `whole`, every file fetched.
+pub(crate) fn local_source(
+    path: &std::path::Path,
+    whole: bool,
+) -> anyhow::Result<std::path::PathBuf> {
+    let s = path.to_string_lossy();
+    if !store::is_remote(&s) {
+        return Ok(path.to_path_buf());
+    }
+    Ok(if s.ends_with(".mcap") {
+        store::open_file(&s)?
+    } else if whole {
+        store::open_dir_whole(&s)?
+    } else {
+        store::open_dir(&s)?
+    })
+}
+
 pub(crate) fn parse_global_quantiles(s: &str) -> Result<oxemix::corpus::GlobalQuantiles, String> {
     match s {
         "merged" => Ok(oxemix::corpus::GlobalQuantiles::Merged),

@@ -9,7 +9,7 @@ use clap::Args;
 /// Check LeRobot v3.0 datasets against every rule lerobot's loader relies on.
 #[derive(Args)]
 pub(crate) struct ValidateArgs {
-    /// Dataset directories (each holding meta/info.json).
+    /// Dataset directories (each holding meta/info.json), or their URLs (gs://, s3://, hf://).
     #[arg(required = true)]
     datasets: Vec<PathBuf>,
     /// Print one JSON report per dataset instead of text.
@@ -21,7 +21,7 @@ pub(crate) fn run(args: ValidateArgs) -> anyhow::Result<ExitCode> {
     let ValidateArgs { datasets, json } = args;
     let mut all_ok = true;
     for root in &datasets {
-        let report = lerobot::validate::validate(root);
+        let report = lerobot::validate::validate(&super::local_source(root, true)?);
         all_ok &= report.ok();
         if json {
             println!("{}", serde_json::to_string(&report)?);

@@ -157,7 +157,7 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
 fn provenance(entry: &MixtureDataset, m: &SourceManifest, data: &SourceData) -> Value {
     let source = match data {
         SourceData::Rlds { rlds, .. } => {
-            json!({"format": "rlds", "path": entry.data.display().to_string(),
+            json!({"format": "rlds", "path": entry.source,
             "name": rlds.info.name, "version": rlds.info.version, "split": entry.split})
         }
         SourceData::LeRobot {
@@ -166,10 +166,10 @@ fn provenance(entry: &MixtureDataset, m: &SourceManifest, data: &SourceData) -> 
             notes,
             ..
         } => json!({"format": "lerobot",
-            "path": entry.data.display().to_string(), "name": name, "version": version,
+            "path": entry.source, "name": name, "version": version,
             "notes": notes}),
         SourceData::Mcap { files } => json!({"format": "mcap",
-            "path": entry.data.display().to_string(), "episodes": files.len(),
+            "path": entry.source, "episodes": files.len(),
             "marker": m.marker, "clock": m.clock,
             "resampling": format!("zero-order hold onto {} fps; a topic more than {} frames behind refuses the episode",
                 m.fps, crate::manifest::mcap_source::GAP_FRAMES)}),

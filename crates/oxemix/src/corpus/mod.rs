@@ -445,7 +445,7 @@ impl DatasetRow {
         DatasetRow {
             name: m.name.clone(),
             group: m.group.clone(),
-            source: m.data.display().to_string(),
+            source: m.source.clone(),
             manifest: m.manifest_path.display().to_string(),
             units: if m.manifest.physical_units {
                 "physical"

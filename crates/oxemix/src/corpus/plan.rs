@@ -86,6 +86,7 @@ fn count_steps(
     skip: u64,
     end: u64,
 ) -> Result<u64, BuildError> {
+    store::ensure(file).map_err(|e| io_err(file, e))?;
     let f = std::fs::File::open(file).map_err(|e| io_err(file, e))?;
     let reader =
         ingest::rlds::tfrecord::TfRecordReader::new(std::io::BufReader::with_capacity(1 << 20, f));
@@ -158,7 +159,7 @@ pub fn plan(
             group: e.group.clone(),
             embodiment: e.embodiment.clone(),
             format,
-            data: e.data.display().to_string(),
+            data: e.source.clone(),
             manifest: e.manifest_path.display().to_string(),
             fps,
             episodes: to - from,

@@ -197,7 +197,7 @@ impl<'a> FileWork<'a> {
             rest: None,
         };
         if lo < hi {
-            match File::open(file) {
+            match store::ensure(file).and_then(|()| File::open(file)) {
                 Ok(f) => {
                     w.reader =
                         Some(TfRecordReader::new(BufReader::with_capacity(1 << 20, f)).enumerate())
@@ -537,8 +537,8 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64, SourceManifest)
     let mut first: u64 = 0;
     for (p, &n) in paths.into_iter().zip(&split.shard_lengths) {
         // A declared count is believed only as far as the file could hold it.
-        if let Ok(meta) = std::fs::metadata(&p) {
-            let most = ingest::rlds::tfrecord::max_records_in(meta.len());
+        if let Some(len) = store::size(&p) {
+            let most = ingest::rlds::tfrecord::max_records_in(len);
             if n > most {
                 return Err(io_err(
                     &info_path,
@@ -546,7 +546,7 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64, SourceManifest)
                         "split '{}': shardLengths declares {n} records for {}, whose {} bytes hold at most {most}",
                         entry.split,
                         p.display(),
-                        meta.len()
+                        len
                     ),
                 ));
             }

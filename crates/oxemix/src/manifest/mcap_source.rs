@@ -241,7 +241,9 @@ pub fn decoded_reads(path: &Path) -> u64 {
 }
 
 fn stamp_of(path: &Path) -> Result<FileStamp, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let meta = store::ensure(path)
+        .and_then(|()| std::fs::metadata(path))
+        .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((path.to_path_buf(), meta.len(), meta.modified().ok()))
 }
 

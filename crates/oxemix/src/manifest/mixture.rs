@@ -240,7 +240,13 @@ pub struct MixtureDataset {
     /// The id of the `[[dataset]]` entry it comes from.
     pub entry: String,
     pub weight: f64,
+    /// Where the reader finds it: the directory (or file), or for a remote source the local
+    /// directory standing for it (see [`store::view`]).
     pub data: PathBuf,
+    /// The data as provenance records it: relative to the data root for a `{data_root}` entry
+    /// (so where the data lives changes no byte of the output), else as resolved (a path or a
+    /// URL).
+    pub source: String,
     pub split: String,
     pub group: String,
     /// The embodiment tag (see [`Entry::embodiment`]).
@@ -739,6 +745,8 @@ impl Selection {
             manifests,
         } in &self.entries
         {
+            // The data below the root, as provenance names it.
+            let mut below_root = None;
             let data = if e.data.contains("{data_root}") {
                 let Some(root) = data_root else {
                     return Err(fail(
@@ -746,13 +754,74 @@ impl Selection {
                         format!("'{}' needs --data-root (or OXEMIX_DATA_ROOT)", e.data),
                     ));
                 };
-                PathBuf::from(e.data.replace("{data_root}", &root.to_string_lossy()))
+                below_root = Some(
+                    e.data
+                        .replace("{data_root}", "")
+                        .trim_start_matches('/')
+                        .to_string(),
+                );
+                let root = root.to_string_lossy();
+                PathBuf::from(e.data.replace("{data_root}", root.trim_end_matches('/')))
+            } else if store::is_remote(&e.data) {
+                PathBuf::from(&e.data)
             } else {
                 lexical(&base.join(&e.data))
             };
             let kind = manifests[0].manifest.source;
+            let data_str = data.to_string_lossy().into_owned();
+            let remote = store::is_remote(&data_str);
+            let open_remote = |url: &str| -> Result<PathBuf, ManifestError> {
+                let opened = if kind == SourceKind::Mcap && url.ends_with(".mcap") {
+                    store::open_file(url)
+                } else {
+                    store::open_dir(url)
+                };
+                opened.map_err(|err| fail(e.data_line, format!("entry '{}': {err}", e.id)))
+            };
             // (directory, its name) per dataset directory the entry stands for.
-            let dirs: Vec<(PathBuf, Option<String>)> = if e.is_pattern() {
+            let dirs: Vec<(PathBuf, Option<String>)> = if remote && e.is_pattern() {
+                let (parent, pattern) = data_str.rsplit_once('/').unwrap_or((&data_str, ""));
+                let listing = store::list_dirs(parent).map_err(|err| {
+                    fail(
+                        e.data_line,
+                        format!("entry '{}': cannot list {parent}: {err}", e.id),
+                    )
+                })?;
+                let names: Vec<String> = listing
+                    .into_iter()
+                    .filter(|n| {
+                        wildcard_match(pattern, n)
+                            && !e.exclude.iter().any(|x| wildcard_match(x, n))
+                    })
+                    .collect();
+                if names.is_empty() {
+                    return Err(fail(
+                        e.data_line,
+                        format!(
+                            "entry '{}': '{pattern}' matches no directory in {parent}",
+                            e.id
+                        ),
+                    ));
+                }
+                let mut dirs = Vec::new();
+                for n in names {
+                    let url = format!("{parent}/{n}");
+                    let dir = open_remote(&url)?;
+                    if let Some(why) = not_a_dataset(&dir, kind) {
+                        return Err(fail(
+                            e.data_line,
+                            format!(
+                                "entry '{}': {url} matches '{pattern}' but is not a dataset ({why})",
+                                e.id
+                            ),
+                        ));
+                    }
+                    dirs.push((dir, Some(n)));
+                }
+                dirs
+            } else if remote {
+                vec![(open_remote(&data_str)?, None)]
+            } else if e.is_pattern() {
                 let parent = data.parent().unwrap_or(Path::new(".")).to_path_buf();
                 let pattern = data
                     .file_name()
@@ -873,11 +942,24 @@ impl Selection {
                     // build shards of one corpus.
                     self.hasher.update(name.as_bytes());
                     self.hasher.update([0]);
+                    let source = match (&below_root, &dir_name) {
+                        (Some(rel), Some(n)) => match rel.rsplit_once('/') {
+                            Some((parent, _)) => format!("{parent}/{n}"),
+                            None => n.clone(),
+                        },
+                        (Some(rel), None) => rel.clone(),
+                        (None, Some(n)) if remote => {
+                            format!("{}/{n}", data_str.rsplit_once('/').map_or("", |p| p.0))
+                        }
+                        (None, None) if remote => data_str.clone(),
+                        (None, _) => dir.display().to_string(),
+                    };
                     datasets.push(MixtureDataset {
                         name,
                         entry: e.id.clone(),
                         weight: *weight,
                         data: dir.clone(),
+                        source,
                         split: e.split.clone(),
                         group: entry_group(e),
                         embodiment,

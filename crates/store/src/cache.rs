@@ -1,0 +1,364 @@
+//! The local cache remote objects are read through: content-addressed, verified, bounded.
+//!
+//! ```text
+//! CACHE/objects/<sha256>          an object's bytes, named by their SHA-256
+//! CACHE/ids/<key>                 symlink to ../objects/<sha256>: this version of this URL
+//! CACHE/ids/<key>.json            what it is: URL, size, store tag, SHA-256, how it was verified
+//! CACHE/ids/<key>.lock            held while one process downloads it (others wait, then reuse)
+//! CACHE/tmp/                      downloads in progress: never under objects/ until verified
+//! CACHE/views/<hash>/<name>/...   a remote dataset as a directory of symlinks into ids/
+//! CACHE/lock                      held while objects are evicted
+//! ```
+//!
+//! `<key>` is the SHA-256 of the URL and the object's identity (size, store tag, published
+//! checksum), so a changed object is a new entry and never a stale hit. A download is written to
+//! `tmp/`, hashed as it streams, checked against the length the store lists and the checksum it
+//! publishes, synced, and only then renamed into `objects/`; a kill leaves a file in `tmp/` that
+//! nothing reads. Eviction removes the least recently used objects (by modification time, which
+//! each use refreshes) until the cache is under its bound, never one this process is using; an
+//! object another process evicts under a running build is fetched again when next opened
+//! (files already open stay readable).
+
+use std::collections::HashSet;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::SystemTime;
+
+use md5::Digest;
+use serde_json::json;
+
+use crate::remote::{hex, Checksum, Object, Remote, DOWNLOAD_ATTEMPTS, RETRY_BASE};
+use crate::Error;
+
+/// The default bound on the cache's objects: 200 GiB.
+pub const DEFAULT_LIMIT: u64 = 200 << 30;
+
+/// Bytes this process downloaded from remote stores (cache hits not counted).
+static FETCHED: AtomicU64 = AtomicU64::new(0);
+/// Objects this process has handed out: eviction leaves them alone.
+static PINNED: Mutex<Option<HashSet<String>>> = Mutex::new(None);
+static TMP_SEQ: AtomicU64 = AtomicU64::new(0);
+
+/// The bytes this process has downloaded so far.
+pub fn bytes_fetched() -> u64 {
+    FETCHED.load(Ordering::Relaxed)
+}
+
+fn pin(sha: &str) {
+    let mut p = PINNED.lock().unwrap_or_else(|e| e.into_inner());
+    p.get_or_insert_with(HashSet::new).insert(sha.to_string());
+}
+
+fn pinned(sha: &str) -> bool {
+    let p = PINNED.lock().unwrap_or_else(|e| e.into_inner());
+    p.as_ref().is_some_and(|p| p.contains(sha))
+}
+
+/// The default cache directory: `$XDG_CACHE_HOME/oxemix`, else `~/.cache/oxemix`.
+pub fn default_dir() -> PathBuf {
+    match std::env::var_os("XDG_CACHE_HOME").filter(|v| !v.is_empty()) {
+        Some(x) => PathBuf::from(x).join("oxemix"),
+        None => PathBuf::from(std::env::var_os("HOME").unwrap_or_else(|| ".".into()))
+            .join(".cache/oxemix"),
+    }
+}
+
+/// The cache, opened.
+#[derive(Debug, Clone)]
+pub struct Cache {
+    pub dir: PathBuf,
+    /// The bound on the bytes under `objects/`.
+    pub limit: u64,
+}
+
+fn cache_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Cache {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&sha2::Sha256::digest(bytes))
+}
+
+/// Writes `bytes` to `path` by way of a synced temporary file and a rename.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let tmp = path.with_extension(format!(
+        "tmp.{}.{}",
+        std::process::id(),
+        TMP_SEQ.fetch_add(1, Ordering::Relaxed)
+    ));
+    let mut f = File::create(&tmp).map_err(|e| cache_err(&tmp, e))?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| cache_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| cache_err(path, e))
+}
+
+/// The hashes a download is checked with, fed as it streams.
+struct Hashers {
+    sha256: sha2::Sha256,
+    md5: Option<md5::Md5>,
+    crc32c: Option<u32>,
+    git: Option<sha1::Sha1>,
+}
+
+impl Hashers {
+    fn new(obj: &Object) -> Hashers {
+        Hashers {
+            sha256: sha2::Sha256::new(),
+            md5: matches!(obj.checksum, Some(Checksum::Md5(_))).then(md5::Md5::new),
+            crc32c: matches!(obj.checksum, Some(Checksum::Crc32c(_))).then_some(0),
+            git: matches!(obj.checksum, Some(Checksum::GitSha1(_))).then(|| {
+                let mut h = sha1::Sha1::new();
+                h.update(format!("blob {}\0", obj.size).as_bytes());
+                h
+            }),
+        }
+    }
+
+    fn update(&mut self, b: &[u8]) {
+        self.sha256.update(b);
+        if let Some(h) = self.md5.as_mut() {
+            h.update(b);
+        }
+        if let Some(c) = self.crc32c.as_mut() {
+            *c = crc32c::crc32c_append(*c, b);
+        }
+        if let Some(h) = self.git.as_mut() {
+            h.update(b);
+        }
+    }
+
+    /// The content's SHA-256, or why the bytes are not what the store published.
+    fn finish(self, obj: &Object) -> Result<String, String> {
+        let sha: [u8; 32] = self.sha256.finalize().into();
+        let ok = match &obj.checksum {
+            None => true,
+            Some(Checksum::Sha256(want)) => &sha == want,
+            Some(Checksum::Md5(want)) => {
+                self.md5.map(|h| h.finalize().to_vec()).as_deref() == Some(&want[..])
+            }
+            Some(Checksum::Crc32c(want)) => self.crc32c == Some(*want),
+            Some(Checksum::GitSha1(want)) => {
+                self.git.map(|h| h.finalize().to_vec()).as_deref() == Some(&want[..])
+            }
+        };
+        match (ok, &obj.checksum) {
+            (true, _) => Ok(hex(&sha)),
+            (false, Some(c)) => Err(format!(
+                "checksum mismatch: the store publishes {} {} for these {} bytes, and they hash otherwise",
+                c.name(),
+                match c {
+                    Checksum::Md5(b) => hex(b),
+                    Checksum::Crc32c(v) => format!("{v:08x}"),
+                    Checksum::Sha256(b) => hex(b),
+                    Checksum::GitSha1(b) => hex(b),
+                },
+                obj.size
+            )),
+            (false, None) => unreachable!("no checksum always matches"),
+        }
+    }
+}
+
+impl Cache {
+    /// Opens (creating) the cache at `dir`, bounded to `limit` bytes of objects.
+    pub fn open(dir: &Path, limit: u64) -> Result<Cache, Error> {
+        for sub in ["objects", "ids", "tmp", "views"] {
+            let d = dir.join(sub);
+            std::fs::create_dir_all(&d).map_err(|e| cache_err(&d, e))?;
+        }
+        Ok(Cache {
+            dir: dir.to_path_buf(),
+            limit,
+        })
+    }
+
+    /// The entry of `obj` of `remote` under `ids/` (a symlink, present once it is cached).
+    pub fn id_path(&self, remote: &Remote, obj: &Object) -> PathBuf {
+        let key = sha256_hex(format!("{}\n{}", remote.url_of(&obj.key), obj.identity()).as_bytes());
+        self.dir.join("ids").join(key)
+    }
+
+    /// The object's bytes as a local file: from the cache when this version is there, else
+    /// downloaded, verified and stored. Returns the path under `objects/`.
+    pub fn fetch(&self, remote: &Remote, obj: &Object) -> Result<PathBuf, Error> {
+        let id = self.id_path(remote, obj);
+        if let Some(blob) = self.hit(&id, obj) {
+            return Ok(blob);
+        }
+        // One download per object at a time, across processes: the others wait and reuse it.
+        let lock_path = id.with_extension("lock");
+        let lock = File::create(&lock_path).map_err(|e| cache_err(&lock_path, e))?;
+        lock.lock().map_err(|e| cache_err(&lock_path, e))?;
+        if let Some(blob) = self.hit(&id, obj) {
+            return Ok(blob);
+        }
+        let url = remote.url_of(&obj.key);
+        let mut wait = RETRY_BASE;
+        let mut attempt = 0;
+        let (tmp, sha) = loop {
+            attempt += 1;
+            match self.download_once(remote, obj, &id) {
+                Ok(done) => break done,
+                Err(Error::Remote {
+                    retryable: true,
+                    reason,
+                    ..
+                }) if attempt < DOWNLOAD_ATTEMPTS => {
+                    eprintln!(
+                        "oxemix: {url}: {reason}; trying again ({attempt} of {DOWNLOAD_ATTEMPTS})"
+                    );
+                    std::thread::sleep(wait);
+                    wait *= 2;
+                }
+                Err(Error::Remote {
+                    url,
+                    reason,
+                    retryable: true,
+                }) => {
+                    return Err(Error::Remote {
+                        url,
+                        reason: format!("{reason} (gave up after {attempt} attempts)"),
+                        retryable: false,
+                    })
+                }
+                Err(e) => return Err(e),
+            }
+        };
+        let blob = self.dir.join("objects").join(&sha);
+        if blob.is_file() {
+            let _ = std::fs::remove_file(&tmp);
+        } else {
+            std::fs::rename(&tmp, &blob).map_err(|e| cache_err(&blob, e))?;
+        }
+        let record = json!({
+            "url": url, "size": obj.size, "tag": obj.tag, "sha256": sha,
+            "verified": obj.checksum.as_ref().map(|c| c.name()).unwrap_or("length"),
+        });
+        write_atomic(&id.with_extension("json"), record.to_string().as_bytes())?;
+        let link_tmp = id.with_extension(format!("lnk.{}", std::process::id()));
+        let _ = std::fs::remove_file(&link_tmp);
+        std::os::unix::fs::symlink(Path::new("../objects").join(&sha), &link_tmp)
+            .map_err(|e| cache_err(&link_tmp, e))?;
+        std::fs::rename(&link_tmp, &id).map_err(|e| cache_err(&id, e))?;
+        FETCHED.fetch_add(obj.size, Ordering::Relaxed);
+        pin(&sha);
+        drop(lock);
+        self.evict()?;
+        Ok(blob)
+    }
+
+    /// The cached object behind `id` if it is there whole; refreshes its place in the LRU order.
+    fn hit(&self, id: &Path, obj: &Object) -> Option<PathBuf> {
+        let target = std::fs::read_link(id).ok()?;
+        let sha = target.file_name()?.to_str()?.to_string();
+        let blob = self.dir.join("objects").join(&sha);
+        let meta = std::fs::metadata(&blob).ok()?;
+        if meta.len() != obj.size {
+            return None;
+        }
+        pin(&sha);
+        if let Ok(f) = File::options().write(true).open(&blob) {
+            let _ = f.set_modified(SystemTime::now());
+        }
+        Some(blob)
+    }
+
+    fn download_once(
+        &self,
+        remote: &Remote,
+        obj: &Object,
+        id: &Path,
+    ) -> Result<(PathBuf, String), Error> {
+        let name = format!(
+            "{}.{}.{}",
+            id.file_name().and_then(|n| n.to_str()).unwrap_or("object"),
+            std::process::id(),
+            TMP_SEQ.fetch_add(1, Ordering::Relaxed)
+        );
+        let tmp = self.dir.join("tmp").join(name);
+        let file = File::create(&tmp).map_err(|e| cache_err(&tmp, e))?;
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        let mut hashers = Hashers::new(obj);
+        let result = remote.download(obj, &mut |chunk| {
+            hashers.update(chunk);
+            w.write_all(chunk)
+        });
+        let finished = result.and_then(|()| {
+            let f = w.into_inner().map_err(|e| cache_err(&tmp, e.error()))?;
+            f.sync_all().map_err(|e| cache_err(&tmp, e))?;
+            hashers.finish(obj).map_err(|reason| Error::Remote {
+                url: remote.url_of(&obj.key),
+                reason,
+                retryable: true,
+            })
+        });
+        match finished {
+            Ok(sha) => Ok((tmp, sha)),
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                Err(e)
+            }
+        }
+    }
+
+    /// The bytes held under `objects/`.
+    pub fn size(&self) -> u64 {
+        self.objects().iter().map(|(_, len, _)| len).sum()
+    }
+
+    fn objects(&self) -> Vec<(PathBuf, u64, SystemTime)> {
+        let dir = self.dir.join("objects");
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            return Vec::new();
+        };
+        rd.filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let m = e.metadata().ok()?;
+                m.is_file().then(|| {
+                    (
+                        e.path(),
+                        m.len(),
+                        m.modified().unwrap_or(SystemTime::UNIX_EPOCH),
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// Removes least recently used objects until the cache is within its bound (objects this
+    /// process uses stay).
+    pub fn evict(&self) -> Result<(), Error> {
+        let lock_path = self.dir.join("lock");
+        let lock = File::create(&lock_path).map_err(|e| cache_err(&lock_path, e))?;
+        lock.lock().map_err(|e| cache_err(&lock_path, e))?;
+        let mut objects = self.objects();
+        let mut total: u64 = objects.iter().map(|(_, len, _)| len).sum();
+        if total <= self.limit {
+            return Ok(());
+        }
+        objects.sort_by_key(|(_, _, t)| *t);
+        for (path, len, _) in objects {
+            if total <= self.limit {
+                break;
+            }
+            let sha = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or_default();
+            if pinned(sha) {
+                continue;
+            }
+            if std::fs::remove_file(&path).is_ok() {
+                total -= len;
+            }
+        }
+        Ok(())
+    }
+}

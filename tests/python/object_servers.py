@@ -1,0 +1,326 @@
+"""Object-store servers for oxemix's remote-source tests, started by the tests themselves.
+
+    python object_servers.py KIND --upload DIR=PREFIX [--upload ...] [--fault SPEC ...] --log FILE
+
+KIND is one of:
+  s3   moto's S3 server (moto.server.ThreadedMotoServer), bucket "oxemix"
+  gcs  gcp-storage-emulator, bucket "oxemix"
+  hf   a stand-in for the Hugging Face Hub's dataset routes (/api/datasets/R/tree/REV/PATH and
+       /datasets/R/resolve/REV/PATH, with Range, ETag, X-Repo-Commit and, for LFS files,
+       X-Linked-Etag and X-Linked-Size), repository "oxemix/sample"; an upload's PREFIX may end
+       in @REVISION (default main)
+  http the uploaded files under plain http (read by name only)
+
+The server runs behind a proxy on 127.0.0.1 that counts the body bytes of every response in
+FILE (one JSON line per request: method, path, status, bytes) and injects faults:
+  status:SUBSTR:CODE:K   the first K requests whose path contains SUBSTR get HTTP CODE
+  reset:SUBSTR:N:K       the first K responses to such requests are cut after N body bytes
+  corrupt:SUBSTR:K       the first K such responses have one body byte flipped (K=0: all)
+It prints one JSON line, {"endpoint": "http://127.0.0.1:PORT"}, once everything is uploaded,
+and serves until stdin closes.
+"""
+
+import argparse
+import hashlib
+import http.client
+import http.server
+import json
+import os
+import socket
+import socketserver
+import sys
+import threading
+import urllib.parse
+
+BUCKET = "oxemix"
+REPO = "oxemix/sample"
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def files_of(uploads):
+    """(local path, key, revision) of every file to upload."""
+    out = []
+    for spec in uploads:
+        local, _, prefix = spec.partition("=")
+        prefix, _, rev = prefix.partition("@")
+        rev = rev or "main"
+        for root, _, names in os.walk(local):
+            for n in sorted(names):
+                path = os.path.join(root, n)
+                rel = os.path.relpath(path, local).replace(os.sep, "/")
+                key = f"{prefix.strip('/')}/{rel}" if prefix.strip("/") else rel
+                out.append((path, key, rev))
+    return out
+
+
+def start_s3(files):
+    from moto.server import ThreadedMotoServer
+    import boto3
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    s3 = boto3.client(
+        "s3",
+        endpoint_url=f"http://127.0.0.1:{port}",
+        aws_access_key_id="test",
+        aws_secret_access_key="test",
+        region_name="us-east-1",
+    )
+    s3.create_bucket(Bucket=BUCKET)
+    for path, key, _ in files:
+        with open(path, "rb") as f:
+            s3.put_object(Bucket=BUCKET, Key=key, Body=f.read())
+    return port
+
+
+def start_gcs(files):
+    from gcp_storage_emulator.server import create_server
+    import requests
+
+    port = free_port()
+    server = create_server("127.0.0.1", port, in_memory=True, default_bucket=BUCKET)
+    server.start()
+    base = f"http://127.0.0.1:{port}"
+    for path, key, _ in files:
+        with open(path, "rb") as f:
+            r = requests.post(
+                f"{base}/upload/storage/v1/b/{BUCKET}/o",
+                params={"uploadType": "media", "name": key},
+                data=f.read(),
+                headers={"Content-Type": "application/octet-stream"},
+            )
+            r.raise_for_status()
+    return port
+
+
+def git_blob_sha1(data):
+    return hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest()
+
+
+def is_lfs(key):
+    """Files the Hub keeps in LFS (binary data), the rest in git, as a repository's
+    .gitattributes usually says."""
+    return key.endswith((".parquet", ".mp4", ".tfrecord", ".mcap", ".safetensors")) or ".tfrecord-" in key
+
+
+def start_hf_or_http(files, kind):
+    # revision -> key -> bytes
+    revs = {}
+    for path, key, rev in files:
+        with open(path, "rb") as f:
+            revs.setdefault(rev, {})[key] = f.read()
+    commits = {rev: hashlib.sha1(rev.encode()).hexdigest() for rev in revs}
+
+    class Hub(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, *a):
+            pass
+
+        def send_body(self, status, body, headers=()):
+            self.send_response(status)
+            for k, v in headers:
+                self.send_header(k, v)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(body)
+
+        def not_found(self):
+            self.send_body(404, b'{"error": "not found"}', [("X-Error-Code", "EntryNotFound")])
+
+        def do_HEAD(self):
+            self.do_GET()
+
+        def do_GET(self):
+            url = urllib.parse.urlsplit(self.path)
+            path = urllib.parse.unquote(url.path)
+            if kind == "http":
+                return self.serve_file(revs.get("main", {}), path.lstrip("/"), "main")
+            tree = f"/api/datasets/{REPO}/tree/"
+            resolve = f"/datasets/{REPO}/resolve/"
+            if path.startswith(tree):
+                rev, _, prefix = path[len(tree):].partition("/")
+                rev = urllib.parse.unquote(rev)
+                if rev not in revs:
+                    return self.not_found()
+                prefix = prefix.strip("/")
+                recursive = "recursive=true" in (url.query or "")
+                entries, dirs = [], set()
+                for key in sorted(revs[rev]):
+                    if prefix and not key.startswith(prefix + "/"):
+                        continue
+                    rest = key[len(prefix) + 1:] if prefix else key
+                    if not recursive and "/" in rest:
+                        dirs.add((prefix + "/" if prefix else "") + rest.split("/")[0])
+                        continue
+                    data = revs[rev][key]
+                    e = {"type": "file", "oid": git_blob_sha1(data), "size": len(data), "path": key}
+                    if is_lfs(key):
+                        e["lfs"] = {"oid": hashlib.sha256(data).hexdigest(), "size": len(data), "pointerSize": 134}
+                    entries.append(e)
+                entries = [{"type": "directory", "oid": "0" * 40, "size": 0, "path": d} for d in sorted(dirs)] + entries
+                if not entries:
+                    return self.not_found()
+                return self.send_body(200, json.dumps(entries).encode(), [("Content-Type", "application/json")])
+            if path.startswith(resolve):
+                rev, _, key = path[len(resolve):].partition("/")
+                rev = urllib.parse.unquote(rev)
+                rev = next((r for r, c in commits.items() if c == rev), rev)
+                return self.serve_file(revs.get(rev, {}), key, rev)
+            return self.not_found()
+
+        def serve_file(self, files, key, rev):
+            if key not in files:
+                return self.not_found()
+            data = files[key]
+            headers = [("Accept-Ranges", "bytes"), ("Content-Type", "application/octet-stream")]
+            if kind == "hf":
+                headers.append(("X-Repo-Commit", commits[rev]))
+                if is_lfs(key):
+                    sha = hashlib.sha256(data).hexdigest()
+                    headers += [("ETag", f'"{sha}"'), ("X-Linked-Etag", f'"{sha}"'), ("X-Linked-Size", str(len(data)))]
+                else:
+                    headers.append(("ETag", f'"{git_blob_sha1(data)}"'))
+            else:
+                headers.append(("ETag", f'"{hashlib.md5(data).hexdigest()}"'))
+            rng = self.headers.get("Range")
+            if rng and rng.startswith("bytes="):
+                a, _, b = rng[6:].partition("-")
+                a = int(a) if a else 0
+                b = int(b) if b else len(data) - 1
+                b = min(b, len(data) - 1)
+                headers.append(("Content-Range", f"bytes {a}-{b}/{len(data)}"))
+                return self.send_body(206, data[a:b + 1], headers)
+            return self.send_body(200, data, headers)
+
+    port = free_port()
+    server = socketserver.ThreadingTCPServer(("127.0.0.1", port), Hub)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return port
+
+
+class Faults:
+    def __init__(self, specs):
+        self.lock = threading.Lock()
+        self.rules = []
+        for s in specs:
+            parts = s.split(":")
+            kind = parts[0]
+            if kind == "status":
+                self.rules.append({"kind": kind, "sub": parts[1], "code": int(parts[2]), "left": int(parts[3])})
+            elif kind == "reset":
+                self.rules.append({"kind": kind, "sub": parts[1], "after": int(parts[2]), "left": int(parts[3])})
+            elif kind == "corrupt":
+                k = int(parts[2])
+                self.rules.append({"kind": kind, "sub": parts[1], "left": k if k > 0 else -1})
+            else:
+                raise SystemExit(f"unknown fault {s}")
+
+    def take(self, kind, path):
+        with self.lock:
+            for r in self.rules:
+                if r["kind"] == kind and r["sub"] in path and r["left"] != 0:
+                    r["left"] -= 1
+                    return r
+        return None
+
+
+def start_proxy(upstream_port, faults, log_path):
+    log_lock = threading.Lock()
+
+    def log(entry):
+        with log_lock, open(log_path, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    class Proxy(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, *a):
+            pass
+
+        def handle_any(self):
+            n = int(self.headers.get("Content-Length") or 0)
+            body = self.rfile.read(n) if n else None
+            status_fault = faults.take("status", self.path)
+            if status_fault:
+                msg = b"injected fault"
+                self.send_response(status_fault["code"])
+                self.send_header("Content-Length", str(len(msg)))
+                self.end_headers()
+                self.wfile.write(msg)
+                log({"method": self.command, "path": self.path, "status": status_fault["code"], "bytes": 0, "fault": "status"})
+                return
+            conn = http.client.HTTPConnection("127.0.0.1", upstream_port, timeout=60)
+            headers = {k: v for k, v in self.headers.items() if k.lower() not in ("connection",)}
+            conn.request(self.command, self.path, body=body, headers=headers)
+            resp = conn.getresponse()
+            data = resp.read()
+            conn.close()
+            fault = None
+            if self.command == "GET" and resp.status in (200, 206) and data:
+                reset = faults.take("reset", self.path)
+                corrupt = None if reset else faults.take("corrupt", self.path)
+                if corrupt:
+                    i = len(data) // 2
+                    data = data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
+                    fault = "corrupt"
+                if reset:
+                    fault = "reset"
+            self.send_response(resp.status)
+            for k, v in resp.getheaders():
+                if k.lower() not in ("transfer-encoding", "connection", "content-length", "server", "date"):
+                    self.send_header(k, v)
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            sent = data
+            if fault == "reset":
+                sent = data[: reset["after"]]
+            if self.command != "HEAD":
+                self.wfile.write(sent)
+            log({"method": self.command, "path": self.path, "status": resp.status,
+                 "bytes": len(sent) if self.command != "HEAD" else 0, "fault": fault})
+            if fault == "reset":
+                self.wfile.flush()
+                self.connection.shutdown(socket.SHUT_RDWR)
+                self.close_connection = True
+
+        do_GET = do_HEAD = do_PUT = do_POST = do_DELETE = handle_any
+
+    port = free_port()
+    server = socketserver.ThreadingTCPServer(("127.0.0.1", port), Proxy)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return port
+
+
+def main():
+    import logging
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("kind", choices=["s3", "gcs", "hf", "http"])
+    ap.add_argument("--upload", action="append", default=[])
+    ap.add_argument("--fault", action="append", default=[])
+    ap.add_argument("--log", required=True)
+    args = ap.parse_args()
+    files = files_of(args.upload)
+    if args.kind == "s3":
+        port = start_s3(files)
+    elif args.kind == "gcs":
+        port = start_gcs(files)
+    else:
+        port = start_hf_or_http(files, args.kind)
+    proxy = start_proxy(port, Faults(args.fault), args.log)
+    print(json.dumps({"endpoint": f"http://127.0.0.1:{proxy}"}), flush=True)
+    sys.stdin.read()
+
+
+if __name__ == "__main__":
+    main()
