@@ -278,7 +278,11 @@ def start_proxy(upstream_port, faults, log_path):
             for k, v in resp.getheaders():
                 if k.lower() not in ("transfer-encoding", "connection", "content-length", "server", "date"):
                     self.send_header(k, v)
-            self.send_header("Content-Length", str(len(data)))
+            if self.command == "HEAD":
+                # A HEAD answer says the length of the body a GET would have.
+                self.send_header("Content-Length", resp.getheader("Content-Length") or "0")
+            else:
+                self.send_header("Content-Length", str(len(data)))
             self.end_headers()
             sent = data
             if fault == "reset":

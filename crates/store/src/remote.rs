@@ -160,7 +160,9 @@ fn store_err(url: &str, e: object_store::Error) -> Error {
             false,
             "not authenticated (401): check the credentials".to_string(),
         ),
-        other => (true, other.to_string()),
+        // object_store has already retried the request (5xx, 429, a refused or reset
+        // connection) with backoff: trying the whole download again would multiply that.
+        other => (false, other.to_string()),
     };
     Error::Remote {
         url: url.to_string(),
@@ -386,17 +388,7 @@ impl Remote {
     fn list_gcs(&self, bucket: &str, prefix: &str) -> Result<Vec<Object>, Error> {
         let b64 = base64::engine::general_purpose::STANDARD;
         block_on(async {
-            let token = match &self.gcs_auth {
-                Some(g) => {
-                    let c = g
-                        .credentials()
-                        .get_credential()
-                        .await
-                        .map_err(|e| store_err(&self.url_of(prefix), e))?;
-                    Some(c.bearer.clone())
-                }
-                None => None,
-            };
+            let token = self.gcs_token(&self.url_of(prefix)).await?;
             let mut out = Vec::new();
             let mut page: Option<String> = None;
             loop {
@@ -459,7 +451,7 @@ impl Remote {
                 "{}/api/datasets/{repo}/tree/{}/{}?recursive=true&expand=false",
                 self.hf_endpoint,
                 encode(revision),
-                prefix
+                prefix.trim_end_matches('/')
             );
             let mut out = Vec::new();
             // The Hub pages long listings with a `Link: <...>; rel="next"` header; the stand-in
@@ -552,6 +544,9 @@ impl Remote {
         sink: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
     ) -> Result<(), Error> {
         let url = self.url_of(&obj.key);
+        if let Store::Gcs { bucket } = &self.root.store {
+            return block_on(self.download_gcs(bucket, obj, &url, sink));
+        }
         block_on(async {
             let got = self
                 .store
@@ -588,6 +583,92 @@ impl Remote {
             }
             Ok(())
         })
+    }
+}
+
+impl Remote {
+    async fn gcs_token(&self, url: &str) -> Result<Option<String>, Error> {
+        match &self.gcs_auth {
+            Some(g) => {
+                let c = g
+                    .credentials()
+                    .get_credential()
+                    .await
+                    .map_err(|e| store_err(url, e))?;
+                Ok(Some(c.bearer.clone()))
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// A GCS object through the JSON API's media download, the API whose listing publishes
+    /// the checksums (gcp-storage-emulator serves its XML API without the ETag and
+    /// Last-Modified headers `object_store`'s GCS client requires).
+    async fn download_gcs(
+        &self,
+        bucket: &str,
+        obj: &Object,
+        url: &str,
+        sink: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
+    ) -> Result<(), Error> {
+        let fail = |reason: String, retryable: bool| Error::Remote {
+            url: url.to_string(),
+            reason,
+            retryable,
+        };
+        let api = format!(
+            "{}/storage/v1/b/{}/o/{}?alt=media",
+            self.gcs_base,
+            encode(bucket),
+            encode(&obj.key)
+        );
+        let mut req = self.http.get(&api);
+        if let Some(t) = self.gcs_token(url).await? {
+            req = req.bearer_auth(t);
+        }
+        let mut resp = req.send().await.map_err(|e| fail(e.to_string(), true))?;
+        let status = resp.status();
+        if !status.is_success() {
+            return Err(match status.as_u16() {
+                404 => fail("not found (404)".into(), false),
+                401 | 403 => fail(
+                    format!("HTTP {status}: permission denied; set GOOGLE_APPLICATION_CREDENTIALS for a private bucket"),
+                    false,
+                ),
+                _ => fail(
+                    format!("HTTP {status}"),
+                    status.is_server_error() || status.as_u16() == 429,
+                ),
+            });
+        }
+        let mut n: u64 = 0;
+        loop {
+            let chunk = resp.chunk().await.map_err(|e| {
+                fail(
+                    format!("the transfer broke after {n} of {} bytes: {e}", obj.size),
+                    true,
+                )
+            })?;
+            let Some(chunk) = chunk else { break };
+            n += chunk.len() as u64;
+            if n > obj.size {
+                return Err(fail(
+                    format!("the body is longer than the {} bytes listed", obj.size),
+                    true,
+                ));
+            }
+            sink(&chunk).map_err(|e| Error::Cache {
+                path: std::path::PathBuf::from(url),
+                reason: e.to_string(),
+            })?;
+        }
+        if n != obj.size {
+            return Err(fail(
+                format!("the body ended after {n} of {} bytes", obj.size),
+                true,
+            ));
+        }
+        Ok(())
     }
 }
 

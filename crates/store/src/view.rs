@@ -47,7 +47,11 @@ pub fn cache() -> Result<&'static Cache, Error> {
                 .unwrap_or_else(|e| e.into_inner())
                 .clone()
                 .unwrap_or_else(|| (default_dir(), DEFAULT_LIMIT));
-            Cache::open(&dir, limit).map_err(|e| e.to_string())
+            // Opened, the cache is brought within its bound before anything is read (a build that
+            // fetches nothing evicts too).
+            let cache = Cache::open(&dir, limit).map_err(|e| e.to_string())?;
+            cache.evict().map_err(|e| e.to_string())?;
+            Ok(cache)
         })
         .as_ref()
         .map_err(|reason| Error::Cache {

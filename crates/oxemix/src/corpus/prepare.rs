@@ -238,7 +238,7 @@ impl<'a> FileWork<'a> {
                 source: self.source,
                 episode: start,
                 through: Some(e),
-                origin: self.file.display().to_string(),
+                origin: store::describe(self.file),
                 reason: reason.clone(),
             });
         }
@@ -286,7 +286,7 @@ impl Iterator for FileWork<'_> {
                     source: self.source,
                     episode: e,
                     through: None,
-                    origin: format!("{} (episode {i} of the file)", self.file.display()),
+                    origin: format!("{} (episode {i} of the file)", store::describe(self.file)),
                     reason: err.to_string(),
                 },
                 // A read the OS failed is the machine's fault, not the file's.
