@@ -592,3 +592,30 @@ fn a_pinned_hub_revision_is_the_one_read() {
     );
     let _ = std::io::stdout().flush();
 }
+
+#[test]
+fn plain_http_serves_an_rlds_directory_by_name() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let fx = fixtures();
+    let server = Server::start(
+        &py,
+        "http",
+        &[(&fx.join("rlds/bridge_like"), "bridge")],
+        &[],
+        tmp.path(),
+    );
+    let cache = tmp.path().join("c");
+    let url = format!("{}/bridge", server.endpoint);
+    let out = common::ok(oxemix(
+        &["inspect", &url, "--cache-dir", cache.to_str().unwrap()],
+        &[],
+    ));
+    assert!(
+        out.contains("TFDS bridge_like") && out.contains("6 episodes in 3 shards"),
+        "{out}"
+    );
+    // No listing over HTTP: the metadata and the first shard, by name.
+    let fetched = server.fetched();
+    assert_eq!(fetched.len(), 3, "{fetched:?}");
+}

@@ -19,8 +19,12 @@ pub(crate) struct InspectArgs {
 
 pub(crate) fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
     let InspectArgs { path, json } = args;
-    let path = super::local_source(&path, false)?;
-    let report = oxemix::manifest::inspect::inspect(&path)?;
+    let local = super::local_source(&path, false)?;
+    let mut report = oxemix::manifest::inspect::inspect(&local)?;
+    if local != path {
+        // Named by the URL it was read from, not the cache's stand-in directory.
+        report["path"] = serde_json::json!(path.to_string_lossy());
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
