@@ -70,10 +70,11 @@ fn crate_dependencies_only_run_down_the_stack() {
         wrong.is_empty(),
         "upward or sideways dependencies: {wrong:?}"
     );
-    // The format crate stands alone: nothing of robots, sources or corpora.
+    // The format crate stands alone: nothing of robots, sources or corpora, only video and
+    // where a file's bytes come from (`store`, which fetches a remote dataset's files).
     assert_eq!(
         project_dependencies("lerobot"),
-        BTreeSet::from(["video".to_string()])
+        BTreeSet::from(["store".to_string(), "video".to_string()])
     );
 }
 

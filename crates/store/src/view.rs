@@ -297,6 +297,8 @@ pub fn exists(path: &Path) -> bool {
         return true;
     }
     match view_of(path) {
+        // Over plain HTTP nothing is listed: a file is there until its download says 404.
+        Some((v, _)) if !v.remote.root.can_list() => true,
         Some((v, rel)) => v
             .objects
             .lock()
@@ -316,6 +318,16 @@ pub fn size(path: &Path) -> Option<u64> {
             .get(&rel)
         {
             return Some(o.size);
+        }
+        if !v.remote.root.can_list() {
+            // Asked of the server (HEAD), not downloaded.
+            let o = v.remote.head(&format!("{}{rel}", v.prefix)).ok()?;
+            let size = o.size;
+            v.objects
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(rel, o);
+            return Some(size);
         }
     }
     std::fs::metadata(path).ok().map(|m| m.len())
