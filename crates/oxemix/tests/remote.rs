@@ -306,7 +306,7 @@ print("ok")
 }
 
 #[test]
-fn a_shard_fetches_its_own_tfrecords_and_no_other() {
+fn a_shard_fetches_its_own_tfrecords_and_a_filtered_episode_no_video() {
     let Some(py) = servers_python() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let fx = fixtures();
@@ -330,6 +330,37 @@ fn a_shard_fetches_its_own_tfrecords_and_no_other() {
         .collect();
     assert_eq!(bridge.len(), 1, "{bridge:?}");
     assert!(bridge[0].ends_with("00000-of-00003"), "{bridge:?}");
+    // RoboCOIN-like episode 2 is 8 frames long: `min_length = 9` leaves it out on its data
+    // alone, and none of its camera files is downloaded.
+    let server = Server::start(&py, "s3", &[(&fx, "tests/fixtures")], &[], tmp.path());
+    let (root, env) = server.root();
+    let mixture = sample_mixture(tmp.path(), "min_length = 9\n");
+    let out = tmp.path().join("filtered");
+    common::ok(build(
+        &mixture,
+        root,
+        &out,
+        &tmp.path().join("c2"),
+        &env,
+        &[],
+    ));
+    let fetched = server.fetched();
+    let videos = |ep: &str| {
+        fetched
+            .iter()
+            .filter(|p| p.contains("robocoin_like/videos") && p.ends_with(ep))
+            .count()
+    };
+    assert_eq!(videos("episode_000000.mp4"), 3, "{fetched:?}");
+    assert_eq!(videos("episode_000002.mp4"), 0, "{fetched:?}");
+    let filtered =
+        std::fs::read_to_string(out.join("robocoin_cobot_magic/meta/oxemix_filtered.jsonl"))
+            .unwrap();
+    assert!(
+        filtered.contains("tests/fixtures/robocoin_like episode 2")
+            && filtered.contains("too_short"),
+        "{filtered}"
+    );
 }
 
 /// One fault, and what the build says and keeps.

@@ -165,6 +165,9 @@ pub(super) fn finished_ranges(parts: &Path, dataset: &str) -> Vec<(u64, u64)> {
 struct FileWork<'a> {
     source: usize,
     file: &'a Path,
+    /// The file as errors and the quarantine name it: below the dataset's source as provenance
+    /// records it, so where the data lives does not change the output.
+    label: String,
     first: u64,
     count: u64,
     lo: u64,
@@ -182,11 +185,13 @@ impl<'a> FileWork<'a> {
         (file, first, count): &'a (PathBuf, u64, u64),
         range: (u64, u64),
         done: &'a (dyn Fn(u64) -> bool + Sync),
+        dataset_source: &str,
     ) -> FileWork<'a> {
         let (lo, hi) = (range.0.max(*first), range.1.min(first + count));
         let mut w = FileWork {
             source,
             file,
+            label: file_label(dataset_source, file),
             first: *first,
             count: *count,
             lo,
@@ -238,7 +243,7 @@ impl<'a> FileWork<'a> {
                 source: self.source,
                 episode: start,
                 through: Some(e),
-                origin: store::describe(self.file),
+                origin: self.label.clone(),
                 reason: reason.clone(),
             });
         }
@@ -286,7 +291,7 @@ impl Iterator for FileWork<'_> {
                     source: self.source,
                     episode: e,
                     through: None,
-                    origin: format!("{} (episode {i} of the file)", store::describe(self.file)),
+                    origin: format!("{} (episode {i} of the file)", self.label),
                     reason: err.to_string(),
                 },
                 // A read the OS failed is the machine's fault, not the file's.
@@ -310,6 +315,15 @@ impl Iterator for FileWork<'_> {
             });
         }
     }
+}
+
+/// `file` of a dataset whose provenance is `dataset_source`, as messages name it.
+fn file_label(dataset_source: &str, file: &Path) -> String {
+    let name = file
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!("{}/{name}", dataset_source.trim_end_matches('/'))
 }
 
 /// The on-disk form of a prepared episode's numeric and string data (`part.json` describes it,
@@ -567,6 +581,36 @@ fn open_rlds(entry: &MixtureDataset) -> Result<(SourceData, u64, SourceManifest)
     Ok((SourceData::Rlds { rlds, files, keys }, first, manifest))
 }
 
+/// Episode `e` of a LeRobot source mapped without its cameras, if the mixture's filters leave
+/// it out: decided on the data alone, so a left-out episode's video is never decoded (nor, for a
+/// remote source, downloaded). `None` when it is kept, or when its data cannot be read or
+/// mapped (the full read then says why).
+fn filtered_on_data(src: &Source<'_>, s: usize, generation: u64, e: u64) -> Option<Mapped> {
+    if !src.filters.any() {
+        return None;
+    }
+    let data = LEROBOT_HANDLES.with(|cell| {
+        let mut handles = cell.borrow_mut();
+        handles.retain(|(g, _), _| *g == generation);
+        if let std::collections::btree_map::Entry::Vacant(v) = handles.entry((generation, s)) {
+            v.insert(LeRobotDataset::open(&src.entry.data).ok()?);
+        }
+        handles[&(generation, s)]
+            .read_episode_with(e as usize, |_| false)
+            .ok()
+    })?;
+    let (input, _) =
+        crate::manifest::lerobot_source::mapper_input(data, &src.entry.data, e as usize);
+    let mut manifest = src.manifest.clone();
+    manifest.cameras.clear();
+    let success = match &manifest.success {
+        Some(rule) => Some(success_of(rule, &input).ok()?),
+        None => None,
+    };
+    let ep = map_episode(&manifest, &input, &BTreeMap::new()).ok()?;
+    verdict(&src.filters, success, &ep).map(|_| (ep, success))
+}
+
 /// Reads and maps episode `e` of LeRobot source `s`, with this worker's own handle.
 /// Episode `e` of a LeRobot source, mapped, or why the data could not be (`Ok(Err)`); an error
 /// of the machine's (a full disk, no memory, too many open files) is `Err`: it stops the build.
@@ -576,6 +620,9 @@ fn read_lerobot(
     generation: u64,
     e: u64,
 ) -> Result<Result<(Mapped, SourceVideos), String>, BuildError> {
+    if let Some(left_out) = filtered_on_data(src, s, generation, e) {
+        return Ok(Ok((left_out, SourceVideos::new())));
+    }
     let read = LEROBOT_HANDLES.with(|cell| {
         let mut handles = cell.borrow_mut();
         handles.retain(|(g, _), _| *g == generation);
@@ -703,7 +750,7 @@ pub(super) fn prepare_all(
             SourceData::Rlds { files, .. } => Box::new(
                 files
                     .iter()
-                    .flat_map(move |f| FileWork::new(s, f, src.range, done)),
+                    .flat_map(move |f| FileWork::new(s, f, src.range, done, &src.entry.source)),
             ),
             SourceData::LeRobot { .. } => Box::new(
                 (src.range.0..src.range.1)
@@ -819,7 +866,7 @@ pub(super) fn prepare_all(
                 let SourceData::LeRobot { generation, .. } = &src.kind else {
                     unreachable!("LeRobot work comes from LeRobot sources")
                 };
-                let origin = format!("{} episode {e}", src.entry.data.display());
+                let origin = format!("{} episode {e}", src.entry.source);
                 match read_lerobot(src, s, *generation, e)? {
                     Ok((mapped, videos)) => finish(Ok(mapped), origin, Some(videos))?,
                     Err(reason) => finish(Err(reason), origin, None)?,
@@ -834,7 +881,7 @@ pub(super) fn prepare_all(
             } => {
                 let origin = format!(
                     "{}: byte {offset} (episode {index_in_file} of the file)",
-                    file.display()
+                    file_label(&src.entry.source, &file)
                 );
                 let SourceData::Rlds { rlds, keys, .. } = &src.kind else {
                     unreachable!("records come from RLDS sources")
