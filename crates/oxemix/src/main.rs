@@ -42,6 +42,9 @@ enum Command {
     Build(cli::build::BuildArgs),
     /// Join the corpora of the shards of one build into one corpus, without re-encoding video.
     Merge(cli::merge::MergeArgs),
+    /// Copy a mixture's remote sources (--data-root gs://, s3://, hf://) to a local data root,
+    /// in parallel, verified, resumable.
+    Fetch(cli::fetch::FetchArgs),
     /// Add LAP-style descriptions of each frame's 16-step action chunk to every dataset of a
     /// corpus (annotation.action_text in cm and degrees, annotation.action_int as 1000-bin
     /// integers), or, with --parse, turn a description back into numbers.
@@ -71,6 +74,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Build(args) => cli::build::run(args),
         Command::Merge(args) => cli::merge::run(args),
+        Command::Fetch(args) => cli::fetch::run(args),
         Command::Verbalize(args) => cli::verbalize::run(args),
         Command::Latents(args) => cli::latents::run(args),
         Command::Train(args) => cli::train::run(args),

@@ -166,6 +166,112 @@ impl Hashers {
     }
 }
 
+/// Downloads `obj` of `remote` into a new file in `tmp_dir`, hashed as it streams and checked
+/// against the listed size and the published checksum, synced; tried again (up to
+/// [`DOWNLOAD_ATTEMPTS`] times, each said on stderr) when the body breaks off, ends short or
+/// fails its checksum. Returns the file and the content's SHA-256; on failure nothing is left.
+pub fn download_verified(
+    remote: &Remote,
+    obj: &Object,
+    tmp_dir: &Path,
+) -> Result<(PathBuf, String), Error> {
+    let url = remote.url_of(&obj.key);
+    let mut wait = RETRY_BASE;
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        match download_once(remote, obj, tmp_dir) {
+            Ok(done) => return Ok(done),
+            Err(Error::Remote {
+                retryable: true,
+                reason,
+                ..
+            }) if attempt < DOWNLOAD_ATTEMPTS => {
+                eprintln!(
+                    "oxemix: {url}: {reason}; trying again ({attempt} of {DOWNLOAD_ATTEMPTS})"
+                );
+                std::thread::sleep(wait);
+                wait *= 2;
+            }
+            Err(Error::Remote {
+                url,
+                reason,
+                retryable: true,
+            }) => {
+                return Err(Error::Remote {
+                    url,
+                    reason: format!("{reason} (gave up after {attempt} attempts)"),
+                    retryable: false,
+                })
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+fn download_once(
+    remote: &Remote,
+    obj: &Object,
+    tmp_dir: &Path,
+) -> Result<(PathBuf, String), Error> {
+    let name = format!(
+        "download.{}.{}",
+        std::process::id(),
+        TMP_SEQ.fetch_add(1, Ordering::Relaxed)
+    );
+    let tmp = tmp_dir.join(name);
+    let file = File::create(&tmp).map_err(|e| cache_err(&tmp, e))?;
+    let mut w = BufWriter::with_capacity(1 << 20, file);
+    let mut hashers = Hashers::new(obj);
+    let result = remote.download(obj, &mut |chunk| {
+        hashers.update(chunk);
+        w.write_all(chunk)
+    });
+    let finished = result.and_then(|()| {
+        let f = w.into_inner().map_err(|e| cache_err(&tmp, e.error()))?;
+        f.sync_all().map_err(|e| cache_err(&tmp, e))?;
+        hashers.finish(obj).map_err(|reason| Error::Remote {
+            url: remote.url_of(&obj.key),
+            reason,
+            retryable: true,
+        })
+    });
+    match finished {
+        Ok(sha) => Ok((tmp, sha)),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Whether the local file at `path` is `obj`: its size, and the checksum the store publishes
+/// (hashed from the file) where there is one.
+pub fn is_whole_copy(path: &Path, obj: &Object) -> bool {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return false;
+    };
+    if !meta.is_file() || meta.len() != obj.size {
+        return false;
+    }
+    if obj.checksum.is_none() {
+        return true;
+    }
+    let Ok(mut f) = File::open(path) else {
+        return false;
+    };
+    let mut hashers = Hashers::new(obj);
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        match std::io::Read::read(&mut f, &mut buf) {
+            Ok(0) => break,
+            Ok(n) => hashers.update(&buf[..n]),
+            Err(_) => return false,
+        }
+    }
+    hashers.finish(obj).is_ok()
+}
+
 impl Cache {
     /// Opens (creating) the cache at `dir`, bounded to `limit` bytes of objects.
     pub fn open(dir: &Path, limit: u64) -> Result<Cache, Error> {
@@ -200,37 +306,7 @@ impl Cache {
             return Ok(blob);
         }
         let url = remote.url_of(&obj.key);
-        let mut wait = RETRY_BASE;
-        let mut attempt = 0;
-        let (tmp, sha) = loop {
-            attempt += 1;
-            match self.download_once(remote, obj, &id) {
-                Ok(done) => break done,
-                Err(Error::Remote {
-                    retryable: true,
-                    reason,
-                    ..
-                }) if attempt < DOWNLOAD_ATTEMPTS => {
-                    eprintln!(
-                        "oxemix: {url}: {reason}; trying again ({attempt} of {DOWNLOAD_ATTEMPTS})"
-                    );
-                    std::thread::sleep(wait);
-                    wait *= 2;
-                }
-                Err(Error::Remote {
-                    url,
-                    reason,
-                    retryable: true,
-                }) => {
-                    return Err(Error::Remote {
-                        url,
-                        reason: format!("{reason} (gave up after {attempt} attempts)"),
-                        retryable: false,
-                    })
-                }
-                Err(e) => return Err(e),
-            }
-        };
+        let (tmp, sha) = download_verified(remote, obj, &self.dir.join("tmp"))?;
         let blob = self.dir.join("objects").join(&sha);
         if blob.is_file() {
             let _ = std::fs::remove_file(&tmp);
@@ -268,44 +344,6 @@ impl Cache {
             let _ = f.set_modified(SystemTime::now());
         }
         Some(blob)
-    }
-
-    fn download_once(
-        &self,
-        remote: &Remote,
-        obj: &Object,
-        id: &Path,
-    ) -> Result<(PathBuf, String), Error> {
-        let name = format!(
-            "{}.{}.{}",
-            id.file_name().and_then(|n| n.to_str()).unwrap_or("object"),
-            std::process::id(),
-            TMP_SEQ.fetch_add(1, Ordering::Relaxed)
-        );
-        let tmp = self.dir.join("tmp").join(name);
-        let file = File::create(&tmp).map_err(|e| cache_err(&tmp, e))?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
-        let mut hashers = Hashers::new(obj);
-        let result = remote.download(obj, &mut |chunk| {
-            hashers.update(chunk);
-            w.write_all(chunk)
-        });
-        let finished = result.and_then(|()| {
-            let f = w.into_inner().map_err(|e| cache_err(&tmp, e.error()))?;
-            f.sync_all().map_err(|e| cache_err(&tmp, e))?;
-            hashers.finish(obj).map_err(|reason| Error::Remote {
-                url: remote.url_of(&obj.key),
-                reason,
-                retryable: true,
-            })
-        });
-        match finished {
-            Ok(sha) => Ok((tmp, sha)),
-            Err(e) => {
-                let _ = std::fs::remove_file(&tmp);
-                Err(e)
-            }
-        }
     }
 
     /// The bytes held under `objects/`.

@@ -12,7 +12,8 @@ pub mod view;
 pub use cache::{bytes_fetched, Cache};
 pub use location::{is_remote, Location};
 pub use view::{
-    configure, describe, ensure, exists, list_dirs, open_dir, open_dir_whole, open_file, size,
+    configure, copy_to, describe, ensure, exists, list_dirs, listing, open_dir, open_dir_whole,
+    open_file, size,
 };
 
 /// A remote read that failed, naming the URL (or the cache file) and why.

@@ -237,6 +237,56 @@ pub fn open_dir_whole(url: &str) -> Result<PathBuf, Error> {
     Ok(dir)
 }
 
+fn view_by_url(url: &str) -> Result<Arc<View>, Error> {
+    let dir = open_dir(url)?;
+    view_of(&dir).map(|(v, _)| v).ok_or_else(|| Error::Url {
+        url: url.to_string(),
+        reason: "not a remote directory".into(),
+    })
+}
+
+/// The files of the remote directory `url` (relative path, size), from its listing.
+pub fn listing(url: &str) -> Result<Vec<(String, u64)>, Error> {
+    let view = view_by_url(url)?;
+    let objects = view.objects.lock().unwrap_or_else(|e| e.into_inner());
+    Ok(objects.iter().map(|(r, o)| (r.clone(), o.size)).collect())
+}
+
+/// Copies file `rel` of the remote directory `url` to `dest`, downloaded into `tmp_dir` (on
+/// `dest`'s filesystem; not through the cache), verified like a cached object, and renamed into
+/// place, so a killed copy leaves nothing at `dest` that looks whole;
+/// a `dest` that is already this file (its size, and its published checksum) is left alone.
+/// Returns the bytes downloaded (0 when it was there whole).
+pub fn copy_to(url: &str, rel: &str, dest: &Path, tmp_dir: &Path) -> Result<u64, Error> {
+    let view = view_by_url(url)?;
+    let obj = view
+        .objects
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(rel)
+        .cloned()
+        .ok_or_else(|| Error::Remote {
+            url: format!("{url}/{rel}"),
+            reason: "not in the store's listing".into(),
+            retryable: false,
+        })?;
+    if crate::cache::is_whole_copy(dest, &obj) {
+        return Ok(0);
+    }
+    if let Some(parent) = dest.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| Error::Cache {
+            path: parent.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    }
+    let (tmp, _) = crate::cache::download_verified(&view.remote, &obj, tmp_dir)?;
+    std::fs::rename(&tmp, dest).map_err(|e| Error::Cache {
+        path: dest.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    Ok(obj.size)
+}
+
 fn view_of(path: &Path) -> Option<(Arc<View>, String)> {
     let views = VIEWS.read().unwrap_or_else(|e| e.into_inner());
     views.iter().find_map(|v| {
@@ -297,8 +347,8 @@ pub fn exists(path: &Path) -> bool {
         return true;
     }
     match view_of(path) {
-        // Over plain HTTP nothing is listed: a file is there until its download says 404.
-        Some((v, _)) if !v.remote.root.can_list() => true,
+        // Over plain HTTP nothing is listed: the server is asked (HEAD).
+        Some((v, _)) if !v.remote.root.can_list() => size(path).is_some(),
         Some((v, rel)) => v
             .objects
             .lock()

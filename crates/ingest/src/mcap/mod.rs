@@ -10,6 +10,7 @@
 
 pub mod cdr;
 pub mod json;
+pub mod rosbag2;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -354,7 +355,7 @@ fn read_file(path: &Path) -> Result<Vec<u8>, McapError> {
 /// topic. Other types are skipped. What it keeps is bounded by [`max_inflated_bytes`] of the
 /// file's size.
 pub fn read_messages(path: &Path) -> Result<Vec<Message>, McapError> {
-    read_messages_from(path, &read_file(path)?)
+    read_messages_of(path, &|_| true)
 }
 
 /// [`read_messages`] of the topics `keep` accepts: the others' messages are skipped before they
@@ -363,6 +364,15 @@ pub fn read_messages_of(
     path: &Path,
     keep: &dyn Fn(&str) -> bool,
 ) -> Result<Vec<Message>, McapError> {
+    if rosbag2::is_rosbag2(path) {
+        // One recording in several files: their messages one after another, each file checked
+        // as a file is (the recording's time rules see them merged by log time).
+        let mut out = Vec::new();
+        for part in rosbag2::files(path)? {
+            out.extend(read_messages_of(&part, keep)?);
+        }
+        return Ok(out);
+    }
     let buf = read_file(path)?;
     guarded(path, || read_messages_unguarded(path, &buf, keep))
 }
@@ -422,6 +432,13 @@ fn read_messages_unguarded(
 /// The log times of every message on `topic`, whatever its type (episode markers), in file
 /// order.
 pub fn topic_log_times(path: &Path, topic: &str) -> Result<Vec<u64>, McapError> {
+    if rosbag2::is_rosbag2(path) {
+        let mut out = Vec::new();
+        for part in rosbag2::files(path)? {
+            out.extend(topic_log_times(&part, topic)?);
+        }
+        return Ok(out);
+    }
     let buf = read_file(path)?;
     guarded(path, || topic_log_times_in(path, &buf, topic))
 }
@@ -440,8 +457,37 @@ fn topic_log_times_in(path: &Path, buf: &[u8], topic: &str) -> Result<Vec<u64>, 
 
 /// A file's topics with their schemas, counts and rates (from reading every message record).
 pub fn summarize(path: &Path) -> Result<Vec<TopicSummary>, McapError> {
+    if rosbag2::is_rosbag2(path) {
+        let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
+        for part in rosbag2::files(path)? {
+            for t in summarize(&part)? {
+                match topics.get_mut(&t.topic) {
+                    Some(all) => {
+                        all.messages += t.messages;
+                        all.first_ns = all.first_ns.min(t.first_ns);
+                        all.last_ns = all.last_ns.max(t.last_ns);
+                    }
+                    None => {
+                        topics.insert(t.topic.clone(), t);
+                    }
+                }
+            }
+        }
+        return Ok(topics.into_values().map(with_rate).collect());
+    }
     let buf = read_file(path)?;
     guarded(path, || summarize_in(path, &buf))
+}
+
+/// `t` with its rate over its span.
+fn with_rate(mut t: TopicSummary) -> TopicSummary {
+    let span = (t.last_ns - t.first_ns) as f64 / 1e9;
+    t.rate_hz = if span > 0.0 {
+        (t.messages - 1) as f64 / span
+    } else {
+        0.0
+    };
+    t
 }
 
 fn summarize_in(path: &Path, buf: &[u8]) -> Result<Vec<TopicSummary>, McapError> {
@@ -477,16 +523,5 @@ fn summarize_in(path: &Path, buf: &[u8]) -> Result<Vec<TopicSummary>, McapError>
         t.first_ns = t.first_ns.min(m.log_time);
         t.last_ns = t.last_ns.max(m.log_time);
     }
-    Ok(topics
-        .into_values()
-        .map(|mut t| {
-            let span = (t.last_ns - t.first_ns) as f64 / 1e9;
-            t.rate_hz = if span > 0.0 {
-                (t.messages - 1) as f64 / span
-            } else {
-                0.0
-            };
-            t
-        })
-        .collect())
+    Ok(topics.into_values().map(with_rate).collect())
 }

@@ -11,19 +11,44 @@ use serde_json::{json, Value};
 
 /// Inspects `path` and returns the report as JSON (see [`render`] for text).
 pub fn inspect(path: &Path) -> anyhow::Result<Value> {
-    if path.is_file() && path.extension().is_some_and(|e| e == "mcap") {
-        let topics = ingest::mcap::summarize(path)?;
-        Ok(json!({"format": "mcap", "path": path.display().to_string(), "topics": topics}))
+    let rosbag2 = ingest::mcap::rosbag2::is_rosbag2(path);
+    if rosbag2 || (path.is_file() && path.extension().is_some_and(|e| e == "mcap")) {
+        inspect_recording(path)
     } else if path.join("features.json").is_file() {
         inspect_tfds(path)
     } else if path.join("meta/info.json").is_file() {
         inspect_lerobot(path)
+    } else if let Ok(recordings) = crate::manifest::mcap_source::episode_files(path) {
+        // A directory of recordings (an MCAP source): each listed like a file.
+        let mut listed = Vec::new();
+        for r in &recordings {
+            listed.push(inspect_recording(r)?);
+        }
+        let recordings = listed;
+        Ok(
+            json!({"format": "mcap-directory", "path": path.display().to_string(),
+            "recordings": recordings}),
+        )
     } else {
         anyhow::bail!(
-            "{}: neither a TFDS dataset directory (features.json), a LeRobot dataset (meta/info.json) nor an .mcap file",
+            "{}: neither a TFDS dataset directory (features.json), a LeRobot dataset (meta/info.json), an .mcap file, a rosbag2 directory (metadata.yaml) nor a directory of recordings",
             path.display()
         )
     }
+}
+
+/// One recording: an `.mcap` file, or a rosbag2 directory with the files it is split into.
+fn inspect_recording(path: &Path) -> anyhow::Result<Value> {
+    let topics = ingest::mcap::summarize(path)?;
+    let mut v = json!({"format": "mcap", "path": path.display().to_string(), "topics": topics});
+    if ingest::mcap::rosbag2::is_rosbag2(path) {
+        let files: Vec<String> = ingest::mcap::rosbag2::files(path)?
+            .iter()
+            .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .collect();
+        v["rosbag2_files"] = json!(files);
+    }
+    Ok(v)
 }
 
 fn preview(data: &TfData) -> Value {
@@ -118,8 +143,21 @@ pub fn render(r: &Value) -> String {
             .unwrap_or_else(|| v.to_string())
     };
     match r["format"].as_str() {
+        Some("mcap-directory") => {
+            let recordings = r["recordings"].as_array().cloned().unwrap_or_default();
+            out += &format!("{} ({} recordings)\n", s(&r["path"]), recordings.len());
+            for rec in &recordings {
+                out += &render(rec);
+            }
+        }
         Some("mcap") => {
-            out += &format!("{} (MCAP)\n", s(&r["path"]));
+            match r["rosbag2_files"].as_array() {
+                Some(files) => {
+                    let names: Vec<String> = files.iter().map(s).collect();
+                    out += &format!("{} (rosbag2, MCAP: {})\n", s(&r["path"]), names.join(", "))
+                }
+                None => out += &format!("{} (MCAP)\n", s(&r["path"])),
+            }
             for t in r["topics"].as_array().into_iter().flatten() {
                 out += &format!(
                     "  {:<32} {:<34} {:>6} messages {:>8.2} Hz  {}{}\n",

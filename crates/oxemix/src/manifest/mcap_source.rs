@@ -43,16 +43,26 @@ pub const GAP_FRAMES: f64 = 3.0;
 /// so it is refused before it is laid out (lying stamps would otherwise size it).
 pub const FRAMES_PER_MESSAGE: u64 = GAP_FRAMES as u64 + 1;
 
-/// The `.mcap` files of a source directory, sorted.
+/// The recordings of a source directory, sorted by name: its `.mcap` files and its rosbag2
+/// directories (`metadata.yaml` with its `.mcap` files, `ros2 bag record`'s output), each one
+/// recording; a source that is itself a rosbag2 directory is that one recording.
 pub fn episode_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
+    if ingest::mcap::rosbag2::is_rosbag2(dir) {
+        return Ok(vec![dir.to_path_buf()]);
+    }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "mcap") || ingest::mcap::rosbag2::is_rosbag2(p)
+        })
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(format!("{}: no .mcap files", dir.display()));
+        return Err(format!(
+            "{}: no .mcap files or rosbag2 directories (metadata.yaml)",
+            dir.display()
+        ));
     }
     Ok(files)
 }
@@ -241,6 +251,17 @@ pub fn decoded_reads(path: &Path) -> u64 {
 }
 
 fn stamp_of(path: &Path) -> Result<FileStamp, String> {
+    if ingest::mcap::rosbag2::is_rosbag2(path) {
+        // A rosbag2 recording changes when one of its files does: their sizes and newest time.
+        let mut len = 0;
+        let mut newest = None;
+        for part in ingest::mcap::rosbag2::files(path).map_err(|e| e.to_string())? {
+            let (_, l, t) = stamp_of(&part)?;
+            len += l;
+            newest = newest.max(t);
+        }
+        return Ok((path.to_path_buf(), len, newest));
+    }
     let meta = store::ensure(path)
         .and_then(|()| std::fs::metadata(path))
         .map_err(|e| format!("{}: {e}", path.display()))?;

@@ -4,6 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod servers;
+
 /// Copies a directory tree.
 pub fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
