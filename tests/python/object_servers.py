@@ -1,6 +1,7 @@
 """Object-store servers for oxemix's remote-source tests, started by the tests themselves.
 
     python object_servers.py KIND --upload DIR=PREFIX [--upload ...] [--fault SPEC ...] --log FILE
+    python object_servers.py KIND --upload DIR=PREFIX --direct      (no proxy: benchmarks)
 
 KIND is one of:
   s3   moto's S3 server (moto.server.ThreadedMotoServer), bucket "oxemix"
@@ -16,6 +17,8 @@ FILE (one JSON line per request: method, path, status, bytes) and injects faults
   status:SUBSTR:CODE:K   the first K requests whose path contains SUBSTR get HTTP CODE
   reset:SUBSTR:N:K       the first K responses to such requests are cut after N body bytes
   corrupt:SUBSTR:K       the first K such responses have one body byte flipped (K=0: all)
+  slow:SUBSTR:RATE       every such response's body is sent at RATE bytes a second (a
+                         download a test can kill in the middle)
 It prints one JSON line, {"endpoint": "http://127.0.0.1:PORT"}, once everything is uploaded,
 and serves until stdin closes.
 """
@@ -30,6 +33,7 @@ import socket
 import socketserver
 import sys
 import threading
+import time
 import urllib.parse
 
 BUCKET = "oxemix"
@@ -221,6 +225,8 @@ class Faults:
             elif kind == "corrupt":
                 k = int(parts[2])
                 self.rules.append({"kind": kind, "sub": parts[1], "left": k if k > 0 else -1})
+            elif kind == "slow":
+                self.rules.append({"kind": kind, "sub": parts[1], "rate": int(parts[2]), "left": -1})
             else:
                 raise SystemExit(f"unknown fault {s}")
 
@@ -287,10 +293,28 @@ def start_proxy(upstream_port, faults, log_path):
             sent = data
             if fault == "reset":
                 sent = data[: reset["after"]]
-            if self.command != "HEAD":
+            slow = faults.take("slow", self.path) if self.command == "GET" else None
+            written = 0
+            if self.command != "HEAD" and slow:
+                # Sent a piece at a time: a client that stops reading and hangs up is seen
+                # (the bytes logged are those it was sent before).
+                step = 4096
+                try:
+                    for i in range(0, len(sent), step):
+                        self.wfile.write(sent[i:i + step])
+                        self.wfile.flush()
+                        written += len(sent[i:i + step])
+                        time.sleep(step / slow["rate"])
+                except OSError:
+                    fault = "client-closed"
+                    self.close_connection = True
+            elif self.command != "HEAD":
                 self.wfile.write(sent)
+                written = len(sent)
             log({"method": self.command, "path": self.path, "status": resp.status,
-                 "bytes": len(sent) if self.command != "HEAD" else 0, "fault": fault})
+                 "bytes": written, "fault": fault})
+            if fault == "client-closed":
+                return
             if fault == "reset":
                 self.wfile.flush()
                 self.connection.shutdown(socket.SHUT_RDWR)
@@ -312,8 +336,12 @@ def main():
     ap.add_argument("kind", choices=["s3", "gcs", "hf", "http"])
     ap.add_argument("--upload", action="append", default=[])
     ap.add_argument("--fault", action="append", default=[])
-    ap.add_argument("--log", required=True)
+    ap.add_argument("--log")
+    ap.add_argument("--direct", action="store_true",
+                    help="no proxy: the server's own endpoint (benchmarks; nothing logged)")
     args = ap.parse_args()
+    if not args.direct and not args.log:
+        ap.error("--log is needed unless --direct")
     files = files_of(args.upload)
     if args.kind == "s3":
         port = start_s3(files)
@@ -321,8 +349,9 @@ def main():
         port = start_gcs(files)
     else:
         port = start_hf_or_http(files, args.kind)
-    proxy = start_proxy(port, Faults(args.fault), args.log)
-    print(json.dumps({"endpoint": f"http://127.0.0.1:{proxy}"}), flush=True)
+    if not args.direct:
+        port = start_proxy(port, Faults(args.fault), args.log)
+    print(json.dumps({"endpoint": f"http://127.0.0.1:{port}"}), flush=True)
     sys.stdin.read()
 
 

@@ -104,6 +104,20 @@ pub fn validate(root: &Path) -> Report {
     };
     report.episodes = info.total_episodes;
     report.frames = info.total_frames;
+    // A v2.x dataset is a dataset of the previous layout, not a broken v3.0 one: one problem
+    // that says so, not one per file the v3.0 rules look for.
+    if info.codebase_version.starts_with("v2.") {
+        c.fail(
+            &info_path,
+            format!(
+                "codebase_version is '{}': this is a LeRobot v2 dataset, which lerobot 0.6 does not load; convert it to v3.0 with `oxemix convert {} --out OUT`",
+                info.codebase_version,
+                root.display()
+            ),
+        );
+        report.problems = c.problems;
+        return report;
+    }
     let features = check_info(&mut c, &info, &info_path);
     check_tasks(&mut c, &info);
     let episodes = check_episodes(&mut c, &info, &features);

@@ -24,8 +24,52 @@ struct Cli {
     /// objects go first.
     #[arg(long, global = true, default_value = "200G", value_parser = cli::parse_size, value_name = "SIZE")]
     cache_size: u64,
+    /// More log on stderr: -v says what each stage does, -vv each file read and fetched, -vvv
+    /// everything (the HTTP and object-store libraries too). RUST_LOG, when set, decides instead
+    /// (e.g. RUST_LOG=store=debug).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Only errors on stderr: no warnings, and no progress unless --progress asks for it.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
 }
 
+/// The log on stderr (`tracing`): RUST_LOG when it is set, else our crates at the level -v/-q
+/// ask for and the libraries beneath them at warnings (errors with -q) until -vvv.
+fn init_logging(verbose: u8, quiet: bool) {
+    use tracing_subscriber::EnvFilter;
+    let filter = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.trim().is_empty() => EnvFilter::new(v),
+        _ => {
+            let level = match (quiet, verbose) {
+                (true, _) => "error",
+                (_, 0) => "warn",
+                (_, 1) => "info",
+                (_, 2) => "debug",
+                _ => "trace",
+            };
+            let others = match (quiet, verbose) {
+                (true, _) => "error",
+                (_, 0..=2) => "warn",
+                _ => "debug",
+            };
+            let ours = [
+                "oxemix", "store", "ingest", "lerobot", "video", "latents", "train",
+            ];
+            let directives: Vec<String> = std::iter::once(others.to_string())
+                .chain(ours.iter().map(|c| format!("{c}={level}")))
+                .collect();
+            EnvFilter::new(directives.join(","))
+        }
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+// Parsed once per process: the size of its largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Check LeRobot v3.0 datasets against every rule lerobot's loader relies on.
@@ -34,13 +78,15 @@ enum Command {
     /// new LeRobot v3.0 dataset.
     Convert(cli::convert::ConvertArgs),
     /// Show what a source holds: a TFDS/RLDS directory's feature tree, splits, shards and first
-    /// episode, or a LeRobot dataset's features.
+    /// episode; a LeRobot dataset's features; an MCAP recording's (a .mcap file or a rosbag2
+    /// directory) topics, or a directory of recordings.
     Inspect(cli::inspect::InspectArgs),
     /// Build a corpus from a mixture manifest: every source read, mapped into the 14-D action
     /// space and written as one LeRobot v3.0 dataset per source, plus the corpus manifest
     /// oxemix.json with the sampling probabilities and corpus-wide statistics.
     Build(cli::build::BuildArgs),
-    /// Join the corpora of the shards of one build into one corpus, without re-encoding video.
+    /// Join the corpora of the shards of one build into one corpus, without re-encoding video,
+    /// with the encoding and file settings the shards were built with.
     Merge(cli::merge::MergeArgs),
     /// Copy a mixture's remote sources (--data-root gs://, s3://, hf://) to a local data root,
     /// in parallel, verified, resumable.
@@ -61,14 +107,69 @@ enum Command {
     Report(cli::report::ReportArgs),
     /// Benchmarks.
     Bench(cli::bench::BenchArgs),
+    /// Print the shell completion script for SHELL to stdout (for bash:
+    /// `oxemix completions bash > ~/.local/share/bash-completion/completions/oxemix`).
+    Completions {
+        /// The shell the script is for.
+        shell: clap_complete::Shell,
+    },
+    /// Write the man pages, oxemix.1 and one per subcommand (oxemix-build.1, ...), into DIR
+    /// (read one with `man -l DIR/oxemix.1`).
+    Man {
+        /// The directory to write them into (created if missing).
+        dir: std::path::PathBuf,
+    },
+}
+
+/// The shell completion script and the man pages come from the argument definitions themselves.
+fn generated(command: &Command) -> Option<anyhow::Result<ExitCode>> {
+    use clap::CommandFactory;
+    match command {
+        Command::Completions { shell } => {
+            let mut cmd = Cli::command();
+            clap_complete::generate(*shell, &mut cmd, "oxemix", &mut std::io::stdout());
+            Some(Ok(ExitCode::SUCCESS))
+        }
+        Command::Man { dir } => Some((|| {
+            std::fs::create_dir_all(dir)?;
+            clap_mangen::generate_to(Cli::command(), dir)?;
+            println!("man pages written to {}", dir.display());
+            Ok(ExitCode::SUCCESS)
+        })()),
+        _ => None,
+    }
 }
 
 fn main() -> ExitCode {
     // Before any thread: the codecs' environment is set once, here, and never again.
     video::init_process();
+    // A closed pipe (`oxemix inspect DIR --json | head -1`) ends oxemix quietly, as it ends other
+    // Unix tools, rather than as a panic in `println!`. Sockets are not affected: the standard
+    // library sends on them with MSG_NOSIGNAL.
+    // SAFETY: restoring a signal's default disposition, before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
+    cli::set_quiet(cli.quiet);
+    tracing::debug!("oxemix {}", env!("CARGO_PKG_VERSION"));
     store::configure(cli.cache_dir.clone(), Some(cli.cache_size));
-    let result = match cli.command {
+    let result = match generated(&cli.command) {
+        Some(r) => r,
+        None => run(cli.command),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Validate(args) => cli::validate::run(args),
         Command::Convert(args) => cli::convert::run(args),
         Command::Inspect(args) => cli::inspect::run(args),
@@ -80,12 +181,42 @@ fn main() -> ExitCode {
         Command::Train(args) => cli::train::run(args),
         Command::Report(args) => cli::report::run(args),
         Command::Bench(args) => cli::bench::run(args),
-    };
-    match result {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(2)
+        Command::Completions { .. } | Command::Man { .. } => unreachable!("handled by generated"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every argument of every subcommand says what it is for in `--help`, the man pages and
+    /// the completions.
+    #[test]
+    fn every_argument_has_help() {
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            for a in cmd.get_arguments() {
+                let id = a.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                if a.get_help().is_none() && a.get_long_help().is_none() {
+                    missing.push(format!("{path} {id}"));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                if sub.get_name() == "help" {
+                    continue;
+                }
+                walk(sub, &format!("{path} {}", sub.get_name()), missing);
+            }
         }
+        let mut missing = Vec::new();
+        walk(&Cli::command(), "oxemix", &mut missing);
+        assert!(
+            missing.is_empty(),
+            "arguments without help:\n{}",
+            missing.join("\n")
+        );
     }
 }

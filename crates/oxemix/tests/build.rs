@@ -283,6 +283,74 @@ fn shards_merged_equal_a_one_machine_build_whatever_the_thread_count() {
     );
 }
 
+/// merge writes each dataset with the settings its shards were built with (not defaults of its
+/// own), so shards built with `--crf 40` and small video files merge into the one-machine build
+/// with the same flags; shards built with different settings are refused, naming both files.
+#[test]
+fn merge_keeps_the_shards_encoding_and_refuses_shards_that_disagree() {
+    let dir = tempfile::tempdir().unwrap();
+    let flags = ["--crf", "40", "--video-file-size-mb", "0.05", "--jobs", "2"];
+    let one = dir.path().join("one");
+    build(&one, &flags);
+    let shards: Vec<PathBuf> = (0..2)
+        .map(|i| dir.path().join(format!("shard{i}")))
+        .collect();
+    for (i, s) in shards.iter().enumerate() {
+        let shard = format!("{i}/2");
+        let mut args = vec!["--shard", shard.as_str()];
+        args.extend_from_slice(&flags);
+        build(s, &args);
+    }
+    let merged = dir.path().join("merged");
+    ok(oxemix(&[
+        "merge",
+        shards[0].to_str().unwrap(),
+        shards[1].to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]));
+    assert_same_tree(&one, &merged);
+    let info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(merged.join("bridge_orig/meta/info.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(info["video_files_size_in_mb"], 0.05);
+    let camera = info["features"]
+        .as_object()
+        .unwrap()
+        .values()
+        .find(|f| f["dtype"] == "video")
+        .unwrap();
+    assert_eq!(camera["info"]["video.crf"], 40);
+
+    // A second shard 1 built with the default crf does not merge with shard 0.
+    let other = dir.path().join("shard1-crf30");
+    build(
+        &other,
+        &[
+            "--shard",
+            "1/2",
+            "--video-file-size-mb",
+            "0.05",
+            "--jobs",
+            "2",
+        ],
+    );
+    let err = oxemix(&[
+        "merge",
+        shards[0].to_str().unwrap(),
+        other.to_str().unwrap(),
+        "--out",
+        dir.path().join("m").to_str().unwrap(),
+    ]);
+    assert!(!err.status.success());
+    let stderr = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        stderr.contains("other settings") && stderr.contains("video.crf 40 vs 30"),
+        "{stderr}"
+    );
+}
+
 fn count_parts(out: &Path) -> usize {
     let parts = out.join(".oxemix/parts");
     if !parts.exists() {

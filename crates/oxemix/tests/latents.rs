@@ -39,7 +39,7 @@ fn options(corpus: &Path, pool: Pool) -> LatentsOptions {
         device: Device::Cpu,
         pipeline: Pipeline::Robot,
         shard_rows: 16,
-        progress: false,
+        progress: oxemix::corpus::progress::Progress::Off,
     }
 }
 
@@ -70,6 +70,16 @@ fn latents_are_the_encoders_output_and_futures_point_offset_frames_ahead() {
         serde_json::from_str(&std::fs::read_to_string(lat.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["offset"], 2);
     assert_eq!(meta["tokens_per_frame"], 4);
+    // The weights by file name and hash: no directory of the machine that made them.
+    assert_eq!(meta["weights"], "model.safetensors");
+    let hash = meta["weights_hash"].as_str().unwrap();
+    assert!(
+        hash.len() >= 64
+            && hash[hash.len() - 64..]
+                .bytes()
+                .all(|b| b.is_ascii_hexdigit()),
+        "{hash}"
+    );
     let shards: Vec<Tensor> = (0..4)
         .map(|i| lat.join(format!("shard-{i:05}.safetensors")))
         .take_while(|p| p.is_file())

@@ -117,6 +117,54 @@ fn a_shard_fetches_its_own_tfrecords_and_a_filtered_episode_no_video() {
         .collect();
     assert_eq!(bridge.len(), 1, "{bridge:?}");
     assert!(bridge[0].ends_with("00000-of-00003"), "{bridge:?}");
+    // Shard 0 of 4 is episode 0 alone, the first of file 00000's two: the file is streamed and
+    // read no further than that episode (sent slowly, so the bytes the server sent before the
+    // client hung up are what it read, give or take a few chunks), and not cached.
+    let first = "bridge_like-train.tfrecord-00000-of-00003";
+    let size = std::fs::metadata(fx.join("rlds/bridge_like").join(first))
+        .unwrap()
+        .len();
+    let server = Server::start(
+        &py,
+        "s3",
+        &[(&fx, "tests/fixtures")],
+        &[&format!("slow:{first}:8192")],
+        tmp.path(),
+    );
+    let (root, env) = server.root();
+    let cache = tmp.path().join("c-partial");
+    common::ok(build(
+        &mixture,
+        root,
+        &tmp.path().join("shard0of4"),
+        &cache,
+        &env,
+        &["--shard", "0/4"],
+    ));
+    // The server logs a request once it has stopped sending: after the client hung up.
+    let sent = || -> Vec<u64> {
+        server
+            .requests()
+            .into_iter()
+            .filter(|(m, p, _, _)| m == "GET" && p.contains(first))
+            .map(|(_, _, _, bytes)| bytes)
+            .collect()
+    };
+    wait_for("the server to log the streamed file", || !sent().is_empty());
+    let got = sent();
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert!(
+        got[0] < size * 9 / 10,
+        "{} of {size} bytes sent for one of two episodes",
+        got[0]
+    );
+    for e in std::fs::read_dir(cache.join("ids")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "json") {
+            let record = std::fs::read_to_string(&p).unwrap();
+            assert!(!record.contains(first), "a part read is cached: {record}");
+        }
+    }
     // RoboCOIN-like episode 2 is 8 frames long: `min_length = 9` leaves it out on its data
     // alone, and none of its camera files is downloaded.
     let server = Server::start(&py, "s3", &[(&fx, "tests/fixtures")], &[], tmp.path());
@@ -510,4 +558,263 @@ fn fetch_stages_the_sources_verified_resumes_and_builds_the_same_corpus() {
         &[],
     ));
     assert_eq!(output_tree(&a), output_tree(&b));
+}
+
+/// Waits (up to two minutes) until `done` holds, polling.
+fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
+    let start = std::time::Instant::now();
+    while !done() {
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(120),
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// The files directly in `dir`.
+fn files_in(dir: &Path) -> Vec<PathBuf> {
+    std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .filter(|e| e.metadata().is_ok_and(|m| m.is_file()))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Sets a file's modification time an hour back: a killed process's partial download, long idle.
+fn age(path: &Path) {
+    let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(path)
+        .unwrap()
+        .set_modified(hour_ago)
+        .unwrap();
+}
+
+/// A fetch and a build killed (SIGKILL) in the middle of a download leave nothing that looks
+/// whole: every staged file and every cached object is complete and verified, the partial
+/// download lies in a temporary directory nothing reads (cleared once it is stale), and the next
+/// run downloads only what was not yet there, its corpus the one built from the repository.
+#[test]
+fn a_killed_fetch_or_build_resumes_without_downloading_again() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let fx = fixtures();
+    // TFRecords (60 KiB each) come at 48 KiB/s, so a kill lands in the middle of one.
+    let server = Server::start(
+        &py,
+        "s3",
+        &[(&fx, "tests/fixtures")],
+        &["slow:.tfrecord:49152"],
+        tmp.path(),
+    );
+    let (root, env) = server.root();
+    let mixture = sample_mixture(tmp.path(), "");
+
+    // fetch: killed once a TFRecord is in place and the next one is on its way.
+    let staged = tmp.path().join("staged");
+    let partial_dir = staged.join(".oxemix-fetch");
+    let fetch_cache = tmp.path().join("fetch-cache");
+    let args = [
+        "fetch",
+        "--manifest",
+        mixture.to_str().unwrap(),
+        "--data-root",
+        root,
+        "--out",
+        staged.to_str().unwrap(),
+        "--cache-dir",
+        fetch_cache.to_str().unwrap(),
+        "--jobs",
+        "1",
+        "--json",
+    ];
+    let mut child = common::servers::command(&args, &env)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let tfrecords = |dir: &Path| {
+        if !dir.is_dir() {
+            return 0;
+        }
+        common::files(dir)
+            .into_iter()
+            .filter(|f| f.to_string_lossy().contains(".tfrecord") && !f.starts_with(&partial_dir))
+            .count()
+    };
+    wait_for("a staged TFRecord and a partial one", || {
+        tfrecords(&staged) >= 1 && !files_in(&partial_dir).is_empty()
+    });
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // At most the download the kill cut short (none if it fell between two files).
+    let partial = files_in(&partial_dir);
+    assert!(partial.len() <= 1, "{partial:?}");
+    let mut present = 0;
+    for (rel, bytes) in output_tree(&staged) {
+        let original = fx.join(rel.strip_prefix("tests/fixtures/").unwrap());
+        assert_eq!(
+            bytes,
+            std::fs::read(&original).unwrap(),
+            "{rel} is not whole"
+        );
+        present += bytes.len() as u64;
+    }
+    assert!(present > 0);
+    let out = common::ok(oxemix(&args, &env));
+    let second: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(
+        second["downloaded_bytes"].as_u64().unwrap(),
+        second["bytes"].as_u64().unwrap() - present,
+        "{second}"
+    );
+    assert!(!partial_dir.exists());
+
+    // build: killed once a TFRecord is cached and another is on its way.
+    let cache = tmp.path().join("cache");
+    let out = tmp.path().join("from-s3");
+    let mut child =
+        common::servers::build_command(&mixture, root, &out, &cache, &env, &["--jobs", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+    let cached_urls = || -> Vec<String> {
+        std::fs::read_dir(cache.join("ids"))
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+                    .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+                    .filter_map(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                    .filter_map(|v| v["url"].as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    wait_for("a cached TFRecord and a partial one", || {
+        cached_urls().iter().any(|u| u.contains(".tfrecord"))
+            && !files_in(&cache.join("tmp")).is_empty()
+    });
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = cached_urls();
+    let requests_before = server.fetched().len();
+    // Every object is its bytes' SHA-256: nothing half-written is under objects/.
+    for f in files_in(&cache.join("objects")) {
+        use sha2::Digest;
+        let sha = sha2::Sha256::digest(std::fs::read(&f).unwrap());
+        let name = f.file_name().unwrap().to_str().unwrap().to_string();
+        let hex: String = sha.iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(name, hex, "{} is not whole", f.display());
+    }
+    let partial = files_in(&cache.join("tmp"));
+    assert!(partial.len() <= 1, "{partial:?}");
+    partial.iter().for_each(|p| age(p));
+    common::ok(build(
+        &mixture,
+        root,
+        &out,
+        &cache,
+        &env,
+        &["--jobs", "1", "--resume"],
+    ));
+    assert!(
+        partial.iter().all(|p| !p.exists()),
+        "the stale partial download is cleared"
+    );
+    let again: Vec<String> = server.fetched()[requests_before..].to_vec();
+    for url in &before {
+        let key = url.strip_prefix("s3://oxemix").unwrap();
+        assert!(
+            !again.iter().any(|p| p.ends_with(key)),
+            "{url} was cached whole and downloaded again: {again:?}"
+        );
+    }
+    assert!(again.iter().any(|p| p.contains(".tfrecord")), "{again:?}");
+    let local = tmp.path().join("from-repo");
+    let repo = common::repo().canonicalize().unwrap();
+    common::ok(build(
+        &mixture,
+        repo.to_str().unwrap(),
+        &local,
+        &cache,
+        &[],
+        &["--jobs", "1"],
+    ));
+    assert_eq!(output_tree(&out), output_tree(&local));
+}
+
+/// A mixture pattern over a remote directory is matched against one delimited listing of it
+/// (the names directly below), never a listing of every object below: over a bucket like
+/// gs://gresearch/robotics that is one page instead of millions of keys.
+#[test]
+fn patterns_expand_over_one_delimited_listing_on_each_store() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let fx = fixtures();
+    let mixture = tmp.path().join("pattern.toml");
+    std::fs::write(
+        &mixture,
+        format!(
+            "[mixture]\nname = \"pattern\"\n\n[[dataset]]\nid = \"rlds\"\nmanifest = \"{}\"\n\
+             data = \"{{data_root}}/tests/fixtures/rlds/*_like\"\n\
+             exclude = [\"austin_*\", \"droid_*\", \"fractal_*\", \"taco_*\"]\n",
+            common::repo()
+                .join("manifests/bridge_orig.toml")
+                .canonicalize()
+                .unwrap()
+                .display()
+        ),
+    )
+    .unwrap();
+    for kind in ["s3", "gcs", "hf"] {
+        let server = Server::start(&py, kind, &[(&fx, "tests/fixtures")], &[], tmp.path());
+        let (root, env) = server.root();
+        let out = common::ok(oxemix(
+            &[
+                "build",
+                "--plan",
+                "--json",
+                "--manifest",
+                mixture.to_str().unwrap(),
+                "--data-root",
+                root,
+                "--cache-dir",
+                tmp.path().join(format!("cache-{kind}")).to_str().unwrap(),
+            ],
+            &env,
+        ));
+        let plan: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let names: Vec<&str> = plan["datasets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(names, ["bridge_like"], "{kind}");
+        // The listings of the pattern's parent (not those of the dataset it matched).
+        let parent: Vec<String> = server
+            .requests()
+            .into_iter()
+            .map(|(_, p, _, _)| p.replace("%2F", "/").replace("%2f", "/"))
+            .filter(|p| {
+                (p.contains("list-type") || p.contains("/o?") || p.contains("/api/"))
+                    && p.contains("rlds")
+                    && !p.contains("bridge_like")
+            })
+            .collect();
+        assert!(!parent.is_empty(), "{kind}: {:?}", server.requests());
+        for p in &parent {
+            let delimited = match kind {
+                "hf" => !p.contains("recursive=true"),
+                _ => p.contains("delimiter=/"),
+            };
+            assert!(delimited, "{kind}: {p} lists every object below");
+        }
+    }
 }

@@ -159,11 +159,13 @@ fn the_documented_slurm_array_job_builds_shards_from_s3_that_merge_into_a_one_ma
     let corpus = tmp.path().join("corpus");
     let cache = tmp.path().join("cache");
 
-    // The documented scripts, with this test's paths, three tasks and the node's size.
+    // The documented scripts, with this test's paths, four tasks and the node's size. Four
+    // shards split Bridge-like's three files of two episodes, so three tasks read a TFRecord
+    // file in part (streamed, as far as their range).
     let (array, merge) = documented_scripts();
     let bin = Path::new(env!("CARGO_BIN_EXE_oxemix"));
     let array = array
-        .replace("--array=0-31", "--array=0-2")
+        .replace("--array=0-31", "--array=0-3")
         .replace("--cpus-per-task=32", "--cpus-per-task=1")
         .replace("--mem=64G", "--mem=1G")
         .replace("manifests/oxemix.toml", mixture.to_str().unwrap())
@@ -235,7 +237,7 @@ fn the_documented_slurm_array_job_builds_shards_from_s3_that_merge_into_a_one_ma
             )
         })
         .collect();
-    for (id, tasks) in [(&array_id, 3), (&merge_id, 1)] {
+    for (id, tasks) in [(&array_id, 4), (&merge_id, 1)] {
         let mine: Vec<&str> = states
             .lines()
             .filter(|l| l.split(' ').next() == Some(id.as_str()))
@@ -249,7 +251,7 @@ fn the_documented_slurm_array_job_builds_shards_from_s3_that_merge_into_a_one_ma
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(shards.len(), 3, "{shards:?}\n{logs}");
+    assert_eq!(shards.len(), 4, "{shards:?}\n{logs}");
     // The merged corpus is the one-machine build of the same sources.
     let repo = common::repo().canonicalize().unwrap();
     let local = tmp.path().join("local");

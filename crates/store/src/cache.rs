@@ -14,7 +14,9 @@
 //! checksum), so a changed object is a new entry and never a stale hit. A download is written to
 //! `tmp/`, hashed as it streams, checked against the length the store lists and the checksum it
 //! publishes, synced, and only then renamed into `objects/`; a kill leaves a file in `tmp/` that
-//! nothing reads. Eviction removes the least recently used objects (by modification time, which
+//! nothing reads, removed by a later open once its process is gone and it has lain untouched
+//! for [`STALE_AFTER`] (the cache may be shared with other machines, whose processes this one
+//! cannot see: a download in progress is written to all the time). Eviction removes the least recently used objects (by modification time, which
 //! each use refreshes) until the cache is under its bound, never one this process is using; an
 //! object another process evicts under a running build is fetched again when next opened
 //! (files already open stay readable).
@@ -42,9 +44,52 @@ static FETCHED: AtomicU64 = AtomicU64::new(0);
 static PINNED: Mutex<Option<HashSet<String>>> = Mutex::new(None);
 static TMP_SEQ: AtomicU64 = AtomicU64::new(0);
 
+/// How long a download left in a temporary directory by a process that is gone lies untouched
+/// before it is removed.
+pub const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// Removes the downloads in `dir` (named `download.PID.SEQ`) that a killed process left: its
+/// process is not running here and the file has not been written for [`STALE_AFTER`].
+/// Returns how many were removed.
+pub fn clear_stale_downloads(dir: &Path) -> usize {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let now = SystemTime::now();
+    let mut removed = 0;
+    for e in rd.filter_map(|e| e.ok()) {
+        let name = e.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("download."))
+            .and_then(|n| n.split('.').next())
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists() {
+            continue;
+        }
+        let idle = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| now.duration_since(t).ok());
+        if idle.is_some_and(|d| d >= STALE_AFTER) && std::fs::remove_file(e.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 /// The bytes this process has downloaded so far.
 pub fn bytes_fetched() -> u64 {
     FETCHED.load(Ordering::Relaxed)
+}
+
+/// Counts bytes downloaded outside the cache (streamed reads).
+pub(crate) fn count_fetched(n: u64) {
+    FETCHED.fetch_add(n, Ordering::Relaxed);
 }
 
 fn pin(sha: &str) {
@@ -187,9 +232,7 @@ pub fn download_verified(
                 reason,
                 ..
             }) if attempt < DOWNLOAD_ATTEMPTS => {
-                eprintln!(
-                    "oxemix: {url}: {reason}; trying again ({attempt} of {DOWNLOAD_ATTEMPTS})"
-                );
+                tracing::warn!("{url}: {reason}; trying again ({attempt} of {DOWNLOAD_ATTEMPTS})");
                 std::thread::sleep(wait);
                 wait *= 2;
             }
@@ -279,6 +322,7 @@ impl Cache {
             let d = dir.join(sub);
             std::fs::create_dir_all(&d).map_err(|e| cache_err(&d, e))?;
         }
+        clear_stale_downloads(&dir.join("tmp"));
         Ok(Cache {
             dir: dir.to_path_buf(),
             limit,
@@ -296,6 +340,7 @@ impl Cache {
     pub fn fetch(&self, remote: &Remote, obj: &Object) -> Result<PathBuf, Error> {
         let id = self.id_path(remote, obj);
         if let Some(blob) = self.hit(&id, obj) {
+            tracing::trace!("{}: in the cache", remote.url_of(&obj.key));
             return Ok(blob);
         }
         // One download per object at a time, across processes: the others wait and reuse it.
@@ -306,7 +351,14 @@ impl Cache {
             return Ok(blob);
         }
         let url = remote.url_of(&obj.key);
+        let started = std::time::Instant::now();
         let (tmp, sha) = download_verified(remote, obj, &self.dir.join("tmp"))?;
+        tracing::debug!(
+            "{url}: {} bytes in {:.2} s, verified by {}",
+            obj.size,
+            started.elapsed().as_secs_f64(),
+            obj.checksum.as_ref().map_or("length", |c| c.name())
+        );
         let blob = self.dir.join("objects").join(&sha);
         if blob.is_file() {
             let _ = std::fs::remove_file(&tmp);

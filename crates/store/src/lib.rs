@@ -13,7 +13,7 @@ pub use cache::{bytes_fetched, Cache};
 pub use location::{is_remote, Location};
 pub use view::{
     configure, copy_to, describe, ensure, exists, list_dirs, listing, open_dir, open_dir_whole,
-    open_file, size,
+    open_file, open_partial, size,
 };
 
 /// A remote read that failed, naming the URL (or the cache file) and why.

@@ -317,6 +317,80 @@ impl Remote {
         Ok(out)
     }
 
+    /// The names of the "directories" directly below `prefix` (a key ending in `/`, or `""`),
+    /// sorted: one delimited listing (`/`), not every object below them, so a pattern over a
+    /// bucket of many datasets reads one page, not the datasets' millions of files.
+    pub fn list_dirs(&self, prefix: &str) -> Result<Vec<String>, Error> {
+        let url = self.url_of(prefix);
+        let mut full: Vec<String> = match &self.root.store {
+            Store::S3 { .. } => block_on(
+                self.store
+                    .list_with_delimiter(Some(&StorePath::from(prefix))),
+            )
+            .map_err(|e| store_err(&url, e))?
+            .common_prefixes
+            .into_iter()
+            .map(|p| p.to_string())
+            .collect(),
+            Store::Gcs { bucket } => block_on(async {
+                let token = self.gcs_token(&url).await?;
+                let mut out = Vec::new();
+                let mut page: Option<String> = None;
+                loop {
+                    let mut list = format!(
+                        "{}/storage/v1/b/{}/o?prefix={}&delimiter=%2F&fields=prefixes,nextPageToken",
+                        self.gcs_base,
+                        encode(bucket),
+                        encode(prefix)
+                    );
+                    if let Some(p) = &page {
+                        list.push_str(&format!("&pageToken={}", encode(p)));
+                    }
+                    let v = self.get_json(&list, token.as_deref()).await?;
+                    out.extend(
+                        v["prefixes"]
+                            .as_array()
+                            .into_iter()
+                            .flatten()
+                            .filter_map(|p| p.as_str().map(str::to_string)),
+                    );
+                    match v["nextPageToken"].as_str() {
+                        Some(p) if !p.is_empty() => page = Some(p.to_string()),
+                        _ => break Ok::<_, Error>(out),
+                    }
+                }
+            })?,
+            Store::Hf { repo, revision } => {
+                let list = format!(
+                    "{}/api/datasets/{repo}/tree/{}/{}?expand=false",
+                    self.hf_endpoint,
+                    encode(revision),
+                    prefix.trim_end_matches('/')
+                );
+                self.hf_tree(&list)?
+                    .into_iter()
+                    .filter(|item| item["type"] == "directory")
+                    .filter_map(|item| item["path"].as_str().map(str::to_string))
+                    .collect()
+            }
+            Store::Http { .. } => {
+                return Err(Error::Remote {
+                    url,
+                    reason: "plain HTTP cannot list a directory; name the datasets, or serve them from a store that lists (s3://, gs://, hf://)".into(),
+                    retryable: false,
+                })
+            }
+        };
+        for name in full.iter_mut() {
+            let rel = name.strip_prefix(prefix).unwrap_or(name);
+            *name = rel.trim_end_matches('/').to_string();
+        }
+        full.retain(|n| !n.is_empty() && !n.contains('/'));
+        full.sort();
+        full.dedup();
+        Ok(full)
+    }
+
     fn list_s3(&self, prefix: &str) -> Result<Vec<Object>, Error> {
         let url = self.url_of(prefix);
         let path = StorePath::from(prefix);
@@ -445,17 +519,12 @@ impl Remote {
         })
     }
 
-    fn list_hf(&self, repo: &str, revision: &str, prefix: &str) -> Result<Vec<Object>, Error> {
+    /// Every entry of a Hub tree listing that starts at `url`, following its pages (the Hub
+    /// pages long listings with a `Link: <...>; rel="next"` header).
+    fn hf_tree(&self, url: &str) -> Result<Vec<serde_json::Value>, Error> {
         block_on(async {
-            let mut url = format!(
-                "{}/api/datasets/{repo}/tree/{}/{}?recursive=true&expand=false",
-                self.hf_endpoint,
-                encode(revision),
-                prefix.trim_end_matches('/')
-            );
+            let mut url = url.to_string();
             let mut out = Vec::new();
-            // The Hub pages long listings with a `Link: <...>; rel="next"` header; the stand-in
-            // and small repositories answer in one page.
             loop {
                 let mut req = self.http.get(&url);
                 if let Some(t) = &self.hf_token {
@@ -496,31 +565,51 @@ impl Remote {
                         reason: format!("the tree listing is not JSON: {e}"),
                         retryable: false,
                     })?;
-                for item in v.as_array().into_iter().flatten() {
-                    if item["type"] != "file" {
-                        continue;
+                match v {
+                    serde_json::Value::Array(items) => out.extend(items),
+                    _ => {
+                        return Err(Error::Remote {
+                            url,
+                            reason: "the tree listing is not a JSON array".into(),
+                            retryable: false,
+                        })
                     }
-                    let key = item["path"].as_str().unwrap_or_default().to_string();
-                    let size = item["size"].as_u64().unwrap_or(0);
-                    let oid = item["oid"].as_str().map(str::to_string);
-                    let checksum = match item["lfs"]["oid"].as_str() {
-                        Some(sha) => unhex::<32>(sha).map(Checksum::Sha256),
-                        None => oid.as_deref().and_then(unhex::<20>).map(Checksum::GitSha1),
-                    };
-                    out.push(Object {
-                        key,
-                        size,
-                        tag: oid,
-                        checksum,
-                    });
                 }
                 match next {
                     Some(n) => url = n,
-                    None => break,
+                    None => break Ok(out),
                 }
             }
-            Ok(out)
         })
+    }
+
+    fn list_hf(&self, repo: &str, revision: &str, prefix: &str) -> Result<Vec<Object>, Error> {
+        let url = format!(
+            "{}/api/datasets/{repo}/tree/{}/{}?recursive=true&expand=false",
+            self.hf_endpoint,
+            encode(revision),
+            prefix.trim_end_matches('/')
+        );
+        Ok(self
+            .hf_tree(&url)?
+            .into_iter()
+            .filter(|item| item["type"] == "file")
+            .map(|item| {
+                let key = item["path"].as_str().unwrap_or_default().to_string();
+                let size = item["size"].as_u64().unwrap_or(0);
+                let oid = item["oid"].as_str().map(str::to_string);
+                let checksum = match item["lfs"]["oid"].as_str() {
+                    Some(sha) => unhex::<32>(sha).map(Checksum::Sha256),
+                    None => oid.as_deref().and_then(unhex::<20>).map(Checksum::GitSha1),
+                };
+                Object {
+                    key,
+                    size,
+                    tag: oid,
+                    checksum,
+                }
+            })
+            .collect())
     }
 
     /// An object's size and tag, asked of the store (the way to learn them over plain HTTP).
@@ -543,18 +632,33 @@ impl Remote {
         obj: &Object,
         sink: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
     ) -> Result<(), Error> {
+        self.download_from(obj, 0, sink)
+    }
+
+    /// Streams `obj` from byte `start` to its end into `sink` (a range request when `start` is
+    /// not 0), refusing a body longer or shorter than that. One attempt.
+    pub fn download_from(
+        &self,
+        obj: &Object,
+        start: u64,
+        sink: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
+    ) -> Result<(), Error> {
         let url = self.url_of(&obj.key);
         if let Store::Gcs { bucket } = &self.root.store {
-            return block_on(self.download_gcs(bucket, obj, &url, sink));
+            return block_on(self.download_gcs(bucket, obj, start, &url, sink));
         }
         block_on(async {
-            let got = self
-                .store
-                .get(&StorePath::from(obj.key.as_str()))
-                .await
-                .map_err(|e| store_err(&url, e))?;
+            let path = StorePath::from(obj.key.as_str());
+            let got = if start == 0 {
+                self.store.get(&path).await
+            } else {
+                let opts = object_store::GetOptions::default()
+                    .with_range(Some(object_store::GetRange::Offset(start)));
+                self.store.get_opts(&path, opts).await
+            }
+            .map_err(|e| store_err(&url, e))?;
             let mut stream = got.into_stream();
-            let mut n: u64 = 0;
+            let mut n: u64 = start;
             while let Some(chunk) = stream.next().await {
                 let chunk = chunk.map_err(|e| Error::Remote {
                     url: url.clone(),
@@ -608,6 +712,7 @@ impl Remote {
         &self,
         bucket: &str,
         obj: &Object,
+        start: u64,
         url: &str,
         sink: &mut dyn FnMut(&[u8]) -> std::io::Result<()>,
     ) -> Result<(), Error> {
@@ -626,6 +731,9 @@ impl Remote {
         if let Some(t) = self.gcs_token(url).await? {
             req = req.bearer_auth(t);
         }
+        if start > 0 {
+            req = req.header(reqwest::header::RANGE, format!("bytes={start}-"));
+        }
         let mut resp = req.send().await.map_err(|e| fail(e.to_string(), true))?;
         let status = resp.status();
         if !status.is_success() {
@@ -641,7 +749,7 @@ impl Remote {
                 ),
             });
         }
-        let mut n: u64 = 0;
+        let mut n: u64 = start;
         loop {
             let chunk = resp.chunk().await.map_err(|e| {
                 fail(

@@ -4,6 +4,7 @@
 //! open it ([`ensure`]). A file no reader opens is never downloaded.
 
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock, RwLock};
 
@@ -160,6 +161,11 @@ pub fn open_dir(url: &str) -> Result<PathBuf, Error> {
             });
         }
     }
+    tracing::info!(
+        "{url}: {} files listed, seen as {}",
+        objects.len(),
+        dir.display()
+    );
     let view = Arc::new(View {
         url,
         dir: dir.clone(),
@@ -341,6 +347,130 @@ pub fn ensure(path: &Path) -> std::io::Result<()> {
     view.fetch(&rel, &obj).map_err(std::io::Error::other)
 }
 
+/// A reader of the file at `path` for a caller that may stop before its end: a local file, or a
+/// remote one already in the cache, as it is; a remote one not in the cache streamed from its
+/// store, as far as the caller reads and no further, and not cached. What is streamed cannot be
+/// checked against a checksum of the whole object, so the caller checks the format's own
+/// framing (a TFRecord's CRCs). A transfer that breaks off is resumed where it stopped (a range
+/// request), up to [`crate::remote::DOWNLOAD_ATTEMPTS`] times; after that, or on a lasting
+/// fault, the read fails naming the URL.
+pub fn open_partial(path: &Path) -> std::io::Result<Box<dyn Read + Send>> {
+    let Some((view, rel)) = view_of(path) else {
+        return Ok(Box::new(std::fs::File::open(path)?));
+    };
+    let obj = view
+        .objects
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(&rel)
+        .cloned();
+    let obj = match obj {
+        Some(o) => o,
+        // Not listed (plain HTTP): the store is asked, as `ensure` does.
+        None => {
+            ensure(path)?;
+            return Ok(Box::new(std::fs::File::open(path)?));
+        }
+    };
+    // In the cache already (whole and verified): read from there.
+    if std::fs::metadata(path).is_ok_and(|m| m.is_file() && m.len() == obj.size) {
+        return Ok(Box::new(std::fs::File::open(path)?));
+    }
+    // Two chunks ahead: the stream stops soon after its reader does (TCP buffers the rest).
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<u8>, Error>>(2);
+    tracing::debug!("{}: streamed, as far as it is read", describe(path));
+    std::thread::Builder::new()
+        .name("oxemix-stream".into())
+        .spawn(move || stream_object(&view, &obj, &tx))?;
+    Ok(Box::new(Streamed {
+        rx,
+        chunk: Vec::new(),
+        at: 0,
+        done: false,
+    }))
+}
+
+/// Sends `obj`'s bytes down `tx` until its end, the reader hangs up, or the transfer fails for
+/// good (sent as the last message).
+fn stream_object(
+    view: &View,
+    obj: &Object,
+    tx: &std::sync::mpsc::SyncSender<Result<Vec<u8>, Error>>,
+) {
+    let url = view.remote.url_of(&obj.key);
+    let mut at: u64 = 0;
+    let mut wait = crate::remote::RETRY_BASE;
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        let result = view.remote.download_from(obj, at, &mut |chunk| {
+            tx.send(Ok(chunk.to_vec()))
+                .map_err(|_| std::io::Error::other("the reader stopped"))?;
+            at += chunk.len() as u64;
+            crate::cache::count_fetched(chunk.len() as u64);
+            Ok(())
+        });
+        match result {
+            Ok(()) => return,
+            // The reader hung up: it has read what it needs.
+            Err(Error::Cache { .. }) => return,
+            Err(Error::Remote {
+                retryable: true,
+                reason,
+                ..
+            }) if attempt < crate::remote::DOWNLOAD_ATTEMPTS => {
+                tracing::warn!(
+                    "{url}: {reason}; resuming at byte {at} ({attempt} of {})",
+                    crate::remote::DOWNLOAD_ATTEMPTS
+                );
+                std::thread::sleep(wait);
+                wait *= 2;
+            }
+            Err(e) => {
+                let _ = tx.send(Err(e));
+                return;
+            }
+        }
+    }
+}
+
+/// The reading end of [`stream_object`].
+struct Streamed {
+    rx: std::sync::mpsc::Receiver<Result<Vec<u8>, Error>>,
+    chunk: Vec<u8>,
+    at: usize,
+    done: bool,
+}
+
+impl Read for Streamed {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        while self.at == self.chunk.len() {
+            if self.done {
+                return Ok(0);
+            }
+            match self.rx.recv() {
+                Ok(Ok(chunk)) => {
+                    self.chunk = chunk;
+                    self.at = 0;
+                }
+                Ok(Err(e)) => {
+                    self.done = true;
+                    return Err(std::io::Error::other(e));
+                }
+                // The sender is gone: the object ended.
+                Err(_) => {
+                    self.done = true;
+                    return Ok(0);
+                }
+            }
+        }
+        let n = out.len().min(self.chunk.len() - self.at);
+        out[..n].copy_from_slice(&self.chunk[self.at..self.at + n]);
+        self.at += n;
+        Ok(n)
+    }
+}
+
 /// Whether `path` names a file: on disk, or listed in a remote view (fetched or not).
 pub fn exists(path: &Path) -> bool {
     if path.is_file() {
@@ -393,7 +523,7 @@ pub fn describe(path: &Path) -> String {
 }
 
 /// The names of the "directories" directly below `url` (key prefixes), sorted: what a mixture
-/// pattern matches against.
+/// pattern matches against. One delimited listing ([`Remote::list_dirs`]).
 pub fn list_dirs(url: &str) -> Result<Vec<String>, Error> {
     let loc = Location::parse(url)?;
     let remote = Remote::open(&loc)?;
@@ -402,17 +532,5 @@ pub fn list_dirs(url: &str) -> Result<Vec<String>, Error> {
     } else {
         format!("{}/", loc.key)
     };
-    let mut names: Vec<String> = remote
-        .list(&prefix)?
-        .into_iter()
-        .filter_map(|o| {
-            let rel = o.key.strip_prefix(&prefix)?;
-            let (dir, _) = rel.split_once('/')?;
-            Some(dir.to_string())
-        })
-        .collect();
-    names.dedup();
-    names.sort();
-    names.dedup();
-    Ok(names)
+    remote.list_dirs(&prefix)
 }

@@ -21,7 +21,7 @@ use std::time::Instant;
 use arrow_array::{ArrayRef, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use candle_core::{DType, Device, Tensor};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::ProgressBar;
 use latents::preprocess::{preprocess, Pipeline};
 use latents::{avg_pool_tokens, Config, Encoder};
 use lerobot::LeRobotDataset;
@@ -76,7 +76,8 @@ pub struct LatentsOptions {
     pub pipeline: Pipeline,
     /// Rows per safetensors shard.
     pub shard_rows: usize,
-    pub progress: bool,
+    /// Progress on stderr: a bar, lines, or nothing.
+    pub progress: crate::corpus::progress::Progress,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -121,7 +122,8 @@ fn settings(o: &LatentsOptions, weights_hash: &str) -> Value {
         "format": "oxemix-latents/1",
         "model": "V-JEPA 2 encoder",
         "config": o.config,
-        "weights": o.weights.display().to_string(),
+        // The file's name and its hash, not the user's directory layout.
+        "weights": o.weights.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         "weights_hash": weights_hash,
         "view": format!("observation.images.{}", o.view),
         "offset": o.offset,
@@ -434,18 +436,12 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
             .into_iter()
             .filter_map(|d| Some((d.name, d.root?, d.entry["episodes"].as_u64()?)))
             .collect();
-    let bar = ProgressBar::with_draw_target(
-        Some(datasets.iter().map(|d| d.2).sum()),
-        if o.progress {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        },
-    );
-    bar.set_style(
-        ProgressStyle::with_template("latents [{bar:30}] {pos}/{len} episodes {elapsed} ETA {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
+    let bar = crate::corpus::progress::Stage::new(
+        o.progress,
+        "latents",
+        "episodes",
+        datasets.iter().map(|d| d.2).sum(),
+        "latents [{bar:30}] {pos}/{len} episodes {elapsed} ETA {eta}",
     );
     let mut out = Vec::new();
     for (name, root, _) in &datasets {
@@ -460,7 +456,7 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
         )?);
     }
     lock.release()?;
-    bar.finish_and_clear();
+    drop(bar);
     let encoded: u64 = out.iter().map(|d| d.encoded).sum();
     let seconds = start.elapsed().as_secs_f64();
     Ok(LatentsSummary {

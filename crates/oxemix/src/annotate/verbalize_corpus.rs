@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use arrow_array::{ArrayRef, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::ProgressBar;
 use lerobot::arrow_values::extend_numeric;
 use lerobot::nested_parquet_files;
 use lerobot::Values;
@@ -327,7 +327,7 @@ fn verbalize_dataset(
 pub fn verbalize_corpus(
     corpus: &Path,
     opts: &Options,
-    progress: bool,
+    progress: crate::corpus::progress::Progress,
 ) -> Result<VerbalizeSummary, BuildError> {
     let start = Instant::now();
     if opts.int_levels != 1000 && opts.int_levels != 1001 {
@@ -360,20 +360,12 @@ pub fn verbalize_corpus(
                 .unwrap_or(0)
         })
         .sum();
-    let bar = ProgressBar::with_draw_target(
-        Some(total_files as u64),
-        if progress {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        },
-    );
-    bar.set_style(
-        ProgressStyle::with_template(
-            "verbalize [{bar:30}] {pos}/{len} data files {elapsed} ETA {eta}",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
+    let bar = crate::corpus::progress::Stage::new(
+        progress,
+        "verbalize",
+        "data files",
+        total_files as u64,
+        "verbalize [{bar:30}] {pos}/{len} data files {elapsed} ETA {eta}",
     );
     let work = corpus.join(WORK_DIR);
     // A run killed mid-swap is finished first: the statistics are read from the datasets.
@@ -395,7 +387,7 @@ pub fn verbalize_corpus(
             verbalize_dataset(corpus, name, root, &work.join(name), &norms, opts, &bar)
         })
         .collect::<Result<_, _>>()?;
-    bar.finish_and_clear();
+    drop(bar);
     lerobot::files::remove_dir_within(corpus, &work)?;
     let mut m = manifest.clone();
     m["verbalize"] =

@@ -22,17 +22,21 @@ pub(crate) struct BenchArgs {
 pub(crate) enum BenchCommand {
     /// Read every episode of a LeRobot dataset, every camera frame decoded (one thread).
     ReadLerobot {
+        /// The LeRobot dataset directory (v2.1 or v3.0).
         dir: PathBuf,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Read and CDR-decode every supported message of MCAP files.
     ReadMcap {
+        /// The MCAP files.
         #[arg(required = true)]
         files: Vec<PathBuf>,
         /// Read the files this many times over.
         #[arg(long, default_value_t = 1)]
         repeat: usize,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -42,13 +46,16 @@ pub(crate) enum BenchCommand {
         /// HuggingFace VJEPA2Model safetensors with its config.json beside it.
         #[arg(long)]
         weights: PathBuf,
+        /// Frames a batch.
         #[arg(long, default_value_t = 4)]
         batch: usize,
         /// Timed batches (after one warm-up batch).
         #[arg(long, default_value_t = 3)]
         iters: usize,
+        /// bf16, f16 or f32.
         #[arg(long, default_value = "f32")]
         dtype: String,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -65,6 +72,7 @@ pub(crate) enum BenchCommand {
         /// With --corpus: the directory (new or empty) the timed training run writes to.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// pi, lpi, wpi or lwpi.
         #[arg(long, default_value = "lwpi", value_parser = train::Paradigm::parse)]
         paradigm: train::Paradigm,
         /// The "action-only + current V-JEPA" control (pi or lpi reading the latents).
@@ -75,10 +83,13 @@ pub(crate) enum BenchCommand {
         /// Latent tokens and width a frame (64 x 1024: ViT-L with AvgPool-k4).
         #[arg(long, default_value_t = 64)]
         latent_tokens: usize,
+        /// The latent width (see --latent-tokens).
         #[arg(long, default_value_t = 1024)]
         latent_dim: usize,
+        /// Samples a step.
         #[arg(long, default_value_t = 8)]
         batch: usize,
+        /// Replicas of each sample (each with its own t and noise).
         #[arg(long, default_value_t = 4)]
         replicas: usize,
         /// Timed steps (after one warm-up step).
@@ -87,35 +98,43 @@ pub(crate) enum BenchCommand {
         /// Leave glibc's allocator settings alone (see train::tune_allocator).
         #[arg(long)]
         plain_allocator: bool,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Read and fully decode a TFDS/RLDS split (every feature, every image), shards in parallel.
     ReadRlds {
-        /// The TFDS dataset version directory.
+        /// The TFDS dataset version directory, or its URL (gs://, s3://, hf://, https://).
         dir: PathBuf,
+        /// The split to read.
         #[arg(long, default_value = "train")]
         split: String,
         /// Worker threads (default: all cores).
         #[arg(long)]
         jobs: Option<usize>,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Write N DROID-shaped episodes (three 180x320 cameras by default) and time the writer
     /// against the codec alone.
     Write {
+        /// Episodes written.
         #[arg(long, default_value_t = 8)]
         episodes: usize,
         /// Frames per episode.
         #[arg(long, default_value_t = 120)]
         frames: usize,
+        /// Cameras an episode.
         #[arg(long, default_value_t = 3)]
         cameras: usize,
+        /// Camera height in pixels.
         #[arg(long, default_value_t = 180)]
         height: u32,
+        /// Camera width in pixels.
         #[arg(long, default_value_t = 320)]
         width: u32,
+        /// Frames a second.
         #[arg(long, default_value_t = 15)]
         fps: u32,
         /// Working directory for the outputs.
@@ -126,6 +145,7 @@ pub(crate) enum BenchCommand {
         raw: Option<PathBuf>,
         #[command(flatten)]
         encoding: Encoding,
+        /// Print the figures as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -267,6 +287,8 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
         } => {
             let threads =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            // A URL is read through the cache: the download is part of the time.
+            let dir = super::local_source(&dir, false)?;
             let r = oxemix::bench::read_rlds_bench(&dir, &split, threads)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

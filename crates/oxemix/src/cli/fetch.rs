@@ -113,8 +113,10 @@ pub(crate) fn run(args: FetchArgs) -> anyhow::Result<ExitCode> {
             files.push((url.clone(), d.source.clone(), rel, size));
         }
     }
+    // Downloads in progress; a killed fetch's partial files stay here, never at their place.
     let tmp = args.out.join(".oxemix-fetch");
     std::fs::create_dir_all(&tmp)?;
+    store::cache::clear_stale_downloads(&tmp);
     let progress = Progress {
         start: Instant::now(),
         last: Mutex::new(Instant::now()),

@@ -6,13 +6,16 @@ use std::process::ExitCode;
 use clap::Args;
 
 /// Show what a source holds: a TFDS/RLDS directory's feature tree, splits, shards and first
-/// episode, or a LeRobot dataset's features.
+/// episode; a LeRobot dataset's features; an MCAP recording's (a .mcap file or a rosbag2
+/// directory) topics, or a directory of recordings.
 #[derive(Args)]
 pub(crate) struct InspectArgs {
     /// A TFDS dataset version directory (with features.json), a LeRobot dataset directory, an
-    /// MCAP recording or a directory of them; or its URL (gs://, s3://, hf://datasets/...,
-    /// https://), of which only the metadata and what is shown are fetched.
+    /// MCAP recording (.mcap, or a rosbag2 directory with metadata.yaml) or a directory of them;
+    /// or its URL (gs://, s3://, hf://datasets/..., https://), of which only the metadata and
+    /// what is shown are fetched.
     path: PathBuf,
+    /// Print the report as JSON.
     #[arg(long)]
     json: bool,
 }

@@ -11,6 +11,7 @@ use clap::Args;
 /// beside each dataset of a corpus (<dataset>/latents/: safetensors shards + index.parquet).
 #[derive(Args)]
 pub(crate) struct LatentsArgs {
+    /// The corpus directory (with oxemix.json), built and verbalized or not.
     #[arg(long)]
     corpus: PathBuf,
     /// HuggingFace VJEPA2Model safetensors (e.g. facebook/vjepa2-vitl-fpc64-256's
@@ -20,11 +21,13 @@ pub(crate) struct LatentsArgs {
     /// vitl, vith, vitg or vitg-384 (default: config.json beside the weights, else vitl).
     #[arg(long)]
     model: Option<String>,
+    /// The future frame each latent is paired with: this many frames ahead (VLAFlow: 8).
     #[arg(long, default_value_t = 8)]
     offset: usize,
     /// The camera role (primary, secondary, wrist, ...).
     #[arg(long, default_value = "primary")]
     view: String,
+    /// Encode every N-th frame of each episode.
     #[arg(long, default_value_t = 1)]
     stride: usize,
     /// none, avg4 (every 4 adjacent tokens averaged: 256 -> 64) or avg16.
@@ -33,6 +36,7 @@ pub(crate) struct LatentsArgs {
     /// bf16, f16 or f32 (compute and storage).
     #[arg(long, default_value = "bf16")]
     dtype: String,
+    /// Frames encoded at once.
     #[arg(long, default_value_t = 32)]
     batch: usize,
     /// cpu or cuda:N (cuda needs a build with --features cuda).
@@ -46,6 +50,9 @@ pub(crate) struct LatentsArgs {
     /// Rows per safetensors shard.
     #[arg(long, default_value_t = 4096)]
     shard_rows: usize,
+    #[command(flatten)]
+    progress: super::ProgressArgs,
+    /// Print the summary as JSON (and no progress unless --progress asks for it).
     #[arg(long)]
     json: bool,
 }
@@ -64,8 +71,10 @@ pub(crate) fn run(args: LatentsArgs) -> anyhow::Result<ExitCode> {
         device,
         preprocess,
         shard_rows,
+        progress,
         json,
     } = args;
+    let progress = progress.resolve(json)?;
     let config = match model {
         Some(m) => latents::Config::preset(&m)
             .with_context(|| format!("unknown --model '{m}' (vitl, vith, vitg, vitg-384)"))?,
@@ -98,7 +107,7 @@ pub(crate) fn run(args: LatentsArgs) -> anyhow::Result<ExitCode> {
             p => anyhow::bail!("--preprocess '{p}': use robot, eval or hf"),
         },
         shard_rows,
-        progress: !json,
+        progress,
     };
     let s = oxemix::annotate::latents::latents_corpus(&opts)?;
     if json {

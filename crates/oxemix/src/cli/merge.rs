@@ -5,20 +5,25 @@ use std::process::ExitCode;
 
 use clap::Args;
 
-use super::{pool, print_datasets, Encoding};
+use super::{pool, print_datasets};
 
-/// Join the corpora of the shards of one build into one corpus, without re-encoding video.
+/// Join the corpora of the shards of one build into one corpus, without re-encoding video. Each
+/// dataset is written with the settings its shards were built with (codec, crf, GOP, file
+/// sizes), which must agree.
 #[derive(Args)]
 pub(crate) struct MergeArgs {
     /// The shard corpora (any order; every shard exactly once).
     #[arg(required = true)]
     corpora: Vec<PathBuf>,
+    /// The merged corpus directory (new or empty).
     #[arg(long)]
     out: PathBuf,
+    /// Datasets merged at once (default: all cores). The output does not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
     #[command(flatten)]
-    encoding: Encoding,
+    progress: super::ProgressArgs,
+    /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
 }
@@ -28,11 +33,11 @@ pub(crate) fn run(args: MergeArgs) -> anyhow::Result<ExitCode> {
         corpora,
         out,
         jobs,
-        encoding,
+        progress,
         json,
     } = args;
-    let summary = pool(jobs)?
-        .install(|| oxemix::corpus::merge::merge(&corpora, &out, &encoding.options()))?;
+    let progress = progress.resolve(json)?;
+    let summary = pool(jobs)?.install(|| oxemix::corpus::merge::merge(&corpora, &out, progress))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -23,11 +23,13 @@ pub(crate) struct Encoding {
     /// Camera codec: av1 (libsvtav1) or h264 (libx264).
     #[arg(long, default_value = "av1")]
     codec: Codec,
+    /// Constant rate factor (lower: better quality, larger files).
     #[arg(long, default_value_t = 30)]
     crf: u32,
     /// SVT-AV1 preset.
     #[arg(long, default_value_t = 12)]
     preset: u32,
+    /// Keyframe interval in frames (lerobot: 2).
     #[arg(long, default_value_t = 2)]
     gop: u32,
     /// Roll data parquet files over at this size.
@@ -139,15 +141,57 @@ pub(crate) fn print_datasets(datasets: &[oxemix::corpus::DatasetSummary]) {
     }
 }
 
+static QUIET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// `-q`: no progress unless a command's `--progress` asks for it.
+pub(crate) fn set_quiet(quiet: bool) {
+    QUIET.store(quiet, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// What `--progress auto` means: bars on a terminal, lines when stderr is not one, nothing with
-/// `--json` (whose stdout is the summary).
+/// `--json` (whose stdout is the summary) or `-q`.
 pub(crate) fn progress_mode(arg: &str, json: bool) -> &str {
     use std::io::IsTerminal;
     match arg {
-        "auto" if json => "off",
+        "auto" if json || QUIET.load(std::sync::atomic::Ordering::Relaxed) => "off",
         "auto" if std::io::stderr().is_terminal() => "bar",
         "auto" => "plain",
         other => other,
+    }
+}
+
+/// `--progress` and `--progress-interval` of the commands that run long.
+#[derive(Args, Clone)]
+pub(crate) struct ProgressArgs {
+    /// Progress on stderr: bar, plain (a line every --progress-interval seconds, for logs),
+    /// json (the same as JSON lines), off, or auto (a bar on a terminal, else plain; off with
+    /// --json).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "bar", "plain", "json", "off"])]
+    progress: String,
+    /// Seconds between progress lines (--progress plain or json).
+    #[arg(long, default_value_t = 30.0)]
+    progress_interval: f64,
+}
+
+impl ProgressArgs {
+    /// What the flags ask for, `json` being whether stdout carries a JSON summary.
+    pub(crate) fn resolve(&self, json: bool) -> anyhow::Result<oxemix::corpus::progress::Progress> {
+        use oxemix::corpus::progress::{Progress, ProgressLines};
+        if !(self.progress_interval.is_finite() && self.progress_interval > 0.0) {
+            anyhow::bail!("--progress-interval is a number of seconds > 0");
+        }
+        let lines = |json| {
+            Progress::Lines(ProgressLines {
+                every: std::time::Duration::from_secs_f64(self.progress_interval),
+                json,
+            })
+        };
+        Ok(match progress_mode(&self.progress, json) {
+            "bar" => Progress::Bar,
+            "plain" => lines(false),
+            "json" => lines(true),
+            _ => Progress::Off,
+        })
     }
 }
 

@@ -15,6 +15,7 @@ pub(crate) struct ReportArgs {
     /// Where to write the chart (default: CORPUS/report.svg).
     #[arg(long)]
     svg: Option<PathBuf>,
+    /// Print the report as JSON.
     #[arg(long)]
     json: bool,
 }

@@ -6,7 +6,6 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use train::data::{Corpus, CorpusOptions, Language, NormMode, Source};
 use train::model::{ModelConfig, Paradigm, Weights};
 use train::optim::OptimConfig;
@@ -28,11 +27,13 @@ pub fn parse_device(d: &str) -> anyhow::Result<candle_core::Device> {
 /// The model's size (shared by `oxemix train` and `oxemix bench train`).
 #[derive(Args, Clone, Debug)]
 pub struct ModelSize {
-    /// Token width, attention heads, DiT blocks, context blocks, MLP ratio.
+    /// Token width of the action expert.
     #[arg(long, default_value_t = 256)]
     pub dim: usize,
+    /// Attention heads.
     #[arg(long, default_value_t = 8)]
     pub heads: usize,
+    /// DiT blocks of the action expert.
     #[arg(long, default_value_t = 6)]
     pub depth: usize,
     /// Width of the context encoder's tokens (its attention runs at --dim, the keys and values
@@ -43,12 +44,14 @@ pub struct ModelSize {
     /// --depth; more serve the language head alone).
     #[arg(long)]
     pub context_depth: Option<usize>,
+    /// Hidden width of each MLP, as a multiple of its input width.
     #[arg(long, default_value_t = 4)]
     pub mlp_ratio: usize,
     /// The current frame's side in pixels (the primary camera, scaled to a square) and the patch
     /// side of the image encoder.
     #[arg(long, default_value_t = 64)]
     pub image_size: usize,
+    /// The image encoder's patch side in pixels.
     #[arg(long, default_value_t = 8)]
     pub patch: usize,
     /// Task bytes read (longer tasks are cut).
@@ -125,18 +128,22 @@ pub struct TrainArgs {
     /// weights' presets.
     #[arg(long, default_value = "pretrain", value_parser = Stage::parse)]
     stage: Stage,
-    /// Loss weights, each replacing the --stage preset's.
+    /// The action loss weight, replacing the --stage preset's.
     #[arg(long)]
     lambda_act: Option<f64>,
+    /// The latent-prediction loss weight (wpi, lwpi), replacing the --stage preset's.
     #[arg(long)]
     lambda_lat: Option<f64>,
+    /// The language loss weight (lpi, lwpi), replacing the --stage preset's.
     #[arg(long)]
     lambda_lang: Option<f64>,
+    /// Optimiser steps.
     #[arg(long, default_value_t = 2000)]
     steps: u64,
     /// Samples per step (each replicated --replicas times with its own t and noise).
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Copies of each sample in a step, each with its own flow time and noise.
     #[arg(long, default_value_t = 4)]
     replicas: usize,
     /// Peak learning rate of the context encoders (the paper's VLM: 1e-5).
@@ -152,11 +159,13 @@ pub struct TrainArgs {
     /// less; fine-tuning, --init or --stage finetune, 2% of --steps, the paper's 2k of 100k).
     #[arg(long)]
     warmup: Option<u64>,
+    /// AdamW weight decay.
     #[arg(long, default_value_t = 1e-8)]
     weight_decay: f64,
     /// Global gradient-norm clipping.
     #[arg(long, default_value_t = 1.0)]
     clip_norm: f64,
+    /// Seed of the initial weights, the sampling and the noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[command(flatten)]
@@ -168,22 +177,28 @@ pub struct TrainArgs {
     /// Fraction of each dataset's episodes held out for evaluation.
     #[arg(long, default_value_t = 0.1)]
     holdout: f64,
+    /// Held-out samples an evaluation draws.
     #[arg(long, default_value_t = 256)]
     eval_samples: usize,
-    /// Evaluate every N steps (and at the end); checkpoint every N steps (and at the end).
+    /// Evaluate every N steps (and at the end).
     #[arg(long, default_value_t = 500)]
     eval_every: u64,
+    /// Checkpoint every N steps (and at the end).
     #[arg(long, default_value_t = 500)]
     save_every: u64,
     /// Checkpoints kept.
     #[arg(long, default_value_t = 3)]
     keep: usize,
+    /// Euler steps from noise to action at evaluation.
     #[arg(long, default_value_t = 4)]
     euler_steps: usize,
     /// cpu or cuda:N (cuda needs a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Print the summary (or the evaluation) as JSON, without a progress bar.
+    #[command(flatten)]
+    progress: super::ProgressArgs,
+    /// Print the summary (or the evaluation) as JSON (and no progress unless --progress asks
+    /// for it).
     #[arg(long)]
     json: bool,
 }
@@ -398,20 +413,19 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             eprintln!("  {name:<28} {train:>8} training frames {held:>7} held out");
         }
     }
-    let bar = if a.json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(cfg.optim.steps).with_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}")
-                .expect("valid template"),
-        )
-    };
+    let bar = oxemix::corpus::progress::Stage::new(
+        a.progress.resolve(a.json)?,
+        "train",
+        "steps",
+        cfg.optim.steps,
+        "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+    );
     let source: Arc<dyn Source> = Arc::new(corpus);
     let summary = train::run::train(out, &cfg, source, a.resume, &device, &mut |m| {
         bar.set_position(m.step);
         bar.set_message(format!("loss {:.4} (action {:.4})", m.loss, m.action));
     })?;
-    bar.finish_and_clear();
+    drop(bar);
     let last = summary.history.last();
     if a.json {
         println!(

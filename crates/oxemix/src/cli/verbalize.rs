@@ -35,8 +35,12 @@ pub(crate) struct VerbalizeArgs {
     /// says.
     #[arg(long, default_value = "dataset", value_parser = train::NormMode::parse)]
     stats: train::NormMode,
+    /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
+    #[command(flatten)]
+    progress: super::ProgressArgs,
+    /// Print the summary (or the parsed numbers) as JSON.
     #[arg(long)]
     json: bool,
 }
@@ -67,10 +71,12 @@ pub(crate) fn run(args: VerbalizeArgs) -> anyhow::Result<ExitCode> {
             bimanual,
             stats,
             jobs,
+            progress,
             json,
             ..
         } => {
             let corpus = corpus.context("--corpus or --parse is required")?;
+            let progress = progress.resolve(json)?;
             let opts = oxemix::annotate::verbalize::Options {
                 int_levels,
                 rot_step,
@@ -78,7 +84,7 @@ pub(crate) fn run(args: VerbalizeArgs) -> anyhow::Result<ExitCode> {
                 stats,
             };
             let summary = pool(jobs)?.install(|| {
-                oxemix::annotate::verbalize_corpus::verbalize_corpus(&corpus, &opts, !json)
+                oxemix::annotate::verbalize_corpus::verbalize_corpus(&corpus, &opts, progress)
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -324,8 +324,14 @@ pub(super) fn assemble_all(
         .enumerate()
         .map(|(s, src)| {
             bars[s].set_message("assembling");
+            let started = std::time::Instant::now();
             let a = assemble(src, parts, out, options);
             bars[s].finish_with_message("done");
+            tracing::info!(
+                "{}: assembled in {:.1} s",
+                src.entry.name,
+                started.elapsed().as_secs_f64()
+            );
             a
         })
         .collect::<Result<_, _>>()

@@ -54,13 +54,7 @@ pub struct BuildOptions {
     pub progress_lines: Option<ProgressLines>,
 }
 
-/// Progress as lines, for stderr that is not a terminal.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ProgressLines {
-    pub every: std::time::Duration,
-    /// One JSON object a line instead of text.
-    pub json: bool,
-}
+pub use super::progress::ProgressLines;
 
 /// The progress line of `bar` (the build's overall bar) `elapsed` into the build.
 fn progress_line(bar: &ProgressBar, elapsed: std::time::Duration, json: bool) -> String {
@@ -82,7 +76,7 @@ fn progress_line(bar: &ProgressBar, elapsed: std::time::Duration, json: bool) ->
             "frames_per_second": fps, "elapsed_s": elapsed.as_secs(), "eta_s": eta})
         .to_string();
     }
-    let clock = |s: u64| format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60);
+    let clock = super::progress::clock;
     if stage == "assemble" {
         return format!(
             "oxemix build: assembling the datasets ({done} episodes prepared), elapsed {}",
@@ -209,6 +203,15 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         write_atomic(&plan_path, key.to_string().as_bytes())?;
     }
     let sources = open_sources(&mixture, opts.shard)?;
+    for s in &sources {
+        tracing::info!(
+            "{}: episodes {} to {} of {}",
+            s.entry.name,
+            s.range.0,
+            s.range.1,
+            store::describe(&s.entry.data)
+        );
+    }
 
     let multi =
         MultiProgress::with_draw_target(if opts.progress && opts.progress_lines.is_none() {

@@ -13,7 +13,7 @@ use arrow_schema::DataType;
 use lerobot::format::is_default_feature;
 use lerobot::{nested_parquet_files, read_parquet, LeRobotDataset};
 use serde::Serialize;
-use serde_json::Value;
+use serde_json::{json, Value};
 
 use crate::corpus::{
     add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_filtered_file,
@@ -174,11 +174,76 @@ fn spec_of(ds: &LeRobotDataset) -> DatasetSpec {
     }
 }
 
+/// The writer settings a shard's dataset was written with, as its `info.json` records them:
+/// the file sizes and chunking, and each camera's encoding (`video.crf`, `video.g`, ...). The
+/// merged dataset is written with the same: packets are copied, never re-encoded.
+fn settings_of(ds: &LeRobotDataset) -> (WriterOptions, Value) {
+    let defaults = WriterOptions::default();
+    let options = WriterOptions {
+        data_files_size_in_mb: ds
+            .info
+            .data_files_size_in_mb
+            .unwrap_or(defaults.data_files_size_in_mb),
+        video_files_size_in_mb: ds
+            .info
+            .video_files_size_in_mb
+            .unwrap_or(defaults.video_files_size_in_mb),
+        chunks_size: ds.info.chunks_size,
+        ..defaults
+    };
+    let cameras: serde_json::Map<String, Value> = ds
+        .features
+        .iter()
+        .filter(|f| f.is_video())
+        .map(|f| (f.key.clone(), f.info.clone().unwrap_or(Value::Null)))
+        .collect();
+    let recorded = json!({
+        "chunks_size": options.chunks_size,
+        "data_files_size_in_mb": options.data_files_size_in_mb,
+        "video_files_size_in_mb": options.video_files_size_in_mb,
+        "cameras": cameras,
+    });
+    (options, recorded)
+}
+
+/// The settings of `b` that differ from those of `a`, as `key: a vs b`.
+fn settings_differences(a: &Value, b: &Value) -> Vec<String> {
+    let mut out = Vec::new();
+    for key in [
+        "chunks_size",
+        "data_files_size_in_mb",
+        "video_files_size_in_mb",
+    ] {
+        if a[key] != b[key] {
+            out.push(format!("{key} {} vs {}", a[key], b[key]));
+        }
+    }
+    let empty = serde_json::Map::new();
+    let (ca, cb) = (
+        a["cameras"].as_object().unwrap_or(&empty),
+        b["cameras"].as_object().unwrap_or(&empty),
+    );
+    for (camera, info) in ca {
+        let other = cb.get(camera).unwrap_or(&Value::Null);
+        let (ia, ib) = (
+            info.as_object().unwrap_or(&empty),
+            other.as_object().unwrap_or(&empty),
+        );
+        for (k, v) in ia {
+            let w = ib.get(k).unwrap_or(&Value::Null);
+            if v != w {
+                out.push(format!("{camera} {k} {v} vs {w}"));
+            }
+        }
+    }
+    out
+}
+
 fn merge_dataset(
     name: &str,
     inputs: &[Input],
     out: &Path,
-    options: &WriterOptions,
+    bar: &indicatif::ProgressBar,
 ) -> Result<Assembled, BuildError> {
     let root = out.join(name);
     let mut writer: Option<LeRobotWriter> = None;
@@ -188,6 +253,8 @@ fn merge_dataset(
     let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
     let mut video = VideoCounts::default();
     let mut provenance: Option<Value> = None;
+    // The first shard's writer settings and where they were read, which the others must share.
+    let mut settings: Option<(Value, PathBuf)> = None;
     let mut valid = NumericAccumulator::default();
     for input in inputs {
         let entry = input.manifest["datasets"]
@@ -218,8 +285,25 @@ fn merge_dataset(
         }
         let ds = LeRobotDataset::open(&src)?;
         let spec = spec_of(&ds);
+        let (options, recorded) = settings_of(&ds);
+        match &settings {
+            None => settings = Some((recorded, src.clone())),
+            Some((first, first_src)) => {
+                let differ = settings_differences(first, &recorded);
+                if !differ.is_empty() {
+                    return Err(io_err(
+                        &src.join("meta/info.json"),
+                        format!(
+                            "was written with other settings than {}: {}; build every shard with the same",
+                            first_src.join("meta/info.json").display(),
+                            differ.join(", ")
+                        ),
+                    ));
+                }
+            }
+        }
         if writer.is_none() {
-            let mut w = LeRobotWriter::create(&root, spec.clone(), options.clone())?;
+            let mut w = LeRobotWriter::create(&root, spec.clone(), options)?;
             // The shard declares how its cameras were encoded; so does the merged dataset.
             for f in ds.features.iter().filter(|f| f.is_video()) {
                 if let Some(info) = &f.info {
@@ -267,6 +351,7 @@ fn merge_dataset(
         }
         let fps = ds.fps().as_f64();
         for (i, rec) in ds.episodes.iter().enumerate() {
+            bar.inc(1);
             let ep = ds.read_episode_data(i)?;
             let mut encoded = Vec::new();
             for (c, f) in cameras.iter().enumerate() {
@@ -355,13 +440,14 @@ fn merge_dataset(
 }
 
 /// Merges the shard corpora `inputs` (all shards of one build, in any order) into `out`.
+/// Each dataset is written with the settings its shards were (which must agree).
 pub fn merge(
     inputs: &[PathBuf],
     out: &Path,
-    options: &WriterOptions,
+    progress: super::progress::Progress,
 ) -> Result<MergeSummary, BuildError> {
     let existed = out.exists();
-    let merged = merge_into(inputs, out, options);
+    let merged = merge_into(inputs, out, progress);
     if merged.is_err() && !existed {
         // A merge that made `out` and then failed leaves no empty directory behind.
         let _ = std::fs::remove_dir(out);
@@ -372,7 +458,7 @@ pub fn merge(
 fn merge_into(
     inputs: &[PathBuf],
     out: &Path,
-    options: &WriterOptions,
+    progress: super::progress::Progress,
 ) -> Result<MergeSummary, BuildError> {
     use rayon::prelude::*;
     let start = Instant::now();
@@ -470,10 +556,28 @@ fn merge_into(
         // So do the filters (the mixture file's text is hashed).
         filters: serde_json::from_value(head_json["filters"].clone()).unwrap_or_default(),
     };
+    let episodes: u64 = corpora
+        .iter()
+        .flat_map(|c| {
+            c.manifest["datasets"]
+                .as_array()
+                .cloned()
+                .unwrap_or_default()
+        })
+        .filter_map(|d| d["episodes"].as_u64())
+        .sum();
+    let bar = super::progress::Stage::new(
+        progress,
+        "merge",
+        "episodes",
+        episodes,
+        "merge [{bar:30}] {pos}/{len} episodes {elapsed} ETA {eta}",
+    );
     let assembled: Vec<Assembled> = rows
         .par_iter()
-        .map(|r| merge_dataset(&r.name, &corpora, out, options))
+        .map(|r| merge_dataset(&r.name, &corpora, out, &bar))
         .collect::<Result<_, _>>()?;
+    drop(bar);
     let manifest = corpus_manifest(&head, &rows, &assembled, None);
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
     lerobot::writer::write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;

@@ -32,6 +32,7 @@ pub mod convert;
 pub mod merge;
 pub mod plan;
 mod prepare;
+pub mod progress;
 pub mod report;
 
 /// The name of a dataset's accumulator of valid (mask 1) action values, per slot.

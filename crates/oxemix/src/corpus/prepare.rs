@@ -160,6 +160,9 @@ pub(super) fn finished_ranges(parts: &Path, dataset: &str) -> Vec<(u64, u64)> {
     out
 }
 
+/// A shard file's bytes: the file, or its stream from a remote store.
+type ShardBytes = Box<dyn std::io::Read + Send>;
+
 /// The records of one shard file that fall in `range` and are not prepared yet, in order; after
 /// a break in the file's framing, every episode it should still have held is unreadable.
 struct FileWork<'a> {
@@ -173,7 +176,7 @@ struct FileWork<'a> {
     lo: u64,
     hi: u64,
     done: &'a (dyn Fn(u64) -> bool + Sync),
-    reader: Option<std::iter::Enumerate<TfRecordReader<BufReader<File>>>>,
+    reader: Option<std::iter::Enumerate<TfRecordReader<BufReader<ShardBytes>>>>,
     next: u64,
     /// Set once the file can yield no more records: the episodes left, all unreadable.
     rest: Option<std::vec::IntoIter<Work>>,
@@ -202,7 +205,28 @@ impl<'a> FileWork<'a> {
             rest: None,
         };
         if lo < hi {
-            match store::ensure(file).and_then(|()| File::open(file)) {
+            // A file the range covers is fetched whole (through the cache, verified against the
+            // store's checksum); one the range ends in, or starts in, is read only as far as the
+            // range (streamed when remote, each record checked by its CRCs). TFRecords have no
+            // index, so the episodes before the range are read too.
+            let whole = lo == *first && hi == first + count;
+            tracing::debug!(
+                "{}: episodes {lo} to {hi} ({})",
+                w.label,
+                if whole {
+                    "the whole file"
+                } else {
+                    "part of the file"
+                }
+            );
+            let opened: std::io::Result<ShardBytes> = if whole {
+                store::ensure(file)
+                    .and_then(|()| File::open(file))
+                    .map(|f| Box::new(f) as ShardBytes)
+            } else {
+                store::open_partial(file)
+            };
+            match opened {
                 Ok(f) => {
                     w.reader =
                         Some(TfRecordReader::new(BufReader::with_capacity(1 << 20, f)).enumerate())

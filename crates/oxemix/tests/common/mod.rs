@@ -112,7 +112,7 @@ pub fn verbalized_sample(out: &Path) -> oxemix::corpus::build::BuildSummary {
     oxemix::annotate::verbalize_corpus::verbalize_corpus(
         out,
         &oxemix::annotate::verbalize::Options::default(),
-        false,
+        oxemix::corpus::progress::Progress::Off,
     )
     .unwrap();
     summary
@@ -138,7 +138,7 @@ pub fn small_latents(corpus: &Path) {
         device: candle_core::Device::Cpu,
         pipeline: latents::preprocess::Pipeline::Robot,
         shard_rows: 4096,
-        progress: false,
+        progress: oxemix::corpus::progress::Progress::Off,
     })
     .unwrap();
 }

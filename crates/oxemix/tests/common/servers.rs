@@ -166,6 +166,11 @@ pub fn sample_mixture(dir: &Path, extra: &str) -> PathBuf {
 }
 
 pub fn oxemix(args: &[&str], env: &[(&str, String)]) -> std::process::Output {
+    command(args, env).output().unwrap()
+}
+
+/// The oxemix command with `args`, its environment cleared of store settings and given `env`.
+pub fn command(args: &[&str], env: &[(&str, String)]) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_oxemix"));
     cmd.args(args);
     for k in [
@@ -182,7 +187,7 @@ pub fn oxemix(args: &[&str], env: &[(&str, String)]) -> std::process::Output {
     for (k, v) in env {
         cmd.env(k, v);
     }
-    cmd.output().unwrap()
+    cmd
 }
 
 pub fn build(
@@ -193,6 +198,19 @@ pub fn build(
     env: &[(&str, String)],
     more: &[&str],
 ) -> std::process::Output {
+    build_command(mixture, root, out, cache, env, more)
+        .output()
+        .unwrap()
+}
+
+pub fn build_command(
+    mixture: &Path,
+    root: &str,
+    out: &Path,
+    cache: &Path,
+    env: &[(&str, String)],
+    more: &[&str],
+) -> Command {
     let mut args = vec![
         "build",
         "--manifest",
@@ -207,7 +225,7 @@ pub fn build(
         cache.to_str().unwrap(),
     ];
     args.extend_from_slice(more);
-    oxemix(&args, env)
+    command(&args, env)
 }
 
 pub fn output_tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {

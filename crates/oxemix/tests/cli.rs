@@ -1,0 +1,275 @@
+//! The command line's own behaviour: a closed pipe, the generated completions and man pages,
+//! what `validate` says of a LeRobot v2 dataset, and what `--help` names.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::process::{Command, Stdio};
+
+fn oxemix() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_oxemix"))
+}
+
+/// `oxemix inspect DIR --json | head -1`: the reader goes away before oxemix prints, and oxemix
+/// ends without a panic (killed by SIGPIPE, as other Unix tools are), not with exit code 101.
+#[test]
+fn a_closed_pipe_ends_oxemix_quietly() {
+    let dataset = common::repo().join("tests/fixtures/rlds/bridge_like");
+    for args in [
+        vec!["inspect", dataset.to_str().unwrap(), "--json"],
+        vec!["completions", "bash"],
+    ] {
+        let mut child = oxemix()
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Closed at once: oxemix's first write finds no reader.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !stderr.contains("panicked") && out.status.code() != Some(101),
+            "{args:?}: {:?}\n{stderr}",
+            out.status
+        );
+        assert!(stderr.trim().is_empty(), "{args:?}: {stderr}");
+    }
+}
+
+#[test]
+fn completions_for_each_shell_name_every_subcommand() {
+    for shell in ["bash", "zsh", "fish"] {
+        let out = oxemix().args(["completions", shell]).output().unwrap();
+        assert!(out.status.success(), "{shell}");
+        let text = String::from_utf8(out.stdout).unwrap();
+        for sub in [
+            "build",
+            "merge",
+            "fetch",
+            "verbalize",
+            "latents",
+            "train",
+            "report",
+        ] {
+            assert!(text.contains(sub), "{shell} completion lacks {sub}");
+        }
+        assert!(text.contains("--data-root"), "{shell}: no flags");
+    }
+    // bash reads the script without a syntax error.
+    let script = oxemix()
+        .args(["completions", "bash"])
+        .output()
+        .unwrap()
+        .stdout;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("oxemix.bash");
+    std::fs::write(&path, script).unwrap();
+    let ok = Command::new("bash").arg("-n").arg(&path).status().unwrap();
+    assert!(ok.success());
+}
+
+#[test]
+fn man_pages_are_written_for_oxemix_and_each_subcommand() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = oxemix().arg("man").arg(dir.path()).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for page in [
+        "oxemix.1",
+        "oxemix-build.1",
+        "oxemix-fetch.1",
+        "oxemix-train.1",
+    ] {
+        let text = std::fs::read_to_string(dir.path().join(page)).unwrap();
+        assert!(
+            text.starts_with(".ie") || text.contains(".TH"),
+            "{page}: {text:.200}"
+        );
+        assert!(text.contains(".SH"), "{page} has no sections");
+    }
+    let build = std::fs::read_to_string(dir.path().join("oxemix-build.1")).unwrap();
+    assert!(
+        build.contains("data\\-root"),
+        "the build page names its flags"
+    );
+}
+
+/// A v2.1 dataset is not a broken v3.0 one: one problem, saying what it is and what to run.
+#[test]
+fn validate_says_a_v2_dataset_is_v2_and_how_to_convert_it() {
+    let v21 = common::repo().join("tests/fixtures/robocoin_like");
+    let out = oxemix()
+        .args(["validate", v21.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let problems = report
+        .as_array()
+        .map(|a| a[0]["problems"].clone())
+        .unwrap_or_else(|| report["problems"].clone());
+    let problems = problems.as_array().unwrap();
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    let text = problems[0].to_string();
+    assert!(
+        text.contains("v2.1") && text.contains("oxemix convert"),
+        "{text}"
+    );
+}
+
+#[test]
+fn inspect_help_names_every_source_kind() {
+    let out = oxemix().args(["inspect", "--help"]).output().unwrap();
+    let text = String::from_utf8(out.stdout).unwrap();
+    for kind in ["TFDS", "LeRobot", ".mcap", "rosbag2"] {
+        assert!(
+            text.contains(kind),
+            "inspect --help does not name {kind}:\n{text}"
+        );
+    }
+}
+
+fn run(args: &[&str], env: &[(&str, &str)]) -> (String, String) {
+    let mut cmd = oxemix();
+    cmd.args(args).env_remove("RUST_LOG");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(out.status.success(), "{args:?}:\n{stdout}\n{stderr}");
+    (stdout, stderr)
+}
+
+/// Off a terminal: -v says what the build does, -q says nothing, RUST_LOG decides over both;
+/// merge, verbalize and train print progress lines (text or JSON) when asked for them, the last
+/// one at the end.
+#[test]
+fn logs_and_progress_lines_off_a_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = common::repo().join("manifests/sample.toml");
+    let m = manifest.to_str().unwrap();
+    let out = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let build = |name: &str, extra: &[&str], env: &[(&str, &str)]| {
+        let o = out(name);
+        let mut args = vec![
+            "build",
+            "--manifest",
+            m,
+            "--mixture",
+            "bridge_rt_1",
+            "--out",
+            &o,
+        ];
+        args.extend_from_slice(extra);
+        run(&args, env).1
+    };
+    let err = build("verbose", &["-v", "--progress", "off"], &[]);
+    assert!(
+        err.contains(" INFO ") && err.contains("bridge_orig: episodes 0 to 6 of"),
+        "{err}"
+    );
+    assert!(!err.contains("DEBUG"), "{err}");
+    let err = build("quiet", &["-q"], &[]);
+    assert!(err.is_empty(), "-q: {err}");
+    let err = build(
+        "debug",
+        &["--progress", "off"],
+        &[("RUST_LOG", "oxemix=debug")],
+    );
+    assert!(
+        err.contains("DEBUG") && err.contains("(the whole file)"),
+        "{err}"
+    );
+
+    let merged = out("merged");
+    let err = run(
+        &[
+            "merge",
+            &out("verbose"),
+            "--out",
+            &merged,
+            "--progress",
+            "json",
+            "--progress-interval",
+            "0.001",
+        ],
+        &[],
+    )
+    .1;
+    let lines: Vec<serde_json::Value> = err
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    let last = lines.last().expect("progress lines");
+    assert_eq!(last["stage"], "merge");
+    assert_eq!(last["unit"], "episodes");
+    assert!(last["total"].as_u64().unwrap() > 0 && last["done"] == last["total"]);
+
+    let err = run(
+        &[
+            "verbalize",
+            "--corpus",
+            &merged,
+            "--progress",
+            "plain",
+            "--progress-interval",
+            "0.001",
+        ],
+        &[],
+    )
+    .1;
+    assert!(
+        err.lines()
+            .last()
+            .is_some_and(|l| l.starts_with("oxemix verbalize: ") && l.contains("data files (100%)")),
+        "{err}"
+    );
+    let err = run(
+        &[
+            "train",
+            "--corpus",
+            &merged,
+            "--paradigm",
+            "pi",
+            "--out",
+            &out("run"),
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--dim",
+            "32",
+            "--context-dim",
+            "16",
+            "--depth",
+            "1",
+            "--heads",
+            "2",
+            "--eval-every",
+            "3",
+            "--save-every",
+            "3",
+            "--progress",
+            "plain",
+            "--progress-interval",
+            "0.001",
+        ],
+        &[],
+    )
+    .1;
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("oxemix train: 3/3 steps (100%)") && l.contains("loss")),
+        "{err}"
+    );
+}
