@@ -288,8 +288,10 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
             let threads =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             // A URL is read through the cache: the download is part of the time.
-            let dir = super::local_source(&dir, false)?;
-            let r = oxemix::bench::read_rlds_bench(&dir, &split, threads)?;
+            let local = super::local_source(&dir, false)?;
+            let mut r = oxemix::bench::read_rlds_bench(&local, &split, threads)?;
+            // Named by its URL, not the cache's stand-in directory.
+            r.dataset = dir.display().to_string();
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
