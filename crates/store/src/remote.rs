@@ -652,8 +652,15 @@ impl Remote {
             let got = if start == 0 {
                 self.store.get(&path).await
             } else {
+                // The rest of the same version: S3 answers 412 if the object changed since it
+                // was listed. (The Hub's tag is a git id, not its HTTP ETag: not pinned.)
+                let pin = match &self.root.store {
+                    Store::S3 { .. } => obj.tag.clone(),
+                    _ => None,
+                };
                 let opts = object_store::GetOptions::default()
-                    .with_range(Some(object_store::GetRange::Offset(start)));
+                    .with_range(Some(object_store::GetRange::Offset(start)))
+                    .with_if_match(pin);
                 self.store.get_opts(&path, opts).await
             }
             .map_err(|e| store_err(&url, e))?;
@@ -727,6 +734,15 @@ impl Remote {
             encode(bucket),
             encode(&obj.key)
         );
+        // A resumed read asks for the rest of the same version (its generation, as listed).
+        let generation = obj
+            .tag
+            .as_deref()
+            .filter(|g| !g.is_empty() && g.bytes().all(|b| b.is_ascii_digit()));
+        let api = match generation {
+            Some(g) if start > 0 => format!("{api}&ifGenerationMatch={g}"),
+            _ => api,
+        };
         let mut req = self.http.get(&api);
         if let Some(t) = self.gcs_token(url).await? {
             req = req.bearer_auth(t);
@@ -736,6 +752,12 @@ impl Remote {
         }
         let mut resp = req.send().await.map_err(|e| fail(e.to_string(), true))?;
         let status = resp.status();
+        if start > 0 && status.is_success() && status.as_u16() != 206 {
+            return Err(fail(
+                format!("asked for bytes {start}- and got HTTP {status}, not the range"),
+                false,
+            ));
+        }
         if !status.is_success() {
             return Err(match status.as_u16() {
                 404 => fail("not found (404)".into(), false),

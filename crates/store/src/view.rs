@@ -403,6 +403,7 @@ fn stream_object(
     let mut attempt = 0;
     loop {
         attempt += 1;
+        let before = at;
         let result = view.remote.download_from(obj, at, &mut |chunk| {
             tx.send(Ok(chunk.to_vec()))
                 .map_err(|_| std::io::Error::other("the reader stopped"))?;
@@ -410,10 +411,18 @@ fn stream_object(
             crate::cache::count_fetched(chunk.len() as u64);
             Ok(())
         });
+        // A transfer that moved on before it broke starts a new round of attempts: a reader slow
+        // enough to outlast a request's time limit is not a failing store.
+        if at > before {
+            attempt = 1;
+            wait = crate::remote::RETRY_BASE;
+        }
         match result {
             Ok(()) => return,
             // The reader hung up: it has read what it needs.
             Err(Error::Cache { .. }) => return,
+            // Every byte came before the break: the object is whole.
+            Err(Error::Remote { .. }) if at == obj.size => return,
             Err(Error::Remote {
                 retryable: true,
                 reason,
@@ -425,6 +434,18 @@ fn stream_object(
                 );
                 std::thread::sleep(wait);
                 wait *= 2;
+            }
+            Err(Error::Remote {
+                url,
+                reason,
+                retryable: true,
+            }) => {
+                let _ = tx.send(Err(Error::Remote {
+                    url,
+                    reason: format!("{reason} (gave up after {attempt} attempts at byte {at})"),
+                    retryable: false,
+                }));
+                return;
             }
             Err(e) => {
                 let _ = tx.send(Err(e));

@@ -206,8 +206,9 @@ fn settings_of(ds: &LeRobotDataset) -> (WriterOptions, Value) {
     (options, recorded)
 }
 
-/// The settings of `b` that differ from those of `a`, as `key: a vs b`.
-fn settings_differences(a: &Value, b: &Value) -> Vec<String> {
+/// The file settings of `b` that differ from those of `a` (as `key a vs b`), and with `cameras`
+/// the camera settings too, every key of either side.
+fn settings_differences(a: &Value, b: &Value, cameras: bool) -> Vec<String> {
     let mut out = Vec::new();
     for key in [
         "chunks_size",
@@ -218,21 +219,23 @@ fn settings_differences(a: &Value, b: &Value) -> Vec<String> {
             out.push(format!("{key} {} vs {}", a[key], b[key]));
         }
     }
+    if !cameras {
+        return out;
+    }
     let empty = serde_json::Map::new();
-    let (ca, cb) = (
-        a["cameras"].as_object().unwrap_or(&empty),
-        b["cameras"].as_object().unwrap_or(&empty),
-    );
-    for (camera, info) in ca {
-        let other = cb.get(camera).unwrap_or(&Value::Null);
-        let (ia, ib) = (
-            info.as_object().unwrap_or(&empty),
-            other.as_object().unwrap_or(&empty),
-        );
-        for (k, v) in ia {
-            let w = ib.get(k).unwrap_or(&Value::Null);
-            if v != w {
-                out.push(format!("{camera} {k} {v} vs {w}"));
+    let keys = |v: &Value| -> std::collections::BTreeSet<String> {
+        v.as_object().unwrap_or(&empty).keys().cloned().collect()
+    };
+    let (ca, cb) = (&a["cameras"], &b["cameras"]);
+    for camera in keys(ca).union(&keys(cb)) {
+        let (ia, ib) = (&ca[camera], &cb[camera]);
+        if ia.is_null() || ib.is_null() {
+            out.push(format!("camera {camera} only on one side"));
+            continue;
+        }
+        for k in keys(ia).union(&keys(ib)) {
+            if ia[k] != ib[k] {
+                out.push(format!("{camera} {k} {} vs {}", ia[k], ib[k]));
             }
         }
     }
@@ -253,8 +256,13 @@ fn merge_dataset(
     let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
     let mut video = VideoCounts::default();
     let mut provenance: Option<Value> = None;
-    // The first shard's writer settings and where they were read, which the others must share.
+    // The first shard's writer settings and where they were read: the others share its file
+    // settings. Camera settings are compared between shards of the same kind: those that copied
+    // some source video declare the source's encoding (as a one-machine build that copies any
+    // does), those that encoded every episode declare the build's encoder.
     let mut settings: Option<(Value, PathBuf)> = None;
+    let mut cameras_of: [Option<(Value, PathBuf)>; 2] = [None, None];
+    let mut cameras_copied = false;
     let mut valid = NumericAccumulator::default();
     for input in inputs {
         let entry = input.manifest["datasets"]
@@ -272,7 +280,10 @@ fn merge_dataset(
                 *filtered.entry(reason.clone()).or_default() += n.as_u64().unwrap_or(0);
             }
         }
-        video += serde_json::from_value(entry["video"].clone()).unwrap_or_default();
+        let counts: VideoCounts =
+            serde_json::from_value(entry["video"].clone()).unwrap_or_default();
+        video += counts;
+        let copied = counts.copied > 0;
         let src = input.root.join(name);
         if !src.join("meta/info.json").is_file() {
             if entry["episodes"].as_u64().unwrap_or(0) > 0 {
@@ -286,35 +297,43 @@ fn merge_dataset(
         let ds = LeRobotDataset::open(&src)?;
         let spec = spec_of(&ds);
         let (options, recorded) = settings_of(&ds);
-        match &settings {
-            None => settings = Some((recorded, src.clone())),
-            Some((first, first_src)) => {
-                let differ = settings_differences(first, &recorded);
-                if !differ.is_empty() {
-                    return Err(io_err(
-                        &src.join("meta/info.json"),
-                        format!(
-                            "was written with other settings than {}: {}; build every shard with the same",
-                            first_src.join("meta/info.json").display(),
-                            differ.join(", ")
-                        ),
-                    ));
+        let same_kind = &mut cameras_of[usize::from(copied)];
+        for (first, cameras) in [(&mut settings, false), (same_kind, true)] {
+            match first {
+                None => *first = Some((recorded.clone(), src.clone())),
+                Some((first, first_src)) => {
+                    let differ = settings_differences(first, &recorded, cameras);
+                    if !differ.is_empty() {
+                        return Err(io_err(
+                            &src.join("meta/info.json"),
+                            format!(
+                                "was written with other settings than {}: {}; build every shard with the same",
+                                first_src.join("meta/info.json").display(),
+                                differ.join(", ")
+                            ),
+                        ));
+                    }
                 }
             }
         }
         if writer.is_none() {
-            let mut w = LeRobotWriter::create(&root, spec.clone(), options)?;
-            // The shard declares how its cameras were encoded; so does the merged dataset.
+            writer = Some(LeRobotWriter::create(&root, spec.clone(), options)?);
+        }
+        // The shard declares how its cameras were encoded; so does the merged dataset, the
+        // source's encoding once any shard copied it.
+        if let Some(w) = writer.as_mut().filter(|_| !cameras_copied) {
             for f in ds.features.iter().filter(|f| f.is_video()) {
                 if let Some(info) = &f.info {
                     w.set_video_encoding(&f.key, info);
                 }
             }
+            cameras_copied = copied;
+        }
+        if provenance.is_none() {
             let prov = src.join("meta/oxemix.json");
             if let Ok(text) = std::fs::read_to_string(&prov) {
                 provenance = Some(serde_json::from_str(&text).map_err(|e| io_err(&prov, e))?);
             }
-            writer = Some(w);
         }
         let w = writer.as_mut().expect("created above");
         if w.spec() != &spec {
