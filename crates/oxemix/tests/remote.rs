@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use common::servers::{
-    build, fixtures, output_tree, oxemix, sample_mixture, servers_python, Server,
+    build, build_from_repo, fixtures, output_tree, oxemix, sample_mixture, servers_python, Server,
 };
 
 #[test]
@@ -20,16 +20,8 @@ fn the_sample_builds_byte_for_byte_from_s3_gcs_and_the_hub() {
     let Some(py) = servers_python() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let mixture = sample_mixture(tmp.path(), "");
-    let repo = common::repo().canonicalize().unwrap();
     let local = tmp.path().join("local");
-    common::ok(build(
-        &mixture,
-        repo.to_str().unwrap(),
-        &local,
-        &tmp.path().join("c0"),
-        &[],
-        &[],
-    ));
+    build_from_repo(&mixture, &local, &tmp.path().join("c0"), &[]);
     let want = output_tree(&local);
     let fx = fixtures();
     for kind in ["s3", "gcs", "hf"] {
@@ -496,22 +488,10 @@ fn fetch_stages_the_sources_verified_resumes_and_builds_the_same_corpus() {
     let mixture = sample_mixture(tmp.path(), "");
     let staged = tmp.path().join("staged");
     let cache = tmp.path().join("cache");
+    let args = fetch_args(&mixture, root, &staged, &cache, &[]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let fetch = || -> serde_json::Value {
-        let out = common::ok(oxemix(
-            &[
-                "fetch",
-                "--manifest",
-                mixture.to_str().unwrap(),
-                "--data-root",
-                root,
-                "--out",
-                staged.to_str().unwrap(),
-                "--cache-dir",
-                cache.to_str().unwrap(),
-                "--json",
-            ],
-            &env,
-        ));
+        let out = common::ok(oxemix(&args, &env));
         serde_json::from_str(out.trim()).unwrap()
     };
     let first = fetch();
@@ -539,7 +519,6 @@ fn fetch_stages_the_sources_verified_resumes_and_builds_the_same_corpus() {
     assert_eq!(second["downloaded_bytes"], sizes, "{second}");
     assert_eq!(fetch()["downloaded_bytes"], 0);
     // Built from the staged copy, the corpus is the one built from the repository.
-    let repo = common::repo().canonicalize().unwrap();
     let (a, b) = (tmp.path().join("from-staged"), tmp.path().join("from-repo"));
     common::ok(build(
         &mixture,
@@ -549,15 +528,35 @@ fn fetch_stages_the_sources_verified_resumes_and_builds_the_same_corpus() {
         &[],
         &[],
     ));
-    common::ok(build(
-        &mixture,
-        repo.to_str().unwrap(),
-        &b,
-        &cache,
-        &[],
-        &[],
-    ));
+    build_from_repo(&mixture, &b, &cache, &[]);
     assert_eq!(output_tree(&a), output_tree(&b));
+}
+
+/// `oxemix fetch` of `mixture`'s sources under `root` into `staged`, its JSON summary on stdout.
+fn fetch_args(
+    mixture: &Path,
+    root: &str,
+    staged: &Path,
+    cache: &Path,
+    more: &[&str],
+) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "fetch",
+        "--manifest",
+        mixture.to_str().unwrap(),
+        "--data-root",
+        root,
+        "--out",
+        staged.to_str().unwrap(),
+        "--cache-dir",
+        cache.to_str().unwrap(),
+        "--json",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    args.extend(more.iter().map(|a| a.to_string()));
+    args
 }
 
 /// Waits (up to two minutes) until `done` holds, polling.
@@ -619,20 +618,8 @@ fn a_killed_fetch_or_build_resumes_without_downloading_again() {
     let staged = tmp.path().join("staged");
     let partial_dir = staged.join(".oxemix-fetch");
     let fetch_cache = tmp.path().join("fetch-cache");
-    let args = [
-        "fetch",
-        "--manifest",
-        mixture.to_str().unwrap(),
-        "--data-root",
-        root,
-        "--out",
-        staged.to_str().unwrap(),
-        "--cache-dir",
-        fetch_cache.to_str().unwrap(),
-        "--jobs",
-        "1",
-        "--json",
-    ];
+    let args = fetch_args(&mixture, root, &staged, &fetch_cache, &["--jobs", "1"]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut child = common::servers::command(&args, &env)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -737,15 +724,7 @@ fn a_killed_fetch_or_build_resumes_without_downloading_again() {
     }
     assert!(again.iter().any(|p| p.contains(".tfrecord")), "{again:?}");
     let local = tmp.path().join("from-repo");
-    let repo = common::repo().canonicalize().unwrap();
-    common::ok(build(
-        &mixture,
-        repo.to_str().unwrap(),
-        &local,
-        &cache,
-        &[],
-        &["--jobs", "1"],
-    ));
+    build_from_repo(&mixture, &local, &cache, &["--jobs", "1"]);
     assert_eq!(output_tree(&out), output_tree(&local));
 }
 

@@ -15,7 +15,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::servers::{build, fixtures, output_tree, sample_mixture, servers_python, Server};
+use common::servers::{
+    build_from_repo, fixtures, output_tree, sample_mixture, servers_python, Server,
+};
 
 /// The two shell blocks under "### Slurm array job" in `docs/PIPELINE.md`: the array job and
 /// the merge.
@@ -253,16 +255,8 @@ fn the_documented_slurm_array_job_builds_shards_from_s3_that_merge_into_a_one_ma
         .collect();
     assert_eq!(shards.len(), 4, "{shards:?}\n{logs}");
     // The merged corpus is the one-machine build of the same sources.
-    let repo = common::repo().canonicalize().unwrap();
     let local = tmp.path().join("local");
-    common::ok(build(
-        &mixture,
-        repo.to_str().unwrap(),
-        &local,
-        &tmp.path().join("local-cache"),
-        &[],
-        &[],
-    ));
+    build_from_repo(&mixture, &local, &tmp.path().join("local-cache"), &[]);
     let (want, got) = (output_tree(&local), output_tree(&corpus));
     assert_eq!(
         got.keys().collect::<Vec<_>>(),

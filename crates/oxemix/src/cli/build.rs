@@ -63,14 +63,8 @@ pub(crate) struct BuildArgs {
     reencode: bool,
     #[command(flatten)]
     encoding: Encoding,
-    /// Progress on stderr: bar, plain (a line every --progress-interval seconds, for logs),
-    /// json (the same as JSON lines), off, or auto (bars on a terminal, else plain; off with
-    /// --json).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "bar", "plain", "json", "off"])]
-    progress: String,
-    /// Seconds between progress lines (--progress plain or json).
-    #[arg(long, default_value_t = 30.0)]
-    progress_interval: f64,
+    #[command(flatten)]
+    progress: super::ProgressArgs,
     /// Print the summary as JSON (and no progress unless --progress asks for it).
     #[arg(long)]
     json: bool,
@@ -102,18 +96,9 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         reencode,
         encoding,
         progress,
-        progress_interval,
         json,
     } = args;
-    if !(progress_interval.is_finite() && progress_interval > 0.0) {
-        anyhow::bail!("--progress-interval is a number of seconds > 0");
-    }
-    let progress = super::progress_mode(&progress, json);
-    let progress_lines =
-        matches!(progress, "plain" | "json").then(|| oxemix::corpus::build::ProgressLines {
-            every: std::time::Duration::from_secs_f64(progress_interval),
-            json: progress == "json",
-        });
+    let progress = progress.resolve(json)?;
     let shard = shard.unwrap_or(oxemix::corpus::Shard::WHOLE);
     if plan {
         let plan = pool(jobs)?.install(|| {
@@ -149,8 +134,11 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         global_quantiles,
         rotation,
         reencode,
-        progress: progress == "bar",
-        progress_lines,
+        progress: progress == oxemix::corpus::progress::Progress::Bar,
+        progress_lines: match progress {
+            oxemix::corpus::progress::Progress::Lines(lines) => Some(lines),
+            _ => None,
+        },
     };
     let summary = pool(jobs)?.install(|| oxemix::corpus::build::build(&opts))?;
     if json {

@@ -35,25 +35,16 @@ pub(crate) struct ConvertArgs {
     reencode: bool,
     #[command(flatten)]
     encoding: Encoding,
-    /// Progress on stderr: bar, plain (a line every --progress-interval seconds, for logs),
-    /// json (the same as JSON lines), off, or auto (a bar on a terminal, else plain; off with
-    /// --json).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "bar", "plain", "json", "off"])]
-    progress: String,
-    /// Seconds between progress lines (--progress plain or json).
-    #[arg(long, default_value_t = 30.0)]
-    progress_interval: f64,
+    #[command(flatten)]
+    progress: super::ProgressArgs,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
 }
 
 pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
-    if !(args.progress_interval.is_finite() && args.progress_interval > 0.0) {
-        anyhow::bail!("--progress-interval is a number of seconds > 0");
-    }
-    let mode = super::progress_mode(&args.progress, args.json).to_string();
-    let mut lines = super::ProgressLines::new("convert", &mode, args.progress_interval);
+    let progress = args.progress.resolve(args.json)?;
+    let mut lines = super::ProgressLines::new("convert", progress);
     let args = ConvertArgs {
         source: super::local_source(&args.source, false)?,
         ..args
@@ -120,7 +111,7 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             let total = lerobot::read_info(&source)
                 .map(|i| episodes.map_or(i.total_episodes, |n| i.total_episodes.min(n as u64)))
                 .unwrap_or(0);
-            let bar = if mode == "bar" {
+            let bar = if progress == oxemix::corpus::progress::Progress::Bar {
                 ProgressBar::new(total)
             } else {
                 ProgressBar::hidden()

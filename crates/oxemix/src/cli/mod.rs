@@ -206,16 +206,22 @@ pub(crate) struct ProgressLines {
 }
 
 impl ProgressLines {
-    /// Lines for `mode` (`plain` or `json`; `None` for any other).
-    pub(crate) fn new(what: &'static str, mode: &str, every_s: f64) -> Option<ProgressLines> {
+    /// Lines when `progress` asks for them (`None` otherwise).
+    pub(crate) fn new(
+        what: &'static str,
+        progress: oxemix::corpus::progress::Progress,
+    ) -> Option<ProgressLines> {
         let now = std::time::Instant::now();
-        matches!(mode, "plain" | "json").then(|| ProgressLines {
-            what,
-            every: std::time::Duration::from_secs_f64(every_s.max(0.001)),
-            json: mode == "json",
-            start: now,
-            last: now,
-        })
+        match progress {
+            oxemix::corpus::progress::Progress::Lines(l) => Some(ProgressLines {
+                what,
+                every: l.every,
+                json: l.json,
+                start: now,
+                last: now,
+            }),
+            _ => None,
+        }
     }
 
     /// `done` of `total` episodes and `frames` frames so far: a line if `every` has passed.

@@ -228,6 +228,20 @@ pub fn build_command(
     command(&args, env)
 }
 
+/// `mixture` built into `out` from the repository's own files (the data root every remote
+/// build is compared with); the build must succeed.
+pub fn build_from_repo(mixture: &Path, out: &Path, cache: &Path, more: &[&str]) {
+    let repo = super::repo().canonicalize().unwrap();
+    super::ok(build(
+        mixture,
+        repo.to_str().unwrap(),
+        out,
+        cache,
+        &[],
+        more,
+    ));
+}
+
 pub fn output_tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     let mut t = super::tree(dir);
     t.retain(|k, _| !k.starts_with(".oxemix"));
