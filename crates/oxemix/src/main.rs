@@ -101,10 +101,13 @@ enum Command {
     /// Train the slim flow-matching action expert on a corpus with latents, in one of VLAFlow's
     /// four paradigms (pi, lpi, wpi, lwpi); or evaluate a run (--eval RUN).
     Train(cli::train::TrainArgs),
-    /// Show what a corpus is made of: hours and trajectories per dataset and group, as markdown
-    /// (printed and written to DIR/report.md) and an SVG bar chart (DIR/report.svg), and what
-    /// was quarantined.
+    /// Show what a corpus is made of: hours and trajectories per dataset and group as markdown
+    /// and HTML (report.md, report.html), what was quarantined, and pictures of the composition,
+    /// the episode lengths and the normalised actions (report.*.svg and .png).
     Report(cli::report::ReportArgs),
+    /// Write one episode as an MP4 to watch: the camera, the task and action description, and
+    /// the 14-D action slot by slot with its mask.
+    View(cli::view::ViewArgs),
     /// Benchmarks.
     Bench(cli::bench::BenchArgs),
     /// Print the shell completion script for SHELL to stdout (for bash:
@@ -180,6 +183,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Latents(args) => cli::latents::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Report(args) => cli::report::run(args),
+        Command::View(args) => cli::view::run(args),
         Command::Bench(args) => cli::bench::run(args),
         Command::Completions { .. } | Command::Man { .. } => unreachable!("handled by generated"),
     }

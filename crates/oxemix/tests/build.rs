@@ -534,15 +534,15 @@ fn bad_episodes_are_quarantined_with_their_place_and_strict_stops_at_the_first()
         md.contains("bridge_orig episode 5:") && md.contains("tfrecord-00002-of-00003"),
         "{md}"
     );
-    let svg = std::fs::read_to_string(out.join("report.svg")).unwrap();
+    let svg = std::fs::read_to_string(out.join("report.composition.svg")).unwrap();
     assert!(
         svg.starts_with("<svg")
             && svg.trim_end().ends_with("</svg>")
-            && svg.contains(">bridge_orig<")
+            && svg.contains("\nbridge_orig\n")
     );
     assert_eq!(
         std::fs::read_to_string(out.join("report.md")).unwrap(),
-        md.split("\nchart:").next().unwrap()
+        md.split("\nreport:").next().unwrap()
     );
 
     let strict = dir.path().join("strict");

@@ -53,6 +53,7 @@ fn completions_for_each_shell_name_every_subcommand() {
             "latents",
             "train",
             "report",
+            "view",
         ] {
             assert!(text.contains(sub), "{shell} completion lacks {sub}");
         }

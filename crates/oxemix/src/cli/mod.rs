@@ -12,6 +12,7 @@ pub(crate) mod report;
 pub(crate) mod train;
 pub(crate) mod validate;
 pub(crate) mod verbalize;
+pub(crate) mod view;
 
 use clap::Args;
 use lerobot::writer::WriterOptions;

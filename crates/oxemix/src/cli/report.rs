@@ -1,37 +1,57 @@
-//! `oxemix report`: what a corpus is made of, as markdown and an SVG chart (`oxemix::corpus::report`).
+//! `oxemix report`: what a corpus is made of, as tables and pictures (`oxemix::corpus::report`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
+use oxemix::corpus::report::charts;
+use train::data::NormMode;
 
-/// Show what a corpus is made of: hours and trajectories per dataset and group, as markdown
-/// (printed and written to DIR/report.md) and an SVG bar chart (DIR/report.svg), and what
-/// was quarantined.
+/// Show what a corpus is made of: hours and trajectories per dataset and group as markdown
+/// (printed, and written to DIR/report.md) and HTML (DIR/report.html), what was filtered and
+/// quarantined, and pictures as SVG and PNG: the composition (report.composition.*), episode
+/// lengths per dataset (report.episode_lengths.*) and every action slot's distribution after the
+/// trainer's normalisation (report.actions.*).
 #[derive(Args)]
 pub(crate) struct ReportArgs {
     /// A corpus directory (with oxemix.json).
     corpus: PathBuf,
-    /// Where to write the chart (default: CORPUS/report.svg).
+    /// Where to write report.md, report.html and the pictures (default: the corpus directory).
     #[arg(long)]
-    svg: Option<PathBuf>,
-    /// Print the report as JSON.
+    out: Option<PathBuf>,
+    /// The normalisation the action histograms show, as `oxemix train --normalization` takes it:
+    /// dataset, embodiment or corpus.
+    #[arg(long, default_value = "dataset", value_parser = NormMode::parse)]
+    normalization: NormMode,
+    /// Print the report as JSON (the pictures are written all the same).
     #[arg(long)]
     json: bool,
 }
 
 pub(crate) fn run(args: ReportArgs) -> anyhow::Result<ExitCode> {
-    let ReportArgs { corpus, svg, json } = args;
+    let ReportArgs {
+        corpus,
+        out,
+        normalization,
+        json,
+    } = args;
     let report = oxemix::corpus::report::report(&corpus)?;
+    let samples = charts::read_samples(&corpus, normalization)?;
+    let dir = out.unwrap_or_else(|| corpus.clone());
+    std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
     let md = report.markdown();
-    let svg = svg.unwrap_or_else(|| corpus.join("report.svg"));
-    lerobot::writer::write_atomic(&svg, report.svg().as_bytes())?;
-    lerobot::writer::write_atomic(&corpus.join("report.md"), md.as_bytes())?;
+    let pictures = charts::write_all(&report, &samples, normalization, &dir)?;
+    let html = dir.join("report.html");
+    lerobot::writer::write_atomic(&dir.join("report.md"), md.as_bytes())?;
+    lerobot::writer::write_atomic(&html, report.html().as_bytes())?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print!("{md}");
-        println!("\nchart: {}", svg.display());
+        println!("\nreport: {}", html.display());
+        for p in pictures {
+            println!("picture: {}", p.display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

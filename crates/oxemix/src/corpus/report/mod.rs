@@ -1,6 +1,7 @@
 //! `oxemix report`: what a corpus is made of, as the paper shows it: hours and trajectories per
-//! source dataset and per group (DROID, OXE, OXE-AugE, RoboCOIN), a markdown table and an SVG
-//! bar chart, plus what was quarantined.
+//! source dataset and per group (DROID, OXE, OXE-AugE, RoboCOIN) as markdown and HTML tables,
+//! what was filtered and quarantined, and the pictures of [`charts`] (the composition, episode
+//! lengths, normalised actions).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -10,6 +11,9 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::corpus::{io_err, BuildError, CORPUS_MANIFEST, QUARANTINE_PATH};
+
+pub mod charts;
+pub mod view;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ReportRow {
@@ -156,6 +160,10 @@ impl Report {
                 let _ = writeln!(s, "- {r}: {n} episode(s)");
             }
         }
+        let _ = writeln!(s, "\n## Pictures\n");
+        for (stem, caption) in charts::PICTURES {
+            let _ = writeln!(s, "![{caption}]({stem}.svg)");
+        }
         let q: u64 = self.datasets.iter().map(|d| d.quarantined).sum();
         let _ = writeln!(s, "\n## Quarantine\n");
         if q == 0 {
@@ -180,68 +188,86 @@ impl Report {
         s
     }
 
-    /// Hours per dataset as a horizontal bar chart, coloured by group, with the group totals.
-    pub fn svg(&self) -> String {
-        const PALETTE: [&str; 6] = [
-            "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#b07aa1",
-        ];
-        let colour = |g: &str| {
-            let i = self.groups.iter().position(|x| x.0 == g).unwrap_or(0);
-            PALETTE[i % PALETTE.len()]
-        };
-        let (label_w, bar_w, row_h, top) = (260.0, 420.0, 22.0, 50.0);
-        let max_h = self
-            .datasets
-            .iter()
-            .map(|d| d.hours)
-            .fold(0.0, f64::max)
-            .max(1e-9);
-        let height = top + row_h * (self.datasets.len() + self.groups.len() + 2) as f64 + 20.0;
-        let width = label_w + bar_w + 120.0;
+    /// The report as one HTML page: the tables of [`Report::markdown`] and the pictures of
+    /// [`charts::PICTURES`] (as SVG, each linking to its PNG), which sit beside it.
+    pub fn html(&self) -> String {
         let mut s = String::new();
+        let total_h: f64 = self.datasets.iter().map(|d| d.hours).sum();
+        let total_e: u64 = self.datasets.iter().map(|d| d.episodes).sum();
+        let title = format!("Corpus {}", escape(&self.mixture));
         let _ = writeln!(
             s,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-family="sans-serif" font-size="13">"#
+            "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{title}</title>\n\
+             <style>body{{font-family:sans-serif;margin:2em;max-width:110em}}\
+             table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:.25em .6em}}\
+             td.n{{text-align:right}}img{{max-width:100%;border:1px solid #eee}}</style>\n</head>\n<body>\n<h1>{title}</h1>"
         );
         let _ = writeln!(
             s,
-            r#"<rect width="100%" height="100%" fill="white"/><text x="10" y="25" font-size="16" font-weight="bold">{} : hours per dataset</text>"#,
-            escape(&self.mixture)
+            "<table>\n<tr><th>group</th><th>trajectories</th><th>hours</th><th>share of hours</th></tr>"
         );
-        let mut y = top;
-        for d in &self.datasets {
-            let w = bar_w * d.hours / max_h;
-            let _ = writeln!(
-                s,
-                r#"<text x="{}" y="{}" text-anchor="end">{}</text><rect x="{label_w}" y="{}" width="{w:.1}" height="{}" fill="{}"/><text x="{:.1}" y="{}">{} h, {} traj.</text>"#,
-                label_w - 8.0,
-                y + 15.0,
-                escape(&d.name),
-                y + 3.0,
-                row_h - 6.0,
-                colour(&d.group),
-                label_w + w + 6.0,
-                y + 15.0,
-                hours(d.hours),
-                d.episodes
-            );
-            y += row_h;
-        }
-        y += row_h;
         for (g, e, h) in &self.groups {
             let _ = writeln!(
                 s,
-                r#"<rect x="10" y="{}" width="14" height="14" fill="{}"/><text x="30" y="{}">{}: {} h, {} trajectories</text>"#,
-                y + 2.0,
-                colour(g),
-                y + 14.0,
+                "<tr><td>{}</td><td class=\"n\">{e}</td><td class=\"n\">{}</td><td class=\"n\">{:.1}%</td></tr>",
                 escape(g),
                 hours(*h),
-                e
+                pct(*h, total_h)
             );
-            y += row_h;
         }
-        s.push_str("</svg>\n");
+        let _ = writeln!(
+            s,
+            "<tr><th>total</th><th class=\"n\">{total_e}</th><th class=\"n\">{total_h:.2}</th><th class=\"n\">100%</th></tr>\n</table>"
+        );
+        let _ = writeln!(
+            s,
+            "<table>\n<tr><th>dataset</th><th>group</th><th>trajectories</th><th>frames</th><th>hours</th>\
+             <th>sampling p</th><th>quarantined</th><th>filtered</th></tr>"
+        );
+        for d in &self.datasets {
+            let filtered: u64 = d.filtered.values().sum();
+            let _ = writeln!(
+                s,
+                "<tr><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td>\
+                 <td class=\"n\">{:.4}</td><td class=\"n\">{}</td><td class=\"n\">{filtered}</td></tr>",
+                escape(&d.name),
+                escape(&d.group),
+                d.episodes,
+                d.frames,
+                hours(d.hours),
+                d.probability,
+                d.quarantined
+            );
+        }
+        s.push_str("</table>\n");
+        for (stem, caption) in charts::PICTURES {
+            let _ = writeln!(
+                s,
+                "<figure>\n<a href=\"{stem}.png\"><img src=\"{stem}.svg\" alt=\"{caption}\"></a>\n\
+                 <figcaption>{caption} (<a href=\"{stem}.png\">PNG</a>)</figcaption>\n</figure>"
+            );
+        }
+        let q: u64 = self.datasets.iter().map(|d| d.quarantined).sum();
+        let _ = writeln!(s, "<h2>Quarantine</h2>");
+        if q == 0 {
+            let _ = writeln!(s, "<p>No episode was left out.</p>");
+        } else {
+            let _ = writeln!(s, "<p>{q} episode(s) left out.</p>\n<ul>");
+            for (name, examples) in &self.quarantine {
+                for e in examples {
+                    let _ = writeln!(
+                        s,
+                        "<li>{} episode {}: {}: {}</li>",
+                        escape(name),
+                        e["episode"],
+                        escape(e["origin"].as_str().unwrap_or_default()),
+                        escape(e["reason"].as_str().unwrap_or_default())
+                    );
+                }
+            }
+            s.push_str("</ul>\n");
+        }
+        s.push_str("</body>\n</html>\n");
         s
     }
 }
@@ -269,4 +295,5 @@ fn escape(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }

@@ -1,0 +1,336 @@
+//! `oxemix view`: one episode of a dataset as an MP4 to watch. Each frame shows the camera, a
+//! line naming the episode, the frame and its time, the task and the frame's action description,
+//! and below them one small chart per action slot: the slot's whole trajectory over the episode,
+//! the current frame marked, its value in the title, greyed where the mask says the slot is not
+//! valid. H.264, so any player opens it.
+
+use std::path::PathBuf;
+
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use super::charts::{font, text_style};
+use crate::corpus::{io_err, BuildError};
+
+/// The camera a view shows unless told otherwise (the one the trainer shows the model).
+pub const PRIMARY_CAMERA: &str = "observation.images.primary";
+const TEXT_KEY: &str = "annotation.action_text";
+/// Slot charts per row, and one chart's size.
+const COLUMNS: usize = 7;
+const PANEL: (u32, u32) = (112, 96);
+/// The camera is scaled (by a whole factor up, or down to fit) into this box.
+const CAMERA_BOX: (u32, u32) = (COLUMNS as u32 * PANEL.0, 360);
+const TEXT_HEIGHT: u32 = 66;
+const BLUE: RGBColor = RGBColor(0x4e, 0x79, 0xa7);
+const ORANGE: RGBColor = RGBColor(0xf2, 0x8e, 0x2b);
+const GREY: RGBColor = RGBColor(0xaa, 0xaa, 0xaa);
+
+#[derive(Debug, Clone)]
+pub struct ViewOptions {
+    /// A LeRobot dataset directory.
+    pub dataset: PathBuf,
+    /// The episode's `episode_index`.
+    pub episode: u64,
+    /// The video feature to show; the primary camera, or the first, by default.
+    pub camera: Option<String>,
+    /// The MP4 to write.
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ViewSummary {
+    pub out: PathBuf,
+    pub camera: String,
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+}
+
+/// One action slot over the episode.
+struct Slot {
+    name: String,
+    values: Vec<f64>,
+    valid: Vec<bool>,
+    /// The y range of its chart (its valid values', padded).
+    range: (f64, f64),
+}
+
+/// Writes episode `episode_index` of a dataset as an MP4 (see the module docs).
+pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
+    font().map_err(|e| io_err(&o.dataset, e))?;
+    let ds = lerobot::LeRobotDataset::open(&o.dataset).map_err(|e| io_err(&o.dataset, e))?;
+    let pos = ds
+        .episodes
+        .iter()
+        .position(|r| r.episode_index == o.episode)
+        .ok_or_else(|| {
+            let range = match (ds.episodes.first(), ds.episodes.last()) {
+                (Some(a), Some(b)) => {
+                    format!("episodes {} to {}", a.episode_index, b.episode_index)
+                }
+                _ => "no episodes".to_string(),
+            };
+            io_err(
+                &o.dataset.join("meta/episodes"),
+                format!("no episode {} (the dataset has {range})", o.episode),
+            )
+        })?;
+    let rec = &ds.episodes[pos];
+    let camera = match &o.camera {
+        Some(c) => c.clone(),
+        None if rec.videos.contains_key(PRIMARY_CAMERA) => PRIMARY_CAMERA.to_string(),
+        None => rec.videos.keys().next().cloned().ok_or_else(|| {
+            io_err(
+                &o.dataset.join("meta/info.json"),
+                "no video feature to show (oxemix view shows a video camera)",
+            )
+        })?,
+    };
+    let ep = ds
+        .read_episode_data(pos)
+        .map_err(|e| io_err(&o.dataset, e))?;
+    let images = ds
+        .read_camera(pos, &camera)
+        .map_err(|e| io_err(&o.dataset, e))?;
+    let n = ep.length;
+    if images.frames() != n {
+        return Err(io_err(
+            &rec.data_path,
+            format!(
+                "episode {}: {n} rows but {} frames of {camera}",
+                o.episode,
+                images.frames()
+            ),
+        ));
+    }
+    let slots = slots(&ds, &ep);
+    let descriptions = ep.strings.get(TEXT_KEY);
+
+    // The camera scaled into its box: up by a whole factor, or down to fit.
+    let (cw, ch) = (images.width.max(1), images.height.max(1));
+    let scale = (CAMERA_BOX.0 as f64 / cw as f64).min(CAMERA_BOX.1 as f64 / ch as f64);
+    let scale = if scale >= 1.0 { scale.floor() } else { scale };
+    let (iw, ih) = (
+        ((cw as f64 * scale) as u32).max(1),
+        ((ch as f64 * scale) as u32).max(1),
+    );
+    let rows = slots.len().div_ceil(COLUMNS).max(1) as u32;
+    let width = CAMERA_BOX.0;
+    let height = ih + TEXT_HEIGHT + rows * PANEL.1;
+    let height = height + height % 2;
+    let fps = ds.fps();
+
+    if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    }
+    let partial = lerobot::files::partial_of(&o.out);
+    let mut writer =
+        video::Mp4Writer::create(&partial, width, height, fps, &video::EncoderConfig::h264())
+            .map_err(|e| io_err(&o.out, e))?;
+    let mut rgb = vec![0u8; width as usize * height as usize * 3];
+    for f in 0..n {
+        let header = [
+            format!(
+                "episode {} · frame {} of {n} · {:.2} s · {camera}",
+                o.episode,
+                f + 1,
+                fps.time_of(f as u64)
+            ),
+            format!("task: {}", ep.task(f)),
+            match descriptions.map(|d| d[f].as_str()) {
+                Some(d) if !d.is_empty() => format!("described: {d}"),
+                _ => "described: (no action description; run oxemix verbalize)".to_string(),
+            },
+        ];
+        draw_frame(&mut rgb, (width, height), ih, &header, &slots, f)
+            .map_err(|e| io_err(&o.out, e))?;
+        blit(
+            &mut rgb,
+            width,
+            images.frame(f),
+            (cw, ch),
+            ((width - iw) / 2, (iw, ih)),
+        );
+        writer.push_rgb(&rgb).map_err(|e| io_err(&o.out, e))?;
+    }
+    writer.finish().map_err(|e| io_err(&o.out, e))?;
+    lerobot::files::commit(&partial, &o.out).map_err(|e| io_err(&o.out, e))?;
+    Ok(ViewSummary {
+        out: o.out.clone(),
+        camera,
+        frames: n,
+        width,
+        height,
+        fps: fps.as_f64(),
+    })
+}
+
+/// The action slots of an episode: `action`'s columns, named by `info.json` where it names
+/// them, valid where `mask.action` (when the dataset has one of the same width) is 1.
+fn slots(ds: &lerobot::LeRobotDataset, ep: &lerobot::Episode) -> Vec<Slot> {
+    let Some(action) = ep.numeric.get("action") else {
+        return Vec::new();
+    };
+    let w = action.width();
+    let mask = ep.numeric.get("mask.action").filter(|m| m.width() == w);
+    let names: Vec<String> = ds
+        .features
+        .iter()
+        .find(|f| f.key == "action")
+        .and_then(|f| f.names.as_array().cloned())
+        .filter(|n| n.len() == w)
+        .map(|n| {
+            n.iter()
+                .map(|v| v.as_str().unwrap_or_default().to_string())
+                .collect()
+        })
+        .unwrap_or_else(|| (0..w).map(|i| format!("action[{i}]")).collect());
+    (0..w)
+        .map(|s| {
+            let values: Vec<f64> = (0..ep.length)
+                .map(|f| action.values.get_f64(f * w + s))
+                .collect();
+            let valid: Vec<bool> = (0..ep.length)
+                .map(|f| {
+                    mask.is_none_or(|m| m.values.get_f64(f * w + s) != 0.0) && values[f].is_finite()
+                })
+                .collect();
+            let (lo, hi) = values
+                .iter()
+                .zip(&valid)
+                .filter(|(_, &ok)| ok)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), (&v, _)| {
+                    (lo.min(v), hi.max(v))
+                });
+            let range = if lo > hi {
+                (-1.0, 1.0)
+            } else {
+                let pad = ((hi - lo) * 0.08).max(1e-6);
+                (lo - pad, hi + pad)
+            };
+            Slot {
+                name: names[s].clone(),
+                values,
+                valid,
+                range,
+            }
+        })
+        .collect()
+}
+
+/// Draws everything but the camera into `rgb`: the header lines and the slot charts.
+fn draw_frame(
+    rgb: &mut [u8],
+    size: (u32, u32),
+    camera_height: u32,
+    header: &[String; 3],
+    slots: &[Slot],
+    f: usize,
+) -> Result<(), String> {
+    let area = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
+    let failed = |e: DrawingAreaErrorKind<_>| format!("drawing failed: {e}");
+    area.fill(&WHITE).map_err(failed)?;
+    let (_, rest) = area.split_vertically(camera_height);
+    let (text, charts) = rest.split_vertically(TEXT_HEIGHT);
+    for (i, line) in header.iter().enumerate() {
+        // Long descriptions are cut to what fits the frame's width.
+        let line: String = if line.chars().count() > 118 {
+            line.chars().take(117).chain(std::iter::once('…')).collect()
+        } else {
+            line.clone()
+        };
+        text.draw_text(&line, &text_style(13), (8, 4 + 20 * i as i32))
+            .map_err(failed)?;
+    }
+    let rows = slots.len().div_ceil(COLUMNS).max(1);
+    let n = slots.first().map_or(1, |s| s.values.len()).max(2);
+    for (s, panel) in slots
+        .iter()
+        .zip(charts.split_evenly((rows, COLUMNS)).iter())
+    {
+        let valid = s.valid[f];
+        let title = if valid {
+            format!("{} {:.3}", s.name, s.values[f])
+        } else {
+            format!("{} masked", s.name)
+        };
+        let colour = if !s.valid.iter().any(|&v| v) {
+            GREY
+        } else if s.name.starts_with("right") {
+            ORANGE
+        } else {
+            BLUE
+        };
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                title,
+                text_style(11).color(if valid { &BLACK } else { &GREY }),
+            )
+            .margin(4)
+            .build_cartesian_2d(0f64..(n - 1) as f64, s.range.0..s.range.1)
+            .map_err(failed)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_labels(0)
+            .y_labels(0)
+            .draw()
+            .map_err(failed)?;
+        // The trajectory in runs of valid frames.
+        let mut run = Vec::new();
+        for (i, (&v, &ok)) in s.values.iter().zip(&s.valid).enumerate() {
+            if ok {
+                run.push((i as f64, v));
+            } else if !run.is_empty() {
+                chart
+                    .draw_series(LineSeries::new(std::mem::take(&mut run), colour))
+                    .map_err(failed)?;
+            }
+        }
+        if !run.is_empty() {
+            chart
+                .draw_series(LineSeries::new(run, colour))
+                .map_err(failed)?;
+        }
+        if !s.valid.iter().any(|&v| v) {
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    "not valid",
+                    ((n - 1) as f64 / 2.0, (s.range.0 + s.range.1) / 2.0),
+                    text_style(10)
+                        .color(&GREY)
+                        .pos(Pos::new(HPos::Center, VPos::Center)),
+                )))
+                .map_err(failed)?;
+        }
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(f as f64, s.range.0), (f as f64, s.range.1)],
+                RED.stroke_width(1),
+            )))
+            .map_err(failed)?;
+    }
+    area.present().map_err(failed)?;
+    Ok(())
+}
+
+/// Copies the `(cw, ch)` camera frame into `rgb` (a `width`-wide frame) at `(x, 0)`, resized to
+/// `(iw, ih)` by nearest neighbour (whole-factor scaling up keeps pixels sharp).
+fn blit(
+    rgb: &mut [u8],
+    width: u32,
+    frame: &[u8],
+    (cw, ch): (u32, u32),
+    (x, (iw, ih)): (u32, (u32, u32)),
+) {
+    for y in 0..ih {
+        let sy = (y as u64 * ch as u64 / ih as u64) as usize;
+        for xi in 0..iw {
+            let sx = (xi as u64 * cw as u64 / iw as u64) as usize;
+            let src = (sy * cw as usize + sx) * 3;
+            let dst = ((y * width + x + xi) as usize) * 3;
+            rgb[dst..dst + 3].copy_from_slice(&frame[src..src + 3]);
+        }
+    }
+}
