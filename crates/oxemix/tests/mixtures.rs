@@ -898,7 +898,7 @@ data = "{data_root}/droid/1.0.1"
         ["no_instruction", "too_short", "unsuccessful"]
     );
     assert_eq!(summary.filtered, total);
-    let report = oxemix::corpus::report::report(&out).unwrap().markdown();
+    let report = oxemix::corpus::report::report(&out).unwrap().markdown(&[]);
     assert!(
         report.contains("## Filtered") && report.contains("- unsuccessful: 1"),
         "{report}"

@@ -14,11 +14,20 @@ use lerobot::LeRobotDataset;
 use oxemix::corpus::report::charts;
 use oxemix::manifest::mapping::ACTION_NAMES;
 
-/// The rectangles (their fill and width) and texts of an SVG, in drawing order.
+/// The rectangles and texts of an SVG, in drawing order.
 #[derive(Debug, Clone, PartialEq)]
 enum El {
-    Rect { fill: String, width: f64 },
+    Rect(Rect),
     Text(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct Rect {
+    fill: String,
+    x: f64,
+    y: f64,
+    width: f64,
+    height: f64,
 }
 
 fn attr<'a>(tag: &'a str, name: &str) -> &'a str {
@@ -38,10 +47,14 @@ fn elements(svg: &str) -> Vec<El> {
         let end = rest.find('>').unwrap();
         let tag = &rest[..end];
         if tag.starts_with("rect ") {
-            out.push(El::Rect {
+            let num = |name: &str| attr(tag, name).parse::<f64>().unwrap();
+            out.push(El::Rect(Rect {
                 fill: attr(tag, "fill").to_string(),
-                width: attr(tag, "width").parse().unwrap(),
-            });
+                x: num("x"),
+                y: num("y"),
+                width: num("width"),
+                height: num("height"),
+            }));
         } else if tag.starts_with("text ") {
             let close = rest.find("</text>").unwrap();
             let text = rest[end + 1..close].trim();
@@ -65,13 +78,26 @@ fn svg_size(svg: &str) -> (u32, u32) {
 }
 
 /// The bars of a picture: every filled rectangle but the white background.
-fn bars(els: &[El]) -> Vec<(String, f64)> {
+fn bars(els: &[El]) -> Vec<Rect> {
     els.iter()
         .filter_map(|e| match e {
-            El::Rect { fill, width } if fill != "#FFFFFF" => Some((fill.clone(), *width)),
+            El::Rect(r) if r.fill != "#FFFFFF" => Some(r.clone()),
             _ => None,
         })
         .collect()
+}
+
+/// Asserts `sizes` are proportional to `values` (the largest to the largest), to a pixel or two.
+fn assert_proportional(what: &str, sizes: &[f64], values: &[f64]) {
+    assert_eq!(sizes.len(), values.len(), "{what}");
+    let smax = sizes.iter().copied().fold(0.0, f64::max);
+    let vmax = values.iter().copied().fold(0.0, f64::max);
+    for (s, v) in sizes.iter().zip(values) {
+        assert!(
+            (s - smax * v / vmax).abs() <= 2.0,
+            "{what}: {s} px for {v} (the largest {smax} px for {vmax}); all {sizes:?} for {values:?}"
+        );
+    }
 }
 
 fn position(els: &[El], from: usize, pred: impl Fn(&str) -> bool) -> Option<usize> {
@@ -112,29 +138,50 @@ fn the_report_draws_every_dataset_and_slot_and_its_page_shows_them() {
         want.extend(report.groups.iter().map(|(g, _, _)| colour(g)));
     }
     assert_eq!(
-        got.iter().map(|b| b.0.clone()).collect::<Vec<_>>(),
+        got.iter().map(|b| b.fill.clone()).collect::<Vec<_>>(),
         want,
         "bar colours"
     );
-    let proportional = |bars: &[(String, f64)], values: &[f64]| {
-        let (bmax, vmax) = (
-            bars.iter().map(|b| b.1).fold(0.0, f64::max),
-            values.iter().copied().fold(0.0, f64::max),
-        );
-        for (b, v) in bars.iter().zip(values) {
-            assert!(
-                (b.1 - bmax * v / vmax).abs() <= 2.0,
-                "bar {b:?} for {v} (longest {bmax} for {vmax})"
-            );
-        }
-    };
+    let widths = |r: std::ops::Range<usize>| got[r].iter().map(|b| b.width).collect::<Vec<_>>();
     let hours: Vec<f64> = report.datasets.iter().map(|d| d.hours).collect();
     let traj: Vec<f64> = report.datasets.iter().map(|d| d.episodes as f64).collect();
-    proportional(&got[..n], &hours);
-    proportional(&got[n..2 * n], &traj);
-    proportional(
-        &got[2 * n..2 * n + g],
-        &report.groups.iter().map(|x| x.2).collect::<Vec<_>>(),
+    assert_proportional("hours per dataset", &widths(0..n), &hours);
+    assert_proportional("trajectories per dataset", &widths(n..2 * n), &traj);
+    let group_hours: Vec<f64> = report.groups.iter().map(|x| x.2).collect();
+    let group_traj: Vec<f64> = report.groups.iter().map(|x| x.1 as f64).collect();
+    assert_proportional("hours per group", &widths(2 * n..2 * n + g), &group_hours);
+    assert_proportional(
+        "trajectories per group",
+        &widths(2 * n + g..2 * n + 2 * g),
+        &group_traj,
+    );
+    // Each panel lists its rows from the top in the manifest's order, each labelled.
+    for panel in [0..n, n..2 * n, 2 * n..2 * n + g, 2 * n + g..2 * n + 2 * g] {
+        let ys: Vec<f64> = got[panel].iter().map(|b| b.y).collect();
+        assert!(
+            ys.windows(2).all(|w| w[0] < w[1]),
+            "bars not top to bottom: {ys:?}"
+        );
+    }
+    // The row labels, read left panel first and top to bottom, name the datasets in order.
+    let names: Vec<&str> = report.datasets.iter().map(|d| d.name.as_str()).collect();
+    let mut placed: Vec<(f64, f64, String)> = Vec::new();
+    let mut rest = svg.as_str();
+    while let Some(i) = rest.find("<text ") {
+        rest = &rest[i + 1..];
+        let tag = &rest[..rest.find('>').unwrap()];
+        let text = rest[rest.find('>').unwrap() + 1..rest.find("</text>").unwrap()].trim();
+        if names.contains(&text) {
+            let num = |n: &str| attr(tag, n).parse::<f64>().unwrap();
+            placed.push((num("x"), num("y"), text.to_string()));
+        }
+    }
+    placed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    let labels: Vec<&str> = placed.iter().map(|p| p.2.as_str()).collect();
+    assert_eq!(
+        labels,
+        [names.clone(), names.clone()].concat(),
+        "row labels"
     );
 
     // Episode lengths: a histogram per dataset under its caption, one bar per distinct length
@@ -152,38 +199,34 @@ fn the_report_draws_every_dataset_and_slot_and_its_page_shows_them() {
             position(&els, at + 1, |t| t.contains(" episodes, median ")).unwrap_or(els.len());
         let drawn = bars(&els[at..next]);
         assert_eq!(drawn.len(), lengths.len(), "{}: {drawn:?}", d.name);
-        assert!(drawn.iter().all(|b| b.0 == colour(&d.group)));
+        assert!(drawn.iter().all(|b| b.fill == colour(&d.group)));
+        // One bar per length, in order of length, as tall as its count.
+        assert!(drawn.windows(2).all(|w| w[0].x < w[1].x), "{}", d.name);
+        let counts: Vec<f64> = lengths
+            .iter()
+            .map(|l| ds.episodes.iter().filter(|e| e.length == *l).count() as f64)
+            .collect();
+        let heights: Vec<f64> = drawn.iter().map(|b| b.height).collect();
+        assert_proportional(&d.name, &heights, &counts);
         from = next;
     }
 
-    // Actions: per dataset its row label, then a histogram per slot under the slot's name, with
-    // bars where the dataset has valid values of the slot and "no values" where it has none.
-    let svg = std::fs::read_to_string(out.join("report.actions.svg")).unwrap();
-    let els = elements(&svg);
-    let mut from = 0;
-    for d in &report.datasets {
-        let stats = lerobot::stats::DatasetAccumulators::load(&corpus.join(&d.name)).unwrap();
-        let valid = &stats.numeric["action@valid"].moments;
-        from = position(&els, from, |t| t == d.name).unwrap_or_else(|| panic!("no row {}", d.name));
-        for (slot, name) in ACTION_NAMES.iter().enumerate() {
-            let at = position(&els, from, |t| t == *name)
-                .unwrap_or_else(|| panic!("{}: no histogram of {name}", d.name));
-            let next = position(&els, at + 1, |t| {
-                ACTION_NAMES.contains(&t) || report.datasets.iter().any(|x| x.name == t)
-            })
-            .unwrap_or(els.len());
-            let panel = &els[at..next];
-            let drawn = bars(panel);
-            if valid[slot].count > 0 {
-                assert!(!drawn.is_empty(), "{} {name}: no bars", d.name);
-                assert!(drawn.iter().all(|b| b.0 == colour(&d.group)));
-            } else {
-                assert!(drawn.is_empty(), "{} {name}: bars of no values", d.name);
-                assert!(panel.contains(&El::Text("no values".into())));
-            }
-            from = at + 1;
-        }
-    }
+    check_actions(&out, &corpus, &report, train::data::NormMode::Dataset);
+    let corpus_wide = dir.path().join("corpus-wide");
+    ok(oxemix(&[
+        "report",
+        corpus.to_str().unwrap(),
+        "--out",
+        corpus_wide.to_str().unwrap(),
+        "--normalization",
+        "corpus",
+    ]));
+    check_actions(
+        &corpus_wide,
+        &corpus,
+        &report,
+        train::data::NormMode::Corpus,
+    );
 
     // Each picture also as a PNG of the SVG's size, its bars in the groups' colours.
     for (stem, _) in charts::PICTURES {
@@ -223,6 +266,72 @@ fn the_report_draws_every_dataset_and_slot_and_its_page_shows_them() {
         md.contains("![Episode lengths](report.episode_lengths.svg)"),
         "{md}"
     );
+}
+
+/// Actions: per dataset its row label, then a histogram per slot under the slot's name: where the
+/// dataset has valid values of the slot, one bar per non-empty bin of its normalised values
+/// (worked out here from every episode), as tall as the bin's count; "no values" otherwise.
+fn check_actions(
+    out: &Path,
+    corpus: &Path,
+    report: &oxemix::corpus::report::Report,
+    mode: train::data::NormMode,
+) {
+    let svg = std::fs::read_to_string(out.join("report.actions.svg")).unwrap();
+    let els = elements(&svg);
+    let norm = train::data::Normalization::open(corpus, mode).unwrap();
+    let mut from = 0;
+    for d in &report.datasets {
+        let stats = norm.get(&d.name).unwrap();
+        let ds = LeRobotDataset::open(&corpus.join(&d.name)).unwrap();
+        assert!(
+            ds.num_episodes() <= charts::ACTION_EPISODES,
+            "the sample is read whole"
+        );
+        let mut want = vec![vec![0u64; charts::ACTION_BINS]; ACTION_NAMES.len()];
+        for e in 0..ds.num_episodes() {
+            let ep = ds.read_episode_data(e).unwrap();
+            let (a, m) = (&ep.numeric["action"], &ep.numeric["mask.action"]);
+            for i in 0..ep.length * ACTION_NAMES.len() {
+                let slot = i % ACTION_NAMES.len();
+                if m.values.get_f64(i) != 0.0 && stats.has(slot) {
+                    let v = stats.normalize(slot, a.values.get_f64(i));
+                    let b = (((v + 1.0) / 2.0 * charts::ACTION_BINS as f64).floor() as i64)
+                        .clamp(0, charts::ACTION_BINS as i64 - 1);
+                    want[slot][b as usize] += 1;
+                }
+            }
+        }
+        from = position(&els, from, |t| t == d.name).unwrap_or_else(|| panic!("no row {}", d.name));
+        for (slot, name) in ACTION_NAMES.iter().enumerate() {
+            let at = position(&els, from, |t| t == *name)
+                .unwrap_or_else(|| panic!("{}: no histogram of {name}", d.name));
+            let next = position(&els, at + 1, |t| {
+                ACTION_NAMES.contains(&t) || report.datasets.iter().any(|x| x.name == t)
+            })
+            .unwrap_or(els.len());
+            let panel = &els[at..next];
+            let drawn = bars(panel);
+            let counts: Vec<f64> = want[slot]
+                .iter()
+                .filter(|&&c| c > 0)
+                .map(|&c| c as f64)
+                .collect();
+            let what = format!("{mode:?} {} {name}", d.name);
+            if counts.is_empty() {
+                assert!(drawn.is_empty(), "{what}: bars of no values");
+                assert!(panel.contains(&El::Text("no values".into())), "{what}");
+            } else {
+                assert!(drawn
+                    .iter()
+                    .all(|b| b.fill == charts::colour_hex(report, &d.group)));
+                assert!(drawn.windows(2).all(|w| w[0].x < w[1].x), "{what}");
+                let heights: Vec<f64> = drawn.iter().map(|b| b.height).collect();
+                assert_proportional(&what, &heights, &counts);
+            }
+            from = at + 1;
+        }
+    }
 }
 
 /// Mean absolute difference of two RGB images of the same size.
@@ -338,5 +447,49 @@ fn view_writes_each_frame_of_the_episode_with_its_camera_and_actions() {
     assert!(
         !dir.path().join("x.mp4").exists()
             && !Path::new(&format!("{}.partial", dir.path().join("x.mp4").display())).exists()
+    );
+}
+
+/// A corpus the pictures cannot read (a dataset's statistics gone) still gets its tables and
+/// composition, with a warning naming what is missing, and a page that shows only what was drawn;
+/// a quarantine line's text reaches the page escaped.
+#[test]
+fn a_corpus_without_what_the_pictures_read_still_gets_its_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    common::verbalized_sample(&corpus);
+    std::fs::remove_file(corpus.join("droid/meta/oxemix_stats.json")).unwrap();
+    std::fs::write(
+        corpus.join("droid/meta/oxemix_quarantine.jsonl"),
+        "{\"episode\": \"<script>\", \"origin\": \"<b>x</b>\", \"reason\": \"a & b\"}\n",
+    )
+    .unwrap();
+    let manifest = corpus.join("oxemix.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    for d in m["datasets"].as_array_mut().unwrap() {
+        if d["name"] == "droid" {
+            d["quarantined"] = 1.into();
+        }
+    }
+    std::fs::write(&manifest, m.to_string()).unwrap();
+    let out = oxemix(&["report", corpus.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("drawing the composition only") && err.contains("oxemix_stats.json"),
+        "{err}"
+    );
+    assert!(corpus.join("report.composition.png").is_file());
+    assert!(!corpus.join("report.actions.svg").exists());
+    let html = std::fs::read_to_string(corpus.join("report.html")).unwrap();
+    assert!(html.contains("report.composition.svg") && !html.contains("report.actions.svg"));
+    assert!(
+        !html.contains("<script>") && !html.contains("<b>"),
+        "{html}"
+    );
+    assert!(
+        html.contains("&lt;b&gt;x&lt;/b&gt;") && html.contains("a &amp; b"),
+        "{html}"
     );
 }

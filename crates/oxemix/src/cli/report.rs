@@ -36,14 +36,27 @@ pub(crate) fn run(args: ReportArgs) -> anyhow::Result<ExitCode> {
         json,
     } = args;
     let report = oxemix::corpus::report::report(&corpus)?;
-    let samples = charts::read_samples(&corpus, normalization)?;
+    // The tables and the composition need only oxemix.json; the other pictures read each
+    // dataset's episodes and statistics, and a corpus without them still gets the rest.
+    let samples = match charts::read_samples(&corpus, normalization) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            eprintln!("oxemix report: drawing the composition only: {e}");
+            None
+        }
+    };
     let dir = out.unwrap_or_else(|| corpus.clone());
     std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-    let md = report.markdown();
-    let pictures = charts::write_all(&report, &samples, normalization, &dir)?;
+    let drawn = if samples.is_some() {
+        &charts::PICTURES[..]
+    } else {
+        &charts::PICTURES[..1]
+    };
+    let md = report.markdown(drawn);
+    let pictures = charts::write_all(&report, samples.as_deref(), normalization, &dir)?;
     let html = dir.join("report.html");
     lerobot::writer::write_atomic(&dir.join("report.md"), md.as_bytes())?;
-    lerobot::writer::write_atomic(&html, report.html().as_bytes())?;
+    lerobot::writer::write_atomic(&html, report.html(drawn).as_bytes())?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

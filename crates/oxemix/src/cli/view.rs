@@ -8,8 +8,8 @@ use clap::Args;
 use oxemix::corpus::report::view::{view, ViewOptions};
 
 /// Write one episode of a LeRobot dataset as an MP4 (H.264) to watch: the camera, the task and
-/// the frame's action description, and a chart per action slot (its trajectory, the current
-/// frame marked, its value; greyed where the mask says the slot is not valid).
+/// the frame's action description, and a chart per action slot (its trajectory with gaps where
+/// the mask says the slot is not valid, the current frame marked, its value or "masked").
 #[derive(Args)]
 pub(crate) struct ViewArgs {
     /// A LeRobot dataset directory (one dataset of a corpus, or any v3.0/v2.1 dataset).

@@ -4,11 +4,11 @@
 //!   shows its corpus (one bar per dataset and one per group in each of the two measures);
 //! - `episode_lengths`: one histogram of episode lengths per dataset;
 //! - `actions`: one histogram per dataset and action slot of the valid values after the trainer's
-//!   normalisation, so a dataset whose mapping or statistics are off stands out (a spike at 0, a
-//!   pile at the clip edges, a slot that should move and does not).
+//!   normalisation, so a dataset whose mapping or statistics are off stands out (a slot that
+//!   should move sitting at -1, a pile at the clip edges, a gripper with one state).
 //!
-//! Text is laid out with the DejaVu Sans the binary carries (`assets/`), so a picture comes out
-//! the same on every machine and needs no system font.
+//! Text is laid out, and the PNGs' set, with the DejaVu Sans the binary carries (`assets/`), so
+//! no system font is needed; the SVGs name `sans-serif` and show in the viewer's.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -70,8 +70,9 @@ pub struct DatasetSample {
     pub lengths: Vec<u64>,
     /// How many episodes (evenly spread) the action values were read from.
     pub sampled: usize,
-    /// Per slot, the normalised valid values of the sampled episodes (empty where none is valid).
-    pub actions: Vec<Vec<f32>>,
+    /// Per slot, the histogram ([`ACTION_BINS`] bins over [-1, 1]) of the sampled episodes'
+    /// normalised valid values; all zero where none is valid.
+    pub actions: Vec<Vec<u64>>,
 }
 
 /// Reads what the pictures need of every dataset with episodes: the episode lengths from the
@@ -81,9 +82,14 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
     let path = corpus.join(CORPUS_MANIFEST);
     let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
     let manifest: serde_json::Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let listed = listed_datasets(corpus, &manifest)?;
+    // A corpus whose every dataset came out empty has nothing to draw but its tables.
+    if listed.iter().all(|l| l.root.is_none()) {
+        return Ok(Vec::new());
+    }
     let norm = Normalization::open(corpus, mode).map_err(|e| io_err(corpus, e))?;
     let mut out = Vec::new();
-    for listed in listed_datasets(corpus, &manifest)? {
+    for listed in listed {
         let Some(root) = listed.root else { continue };
         let ds = lerobot::LeRobotDataset::open(&root).map_err(|e| io_err(&root, e))?;
         let stats = norm.get(&listed.name).ok_or_else(|| {
@@ -94,7 +100,7 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
         })?;
         let n = ds.num_episodes();
         let sampled = n.min(ACTION_EPISODES);
-        let mut actions = vec![Vec::new(); ACTION_NAMES.len()];
+        let mut actions = vec![vec![0u64; ACTION_BINS]; ACTION_NAMES.len()];
         for k in 0..sampled {
             // Evenly spread: the k-th of `sampled` equal parts of the episodes, its first.
             let e = k * n / sampled;
@@ -115,7 +121,7 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
                 let slot = i % ACTION_NAMES.len();
                 let a = action.values.get_f64(i);
                 if mask.values.get_f64(i) != 0.0 && a.is_finite() && stats.has(slot) {
-                    actions[slot].push(stats.normalize(slot, a) as f32);
+                    actions[slot][bin(stats.normalize(slot, a), -1.0, 1.0, ACTION_BINS)] += 1;
                 }
             }
         }
@@ -134,17 +140,23 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
     Ok(out)
 }
 
-/// Counts of `values` in `bins` equal bins over `[lo, hi]`, the ends included in the edge bins.
-pub fn histogram(values: impl Iterator<Item = f64>, lo: f64, hi: f64, bins: usize) -> Vec<u64> {
-    let mut counts = vec![0u64; bins];
+/// The bin of `v` among `bins` equal bins over `[lo, hi]`, values beyond the ends (and NaN) in
+/// the edge bins.
+fn bin(v: f64, lo: f64, hi: f64, bins: usize) -> usize {
     let width = (hi - lo) / bins as f64;
+    if width > 0.0 && v.is_finite() {
+        ((v - lo) / width).floor().clamp(0.0, (bins - 1) as f64) as usize
+    } else {
+        0
+    }
+}
+
+/// Counts of `values` in `bins` equal bins over `[lo, hi]`, values beyond the ends (and NaN)
+/// in the edge bins.
+pub fn histogram(values: impl Iterator<Item = f64>, lo: f64, hi: f64, bins: usize) -> Vec<u64> {
+    let mut counts = vec![0u64; bins.max(1)];
     for v in values {
-        let i = if width > 0.0 {
-            ((v - lo) / width).floor().clamp(0.0, (bins - 1) as f64) as usize
-        } else {
-            0
-        };
-        counts[i] += 1;
+        counts[bin(v, lo, hi, bins.max(1))] += 1;
     }
     counts
 }
@@ -155,8 +167,9 @@ pub fn histogram(values: impl Iterator<Item = f64>, lo: f64, hi: f64, bins: usiz
 pub fn length_bins(lengths: &[u64]) -> (f64, f64, usize) {
     let lo = lengths.iter().copied().min().unwrap_or(0);
     let hi = lengths.iter().copied().max().unwrap_or(0);
-    let values = (hi - lo + 1) as usize;
-    if values < LENGTH_BINS {
+    let values = hi.saturating_sub(lo).saturating_add(1);
+    if values < LENGTH_BINS as u64 {
+        let values = values as usize;
         let pad = 5usize.saturating_sub(values).div_ceil(2);
         let (lo, hi) = (lo as f64 - 0.5 - pad as f64, hi as f64 + 0.5 + pad as f64);
         (lo, hi, values + 2 * pad)
@@ -222,15 +235,19 @@ fn write(picture: &impl Picture, dir: &Path, stem: &str) -> Result<[PathBuf; 2],
     Ok([svg_path, png_path])
 }
 
-/// Draws every picture of [`PICTURES`] into `dir`; returns the files written.
+/// Draws the pictures of [`PICTURES`] into `dir` (without `samples`, the composition only);
+/// returns the files written.
 pub fn write_all(
     report: &Report,
-    samples: &[DatasetSample],
+    samples: Option<&[DatasetSample]>,
     mode: NormMode,
     dir: &Path,
 ) -> Result<Vec<PathBuf>, BuildError> {
     let mut files = Vec::new();
     files.extend(write(&Composition { report }, dir, PICTURES[0].0)?);
+    let Some(samples) = samples else {
+        return Ok(files);
+    };
     files.extend(write(&Lengths { report, samples }, dir, PICTURES[1].0)?);
     files.extend(write(
         &Actions {
@@ -265,47 +282,52 @@ fn bars<DB: DrawingBackend>(
     counts: bool,
 ) -> Result<(), String> {
     let n = bars.len();
-    let max = bars.iter().map(|b| b.value).fold(0.0, f64::max);
+    let max = bars
+        .iter()
+        .map(|b| b.value)
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max);
     // Room on the right for the longest note.
-    let max = if max > 0.0 { max * 1.45 } else { 1.0 };
+    let max = if max > 0.0 && (max * 1.45).is_finite() {
+        max * 1.45
+    } else {
+        1.0
+    };
+    // Ticks with the digits their spacing needs; counts only at whole numbers.
+    let digits = if counts || max >= 10.0 {
+        0
+    } else {
+        (-(max / 5.0).log10().floor()).clamp(0.0, 6.0) as usize
+    };
+    let tick = |v: &f64| {
+        if counts && v.fract() != 0.0 {
+            String::new()
+        } else {
+            format!("{v:.digits$}")
+        }
+    };
+    // Row i (from the top) spans [n - 1 - i, n - i] of the y axis, which counts from the bottom.
+    let rows = n.max(1) as f64;
     let mut chart = ChartBuilder::on(area)
         .caption(caption, text_style(15))
         .margin(8)
         .x_label_area_size(24)
         .y_label_area_size(label_width)
-        .build_cartesian_2d(0f64..max, (0..n).into_segmented())
+        .build_cartesian_2d(0f64..max, 0f64..rows)
         .map_err(drawing)?;
-    // Row i (from the top) is segment n - 1 - i (segments count from the bottom).
-    let at = |i: usize| n - 1 - i;
-    let label = |v: &SegmentValue<usize>| match v {
-        SegmentValue::CenterOf(s) if *s < n => bars[n - 1 - *s].label.clone(),
-        _ => String::new(),
-    };
     chart
         .configure_mesh()
         .disable_y_mesh()
-        .y_labels(n)
-        .y_label_formatter(&label)
-        .x_label_formatter(&|v| {
-            if counts {
-                format!("{v:.0}")
-            } else {
-                format!("{v}")
-            }
-        })
+        .y_labels(0)
+        .x_label_formatter(&tick)
         .x_labels(5)
         .label_style(text_style(12))
         .draw()
         .map_err(drawing)?;
+    let top = |i: usize| rows - i as f64;
     chart
         .draw_series(bars.iter().enumerate().map(|(i, b)| {
-            let mut r = Rectangle::new(
-                [
-                    (0.0, SegmentValue::Exact(at(i))),
-                    (b.value, SegmentValue::Exact(at(i) + 1)),
-                ],
-                b.colour.filled(),
-            );
+            let mut r = Rectangle::new([(0.0, top(i) - 1.0), (b.value, top(i))], b.colour.filled());
             r.set_margin(3, 3, 0, 0);
             r
         }))
@@ -314,11 +336,22 @@ fn bars<DB: DrawingBackend>(
         .draw_series(bars.iter().enumerate().map(|(i, b)| {
             Text::new(
                 format!(" {}", b.note),
-                (b.value, SegmentValue::CenterOf(at(i))),
+                (b.value, top(i) - 0.5),
                 text_style(12).pos(Pos::new(HPos::Left, VPos::Center)),
             )
         }))
         .map_err(drawing)?;
+    // Each row's label left of the axis, at its bar's height.
+    let (bx, by) = area.get_base_pixel();
+    for (i, b) in bars.iter().enumerate() {
+        let (x, y) = chart.backend_coord(&(0.0, top(i) - 0.5));
+        area.draw_text(
+            &b.label,
+            &text_style(12).pos(Pos::new(HPos::Right, VPos::Center)),
+            (x - bx - 6, y - by),
+        )
+        .map_err(drawing)?;
+    }
     Ok(())
 }
 
@@ -337,6 +370,7 @@ impl Composition<'_> {
             .datasets
             .iter()
             .map(|d| d.name.chars().count())
+            .chain(self.report.groups.iter().map(|g| g.0.chars().count()))
             .max()
             .unwrap_or(0);
         (longest as u32 * 8 + 16).clamp(90, 320)
@@ -572,7 +606,7 @@ impl Picture for Actions<'_> {
             )
             .map_err(drawing)?;
             let fill = colour(self.report, &s.group).filled();
-            for (slot, values) in s.actions.iter().enumerate() {
+            for (slot, counts) in s.actions.iter().enumerate() {
                 let panel = &cells[d * ACTION_NAMES.len() + slot];
                 let mut chart = ChartBuilder::on(panel)
                     .caption(ACTION_NAMES[slot], text_style(10))
@@ -588,7 +622,7 @@ impl Picture for Actions<'_> {
                     .label_style(text_style(10))
                     .draw()
                     .map_err(drawing)?;
-                if values.is_empty() {
+                if counts.iter().all(|&c| c == 0) {
                     chart
                         .draw_series(std::iter::once(Text::new(
                             "no values",
@@ -600,7 +634,6 @@ impl Picture for Actions<'_> {
                         .map_err(drawing)?;
                     continue;
                 }
-                let counts = histogram(values.iter().map(|&v| v as f64), -1.0, 1.0, ACTION_BINS);
                 let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
                 let width = 2.0 / ACTION_BINS as f64;
                 chart

@@ -97,8 +97,9 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
 }
 
 impl Report {
-    /// The composition as markdown tables.
-    pub fn markdown(&self) -> String {
+    /// The composition as markdown tables, linking the pictures `pictures` (stem, caption; of
+    /// [`charts::PICTURES`]).
+    pub fn markdown(&self, pictures: &[(&str, &str)]) -> String {
         let mut s = String::new();
         let total_h: f64 = self.datasets.iter().map(|d| d.hours).sum();
         let total_e: u64 = self.datasets.iter().map(|d| d.episodes).sum();
@@ -161,7 +162,7 @@ impl Report {
             }
         }
         let _ = writeln!(s, "\n## Pictures\n");
-        for (stem, caption) in charts::PICTURES {
+        for (stem, caption) in pictures {
             let _ = writeln!(s, "![{caption}]({stem}.svg)");
         }
         let q: u64 = self.datasets.iter().map(|d| d.quarantined).sum();
@@ -172,13 +173,10 @@ impl Report {
             let _ = writeln!(s, "{q} episode(s) left out.\n");
             for (name, examples) in &self.quarantine {
                 for e in examples {
-                    let which = match (e["episode"].as_u64(), e["through"].as_u64()) {
-                        (Some(a), Some(b)) if b > a + 1 => format!("episodes {a} to {}", b - 1),
-                        _ => format!("episode {}", e["episode"]),
-                    };
                     let _ = writeln!(
                         s,
-                        "- {name} {which}: {}: {}",
+                        "- {name} {}: {}: {}",
+                        which(e),
                         e["origin"].as_str().unwrap_or_default(),
                         e["reason"].as_str().unwrap_or_default()
                     );
@@ -188,9 +186,10 @@ impl Report {
         s
     }
 
-    /// The report as one HTML page: the tables of [`Report::markdown`] and the pictures of
-    /// [`charts::PICTURES`] (as SVG, each linking to its PNG), which sit beside it.
-    pub fn html(&self) -> String {
+    /// The report as one HTML page: the tables of [`Report::markdown`] and the pictures
+    /// `pictures` (stem, caption; of [`charts::PICTURES`]) as SVG, each linking to its PNG, which
+    /// sit beside it.
+    pub fn html(&self, pictures: &[(&str, &str)]) -> String {
         let mut s = String::new();
         let total_h: f64 = self.datasets.iter().map(|d| d.hours).sum();
         let total_e: u64 = self.datasets.iter().map(|d| d.episodes).sum();
@@ -240,7 +239,7 @@ impl Report {
             );
         }
         s.push_str("</table>\n");
-        for (stem, caption) in charts::PICTURES {
+        for (stem, caption) in pictures {
             let _ = writeln!(
                 s,
                 "<figure>\n<a href=\"{stem}.png\"><img src=\"{stem}.svg\" alt=\"{caption}\"></a>\n\
@@ -257,9 +256,9 @@ impl Report {
                 for e in examples {
                     let _ = writeln!(
                         s,
-                        "<li>{} episode {}: {}: {}</li>",
+                        "<li>{} {}: {}: {}</li>",
                         escape(name),
-                        e["episode"],
+                        escape(&which(e)),
                         escape(e["origin"].as_str().unwrap_or_default()),
                         escape(e["reason"].as_str().unwrap_or_default())
                     );
@@ -269,6 +268,14 @@ impl Report {
         }
         s.push_str("</body>\n</html>\n");
         s
+    }
+}
+
+/// Which episodes a quarantine line names: `episode N`, or `episodes A to B` for a range.
+fn which(e: &Value) -> String {
+    match (e["episode"].as_u64(), e["through"].as_u64()) {
+        (Some(a), Some(b)) if b > a.saturating_add(1) => format!("episodes {a} to {}", b - 1),
+        _ => format!("episode {}", e["episode"]),
     }
 }
 

@@ -1,8 +1,9 @@
 //! `oxemix view`: one episode of a dataset as an MP4 to watch. Each frame shows the camera, a
 //! line naming the episode, the frame and its time, the task and the frame's action description,
 //! and below them one small chart per action slot: the slot's whole trajectory over the episode,
-//! the current frame marked, its value in the title, greyed where the mask says the slot is not
-//! valid. H.264, so any player opens it.
+//! the current frame marked, its value in the title ("masked" where the mask says the slot is not
+//! valid; gaps in the line there; grey throughout for a slot never valid). H.264, so any player
+//! opens it.
 
 use std::path::PathBuf;
 
@@ -21,6 +22,8 @@ const PANEL: (u32, u32) = (112, 96);
 /// The camera is scaled (by a whole factor up, or down to fit) into this box.
 const CAMERA_BOX: (u32, u32) = (COLUMNS as u32 * PANEL.0, 360);
 const TEXT_HEIGHT: u32 = 66;
+/// Camera frames decoded at a time.
+const CHUNK: usize = 64;
 const BLUE: RGBColor = RGBColor(0x4e, 0x79, 0xa7);
 const ORANGE: RGBColor = RGBColor(0xf2, 0x8e, 0x2b);
 const GREY: RGBColor = RGBColor(0xaa, 0xaa, 0xaa);
@@ -54,6 +57,51 @@ struct Slot {
     valid: Vec<bool>,
     /// The y range of its chart (its valid values', padded).
     range: (f64, f64),
+    /// The trajectory to draw: runs of valid frames, each at most [`LINE_POINTS`] points.
+    runs: Vec<Vec<(f64, f64)>>,
+}
+
+/// A chart is about 100 pixels wide: a run of more frames is drawn as each bucket's first,
+/// lowest and highest value, so every frame costs the same whatever the episode's length and
+/// spikes still show.
+const LINE_POINTS: usize = 3 * PANEL.0 as usize;
+
+/// The runs of valid frames of `values`, each thinned to at most [`LINE_POINTS`] points.
+fn runs(values: &[f64], valid: &[bool]) -> Vec<Vec<(f64, f64)>> {
+    let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut run = Vec::new();
+    for (i, (&v, &ok)) in values.iter().zip(valid).enumerate() {
+        if ok {
+            run.push((i as f64, v));
+        } else if !run.is_empty() {
+            runs.push(std::mem::take(&mut run));
+        }
+    }
+    if !run.is_empty() {
+        runs.push(run);
+    }
+    runs.into_iter()
+        .map(|run| {
+            if run.len() <= LINE_POINTS {
+                return run;
+            }
+            let per = run.len().div_ceil(LINE_POINTS / 3);
+            run.chunks(per)
+                .flat_map(|c| {
+                    let lo = c
+                        .iter()
+                        .copied()
+                        .fold(c[0], |a, p| if p.1 < a.1 { p } else { a });
+                    let hi = c
+                        .iter()
+                        .copied()
+                        .fold(c[0], |a, p| if p.1 > a.1 { p } else { a });
+                    let (a, b) = if lo.0 <= hi.0 { (lo, hi) } else { (hi, lo) };
+                    [c[0], a, b]
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// Writes episode `episode_index` of a dataset as an MP4 (see the module docs).
@@ -90,25 +138,44 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
     let ep = ds
         .read_episode_data(pos)
         .map_err(|e| io_err(&o.dataset, e))?;
-    let images = ds
-        .read_camera(pos, &camera)
-        .map_err(|e| io_err(&o.dataset, e))?;
+    let span = rec.videos.get(&camera).ok_or_else(|| {
+        io_err(
+            &o.dataset.join("meta/info.json"),
+            format!(
+                "no video feature '{camera}' (the episode has {})",
+                rec.videos.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
+        )
+    })?;
+    store::ensure(&span.path).map_err(|e| io_err(&span.path, e))?;
+    let mut reader = video::Mp4Reader::open(&span.path).map_err(|e| io_err(&span.path, e))?;
+    let (cw, ch) = (reader.info().width, reader.info().height);
+    // The stream must be the size info.json declares before a frame is decoded.
+    let declared = ds
+        .features
+        .iter()
+        .find(|f| f.key == camera)
+        .and_then(|f| f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)));
+    if declared != Some(ch as usize * cw as usize * 3) {
+        return Err(io_err(
+            &span.path,
+            format!(
+                "the video is {cw}x{ch}, which is not the shape info.json declares for '{camera}'"
+            ),
+        ));
+    }
     let n = ep.length;
-    if images.frames() != n {
+    if n == 0 {
         return Err(io_err(
             &rec.data_path,
-            format!(
-                "episode {}: {n} rows but {} frames of {camera}",
-                o.episode,
-                images.frames()
-            ),
+            format!("episode {} has no frames", o.episode),
         ));
     }
     let slots = slots(&ds, &ep);
     let descriptions = ep.strings.get(TEXT_KEY);
 
     // The camera scaled into its box: up by a whole factor, or down to fit.
-    let (cw, ch) = (images.width.max(1), images.height.max(1));
+    let (cw, ch) = (cw.max(1), ch.max(1));
     let scale = (CAMERA_BOX.0 as f64 / cw as f64).min(CAMERA_BOX.1 as f64 / ch as f64);
     let scale = if scale >= 1.0 { scale.floor() } else { scale };
     let (iw, ih) = (
@@ -125,37 +192,68 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     }
     let partial = lerobot::files::partial_of(&o.out);
-    let mut writer =
-        video::Mp4Writer::create(&partial, width, height, fps, &video::EncoderConfig::h264())
-            .map_err(|e| io_err(&o.out, e))?;
-    let mut rgb = vec![0u8; width as usize * height as usize * 3];
-    for f in 0..n {
-        let header = [
-            format!(
-                "episode {} · frame {} of {n} · {:.2} s · {camera}",
-                o.episode,
-                f + 1,
-                fps.time_of(f as u64)
-            ),
-            format!("task: {}", ep.task(f)),
-            match descriptions.map(|d| d[f].as_str()) {
-                Some(d) if !d.is_empty() => format!("described: {d}"),
-                _ => "described: (no action description; run oxemix verbalize)".to_string(),
-            },
-        ];
-        draw_frame(&mut rgb, (width, height), ih, &header, &slots, f)
-            .map_err(|e| io_err(&o.out, e))?;
-        blit(
-            &mut rgb,
-            width,
-            images.frame(f),
-            (cw, ch),
-            ((width - iw) / 2, (iw, ih)),
-        );
-        writer.push_rgb(&rgb).map_err(|e| io_err(&o.out, e))?;
+    let mut encode = || -> Result<(), BuildError> {
+        let mut writer =
+            video::Mp4Writer::create(&partial, width, height, fps, &video::EncoderConfig::h264())
+                .map_err(|e| io_err(&o.out, e))?;
+        let mut rgb = vec![0u8; width as usize * height as usize * 3];
+        // The camera decoded a chunk at a time: an episode's frames need not fit in memory.
+        let mut chunk: Vec<video::DecodedFrame> = Vec::new();
+        for f in 0..n {
+            if f % CHUNK == 0 {
+                let end = (f + CHUNK).min(n);
+                let t0 = span.from_timestamp;
+                chunk = reader
+                    .decode_range_at_most(
+                        t0 + fps.time_of(f as u64),
+                        t0 + fps.time_of(end as u64),
+                        end - f,
+                    )
+                    .map_err(|e| io_err(&span.path, e))?;
+                if chunk.len() != end - f {
+                    return Err(io_err(
+                        &span.path,
+                        format!(
+                            "episode {}: frames {f} to {} of {camera} are {} frames in the video",
+                            o.episode,
+                            end - 1,
+                            chunk.len()
+                        ),
+                    ));
+                }
+            }
+            let header = [
+                format!(
+                    "episode {} · frame {} of {n} · {:.2} s · {camera}",
+                    o.episode,
+                    f + 1,
+                    fps.time_of(f as u64)
+                ),
+                format!("task: {}", ep.task(f)),
+                match descriptions.and_then(|d| d.get(f)).map(String::as_str) {
+                    Some(d) if !d.is_empty() => format!("described: {d}"),
+                    _ => "described: (no action description; run oxemix verbalize)".to_string(),
+                },
+            ];
+            draw_frame(&mut rgb, (width, height), ih, &header, &slots, f)
+                .map_err(|e| io_err(&o.out, e))?;
+            blit(
+                &mut rgb,
+                width,
+                &chunk[f % CHUNK].rgb,
+                (cw, ch),
+                ((width - iw) / 2, (iw, ih)),
+            );
+            writer.push_rgb(&rgb).map_err(|e| io_err(&o.out, e))?;
+        }
+        writer.finish().map_err(|e| io_err(&o.out, e))?;
+        lerobot::files::commit(&partial, &o.out).map_err(|e| io_err(&o.out, e))
+    };
+    if let Err(e) = encode() {
+        // A failed view leaves nothing behind.
+        let _ = std::fs::remove_file(&partial);
+        return Err(e);
     }
-    writer.finish().map_err(|e| io_err(&o.out, e))?;
-    lerobot::files::commit(&partial, &o.out).map_err(|e| io_err(&o.out, e))?;
     Ok(ViewSummary {
         out: o.out.clone(),
         camera,
@@ -211,6 +309,7 @@ fn slots(ds: &lerobot::LeRobotDataset, ep: &lerobot::Episode) -> Vec<Slot> {
             };
             Slot {
                 name: names[s].clone(),
+                runs: runs(&values, &valid),
                 values,
                 valid,
                 range,
@@ -277,20 +376,9 @@ fn draw_frame(
             .y_labels(0)
             .draw()
             .map_err(failed)?;
-        // The trajectory in runs of valid frames.
-        let mut run = Vec::new();
-        for (i, (&v, &ok)) in s.values.iter().zip(&s.valid).enumerate() {
-            if ok {
-                run.push((i as f64, v));
-            } else if !run.is_empty() {
-                chart
-                    .draw_series(LineSeries::new(std::mem::take(&mut run), colour))
-                    .map_err(failed)?;
-            }
-        }
-        if !run.is_empty() {
+        for run in &s.runs {
             chart
-                .draw_series(LineSeries::new(run, colour))
+                .draw_series(LineSeries::new(run.iter().copied(), colour))
                 .map_err(failed)?;
         }
         if !s.valid.iter().any(|&v| v) {
