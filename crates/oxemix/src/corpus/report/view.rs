@@ -422,3 +422,27 @@ fn blit(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs split at masked frames; a long run is thinned to at most LINE_POINTS points, in
+    /// frame order, keeping its first frame and a one-frame spike.
+    #[test]
+    fn runs_split_at_masked_frames_and_long_runs_keep_their_spikes() {
+        let n = 5000;
+        let mut values: Vec<f64> = (0..n).map(|i| (i as f64 / 300.0).sin()).collect();
+        values[3217] = 40.0;
+        let mut valid = vec![true; n];
+        valid[10] = false;
+        let r = runs(&values, &valid);
+        assert_eq!(r.len(), 2);
+        assert_eq!(r[0].len(), 10, "a short run is kept whole");
+        assert!(r[1].len() <= LINE_POINTS, "{}", r[1].len());
+        assert_eq!(r[1][0], (11.0, values[11]));
+        assert!(r[1].windows(2).all(|w| w[0].0 <= w[1].0), "frame order");
+        assert!(r[1].contains(&(3217.0, 40.0)), "the spike survives");
+        assert!(runs(&values, &vec![false; n]).is_empty());
+    }
+}
