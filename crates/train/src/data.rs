@@ -136,7 +136,8 @@ pub struct CorpusOptions {
 }
 
 const GRIPPER_SLOTS: [usize; 2] = [6, 13];
-const TEXT_KEY: &str = "annotation.action_text";
+/// The action descriptions `oxemix verbalize` adds, as text and as integers.
+pub const TEXT_KEY: &str = "annotation.action_text";
 const INT_KEY: &str = "annotation.action_int";
 /// The camera the trainer shows the model.
 pub const PRIMARY_CAMERA: &str = "observation.images.primary";
@@ -352,6 +353,32 @@ impl SlotStats {
     pub fn has(&self, slot: usize) -> bool {
         GRIPPER_SLOTS.contains(&slot) || (self.low[slot].is_finite() && self.high[slot].is_finite())
     }
+}
+
+/// Calls `f(i, a)` for every valid action value of `ep`: `i` its index in the frame-major
+/// (length x [`ACTION_DIM`]) layout, `a` the value normalised with `norm`. A value is valid where
+/// `mask.action` is 1, it is finite and its slot has statistics. What the trainer learns from,
+/// and what `oxemix report` draws.
+pub fn each_valid_action(
+    ep: &lerobot::Episode,
+    norm: &SlotStats,
+    mut f: impl FnMut(usize, f64),
+) -> Result<(), String> {
+    let col = |key: &str| {
+        ep.numeric
+            .get(key)
+            .filter(|c| c.width() == ACTION_DIM)
+            .ok_or_else(|| format!("{}: no {ACTION_DIM}-wide '{key}'", ep.origin))
+    };
+    let (action, mask) = (col("action")?, col("mask.action")?);
+    for i in 0..ep.length * ACTION_DIM {
+        let slot = i % ACTION_DIM;
+        let a = action.values.get_f64(i);
+        if mask.values.get_f64(i) != 0.0 && a.is_finite() && norm.has(slot) {
+            f(i, norm.normalize(slot, a));
+        }
+    }
+    Ok(())
 }
 
 /// The normalisation of a run: how it was chosen and each dataset's statistics (what
@@ -762,24 +789,13 @@ impl Corpus {
                 )
             })?;
             let ep = ds.read_episode_data(e).map_err(|e| e.to_string())?;
-            let col = |key: &str| {
-                ep.numeric
-                    .get(key)
-                    .filter(|c| c.width() == ACTION_DIM)
-                    .ok_or_else(|| format!("{}: no {ACTION_DIM}-wide '{key}'", ep.origin))
-            };
-            let (action, mask_col) = (col("action")?, col("mask.action")?);
             let n = ep.length;
             let mut actions = vec![0f32; n * ACTION_DIM];
             let mut mask = vec![0f32; n * ACTION_DIM];
-            for i in 0..n * ACTION_DIM {
-                let slot = i % ACTION_DIM;
-                let a = action.values.get_f64(i);
-                if mask_col.values.get_f64(i) != 0.0 && a.is_finite() && norm.has(slot) {
-                    mask[i] = 1.0;
-                    actions[i] = norm.normalize(slot, a) as f32;
-                }
-            }
+            each_valid_action(&ep, norm, |i, a| {
+                mask[i] = 1.0;
+                actions[i] = a as f32;
+            })?;
             let strings = |key: &str| {
                 ep.strings
                     .get(key)

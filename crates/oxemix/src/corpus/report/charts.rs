@@ -25,7 +25,7 @@ use crate::manifest::mapping::ACTION_NAMES;
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 const FAMILY: &str = "sans-serif";
 /// Group colours, in order of a group's first appearance in the corpus manifest.
-const PALETTE: [RGBColor; 6] = [
+pub(super) const PALETTE: [RGBColor; 6] = [
     RGBColor(0x4e, 0x79, 0xa7),
     RGBColor(0xf2, 0x8e, 0x2b),
     RGBColor(0x59, 0xa1, 0x4f),
@@ -105,32 +105,14 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
             // Evenly spread: the k-th of `sampled` equal parts of the episodes, its first.
             let e = k * n / sampled;
             let ep = ds.read_episode_data(e).map_err(|err| io_err(&root, err))?;
-            let col = |key: &str| {
-                ep.numeric
-                    .get(key)
-                    .filter(|c| c.width() == ACTION_NAMES.len())
-                    .ok_or_else(|| {
-                        io_err(
-                            &root,
-                            format!("{}: no {}-wide '{key}'", ep.origin, ACTION_NAMES.len()),
-                        )
-                    })
-            };
-            let (action, mask) = (col("action")?, col("mask.action")?);
-            for i in 0..ep.length * ACTION_NAMES.len() {
-                let slot = i % ACTION_NAMES.len();
-                let a = action.values.get_f64(i);
-                if mask.values.get_f64(i) != 0.0 && a.is_finite() && stats.has(slot) {
-                    actions[slot][bin(stats.normalize(slot, a), -1.0, 1.0, ACTION_BINS)] += 1;
-                }
-            }
+            train::data::each_valid_action(&ep, stats, |i, a| {
+                actions[i % ACTION_NAMES.len()][bin(a, -1.0, 1.0, ACTION_BINS)] += 1;
+            })
+            .map_err(|e| io_err(&root, e))?;
         }
         out.push(DatasetSample {
             name: listed.name.clone(),
-            group: match listed.entry["group"].as_str() {
-                Some(g) if !g.is_empty() => g.to_string(),
-                _ => "other".to_string(),
-            },
+            group: super::group_of(&listed.entry),
             fps: ds.fps().as_f64(),
             lengths: ds.episodes.iter().map(|r| r.length).collect(),
             sampled,

@@ -51,10 +51,7 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
     for listed in crate::corpus::listed_datasets(corpus, &v)? {
         let d = &listed.entry;
         let name = listed.name.clone();
-        let group = match d["group"].as_str() {
-            Some(g) if !g.is_empty() => g.to_string(),
-            _ => "other".to_string(),
-        };
+        let group = group_of(d);
         let row = ReportRow {
             episodes: d["episodes"].as_u64().ok_or_else(|| bad("episodes"))?,
             frames: d["frames"].as_u64().ok_or_else(|| bad("frames"))?,
@@ -97,6 +94,28 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
 }
 
 impl Report {
+    /// The quarantine's examples, one line each: `DATASET episode N: ORIGIN: REASON` (or
+    /// `episodes A to B` for a range).
+    fn quarantine_lines(&self) -> Vec<String> {
+        let mut lines = Vec::new();
+        for (name, examples) in &self.quarantine {
+            for e in examples {
+                let which = match (e["episode"].as_u64(), e["through"].as_u64()) {
+                    (Some(a), Some(b)) if b > a.saturating_add(1) => {
+                        format!("episodes {a} to {}", b - 1)
+                    }
+                    _ => format!("episode {}", e["episode"]),
+                };
+                lines.push(format!(
+                    "{name} {which}: {}: {}",
+                    e["origin"].as_str().unwrap_or_default(),
+                    e["reason"].as_str().unwrap_or_default()
+                ));
+            }
+        }
+        lines
+    }
+
     /// The composition as markdown tables, linking the pictures `pictures` (stem, caption; of
     /// [`charts::PICTURES`]).
     pub fn markdown(&self, pictures: &[(&str, &str)]) -> String {
@@ -171,16 +190,8 @@ impl Report {
             let _ = writeln!(s, "No episode was left out.");
         } else {
             let _ = writeln!(s, "{q} episode(s) left out.\n");
-            for (name, examples) in &self.quarantine {
-                for e in examples {
-                    let _ = writeln!(
-                        s,
-                        "- {name} {}: {}: {}",
-                        which(e),
-                        e["origin"].as_str().unwrap_or_default(),
-                        e["reason"].as_str().unwrap_or_default()
-                    );
-                }
+            for line in self.quarantine_lines() {
+                let _ = writeln!(s, "- {line}");
             }
         }
         s
@@ -252,17 +263,8 @@ impl Report {
             let _ = writeln!(s, "<p>No episode was left out.</p>");
         } else {
             let _ = writeln!(s, "<p>{q} episode(s) left out.</p>\n<ul>");
-            for (name, examples) in &self.quarantine {
-                for e in examples {
-                    let _ = writeln!(
-                        s,
-                        "<li>{} {}: {}: {}</li>",
-                        escape(name),
-                        escape(&which(e)),
-                        escape(e["origin"].as_str().unwrap_or_default()),
-                        escape(e["reason"].as_str().unwrap_or_default())
-                    );
-                }
+            for line in self.quarantine_lines() {
+                let _ = writeln!(s, "<li>{}</li>", escape(&line));
             }
             s.push_str("</ul>\n");
         }
@@ -271,11 +273,11 @@ impl Report {
     }
 }
 
-/// Which episodes a quarantine line names: `episode N`, or `episodes A to B` for a range.
-fn which(e: &Value) -> String {
-    match (e["episode"].as_u64(), e["through"].as_u64()) {
-        (Some(a), Some(b)) if b > a.saturating_add(1) => format!("episodes {a} to {}", b - 1),
-        _ => format!("episode {}", e["episode"]),
+/// A corpus manifest entry's group, `other` where it names none.
+fn group_of(entry: &Value) -> String {
+    match entry["group"].as_str() {
+        Some(g) if !g.is_empty() => g.to_string(),
+        _ => "other".to_string(),
     }
 }
 

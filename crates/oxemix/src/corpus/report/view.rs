@@ -10,12 +10,11 @@ use std::path::PathBuf;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::charts::{font, text_style};
+use train::data::{PRIMARY_CAMERA, TEXT_KEY};
+
+use super::charts::{font, text_style, PALETTE};
 use crate::corpus::{io_err, BuildError};
 
-/// The camera a view shows unless told otherwise (the one the trainer shows the model).
-pub const PRIMARY_CAMERA: &str = "observation.images.primary";
-const TEXT_KEY: &str = "annotation.action_text";
 /// Slot charts per row, and one chart's size.
 const COLUMNS: usize = 7;
 const PANEL: (u32, u32) = (112, 96);
@@ -24,8 +23,6 @@ const CAMERA_BOX: (u32, u32) = (COLUMNS as u32 * PANEL.0, 360);
 const TEXT_HEIGHT: u32 = 66;
 /// Camera frames decoded at a time.
 const CHUNK: usize = 64;
-const BLUE: RGBColor = RGBColor(0x4e, 0x79, 0xa7);
-const ORANGE: RGBColor = RGBColor(0xf2, 0x8e, 0x2b);
 const GREY: RGBColor = RGBColor(0xaa, 0xaa, 0xaa);
 
 #[derive(Debug, Clone)]
@@ -357,9 +354,9 @@ fn draw_frame(
         let colour = if !s.valid.iter().any(|&v| v) {
             GREY
         } else if s.name.starts_with("right") {
-            ORANGE
+            PALETTE[1]
         } else {
-            BLUE
+            PALETTE[0]
         };
         let mut chart = ChartBuilder::on(panel)
             .caption(
