@@ -62,6 +62,10 @@ pub enum BuildError {
     Write(#[from] WriteError),
     #[error(transparent)]
     Read(#[from] lerobot::ReadError),
+    /// A video read or written outside the LeRobot reader and writer (`oxemix view`); names its
+    /// file.
+    #[error(transparent)]
+    Video(#[from] video::VideoError),
     #[error("{}: {reason}", .path.display())]
     File { path: PathBuf, reason: String },
     /// An episode failed under `--strict`.

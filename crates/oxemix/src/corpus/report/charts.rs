@@ -91,7 +91,7 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
     let mut out = Vec::new();
     for listed in listed {
         let Some(root) = listed.root else { continue };
-        let ds = lerobot::LeRobotDataset::open(&root).map_err(|e| io_err(&root, e))?;
+        let ds = lerobot::LeRobotDataset::open(&root)?;
         let stats = norm.get(&listed.name).ok_or_else(|| {
             io_err(
                 &root,
@@ -104,7 +104,7 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
         for k in 0..sampled {
             // Evenly spread: the k-th of `sampled` equal parts of the episodes, its first.
             let e = k * n / sampled;
-            let ep = ds.read_episode_data(e).map_err(|err| io_err(&root, err))?;
+            let ep = ds.read_episode_data(e)?;
             train::data::each_valid_action(&ep, stats, |i, a| {
                 actions[i % ACTION_NAMES.len()][bin(a, -1.0, 1.0, ACTION_BINS)] += 1;
             })

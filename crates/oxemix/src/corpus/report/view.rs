@@ -104,7 +104,7 @@ fn runs(values: &[f64], valid: &[bool]) -> Vec<Vec<(f64, f64)>> {
 /// Writes episode `episode_index` of a dataset as an MP4 (see the module docs).
 pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
     font().map_err(|e| io_err(&o.dataset, e))?;
-    let ds = lerobot::LeRobotDataset::open(&o.dataset).map_err(|e| io_err(&o.dataset, e))?;
+    let ds = lerobot::LeRobotDataset::open(&o.dataset)?;
     let pos = ds
         .episodes
         .iter()
@@ -132,9 +132,7 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
             )
         })?,
     };
-    let ep = ds
-        .read_episode_data(pos)
-        .map_err(|e| io_err(&o.dataset, e))?;
+    let ep = ds.read_episode_data(pos)?;
     let span = rec.videos.get(&camera).ok_or_else(|| {
         io_err(
             &o.dataset.join("meta/info.json"),
@@ -145,7 +143,7 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
         )
     })?;
     store::ensure(&span.path).map_err(|e| io_err(&span.path, e))?;
-    let mut reader = video::Mp4Reader::open(&span.path).map_err(|e| io_err(&span.path, e))?;
+    let mut reader = video::Mp4Reader::open(&span.path)?;
     let (cw, ch) = (reader.info().width, reader.info().height);
     // The stream must be the size info.json declares before a frame is decoded.
     let declared = ds
@@ -191,8 +189,7 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
     let partial = lerobot::files::partial_of(&o.out);
     let mut encode = || -> Result<(), BuildError> {
         let mut writer =
-            video::Mp4Writer::create(&partial, width, height, fps, &video::EncoderConfig::h264())
-                .map_err(|e| io_err(&o.out, e))?;
+            video::Mp4Writer::create(&partial, width, height, fps, &video::EncoderConfig::h264())?;
         let mut rgb = vec![0u8; width as usize * height as usize * 3];
         // The camera decoded a chunk at a time: an episode's frames need not fit in memory.
         let mut chunk: Vec<video::DecodedFrame> = Vec::new();
@@ -200,13 +197,11 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
             if f % CHUNK == 0 {
                 let end = (f + CHUNK).min(n);
                 let t0 = span.from_timestamp;
-                chunk = reader
-                    .decode_range_at_most(
-                        t0 + fps.time_of(f as u64),
-                        t0 + fps.time_of(end as u64),
-                        end - f,
-                    )
-                    .map_err(|e| io_err(&span.path, e))?;
+                chunk = reader.decode_range_at_most(
+                    t0 + fps.time_of(f as u64),
+                    t0 + fps.time_of(end as u64),
+                    end - f,
+                )?;
                 if chunk.len() != end - f {
                     return Err(io_err(
                         &span.path,
@@ -241,9 +236,9 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
                 (cw, ch),
                 ((width - iw) / 2, (iw, ih)),
             );
-            writer.push_rgb(&rgb).map_err(|e| io_err(&o.out, e))?;
+            writer.push_rgb(&rgb)?;
         }
-        writer.finish().map_err(|e| io_err(&o.out, e))?;
+        writer.finish()?;
         lerobot::files::commit(&partial, &o.out).map_err(|e| io_err(&o.out, e))
     };
     if let Err(e) = encode() {
@@ -346,11 +341,13 @@ fn draw_frame(
         .zip(charts.split_evenly((rows, COLUMNS)).iter())
     {
         let valid = s.valid[f];
-        let title = if valid {
-            format!("{} {:.3}", s.name, s.values[f])
+        let value = if valid {
+            format!("{:.3}", s.values[f])
         } else {
-            format!("{} masked", s.name)
+            "masked".to_string()
         };
+        let style = text_style(11);
+        let title = fit(panel, &s.name, &value, &style, PANEL.0.saturating_sub(6))?;
         let colour = if !s.valid.iter().any(|&v| v) {
             GREY
         } else if s.name.starts_with("right") {
@@ -359,10 +356,7 @@ fn draw_frame(
             PALETTE[0]
         };
         let mut chart = ChartBuilder::on(panel)
-            .caption(
-                title,
-                text_style(11).color(if valid { &BLACK } else { &GREY }),
-            )
+            .caption(title, style.color(if valid { &BLACK } else { &GREY }))
             .margin(4)
             .build_cartesian_2d(0f64..(n - 1) as f64, s.range.0..s.range.1)
             .map_err(failed)?;
@@ -398,6 +392,40 @@ fn draw_frame(
     }
     area.present().map_err(failed)?;
     Ok(())
+}
+
+/// `NAME VALUE` as wide as `width` pixels at most: a long name (a source's own action names, say
+/// `left_eef_rot_euler_x_rad`) loses characters from its middle, marked by an ellipsis.
+fn fit<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    name: &str,
+    value: &str,
+    style: &TextStyle,
+    width: u32,
+) -> Result<String, String> {
+    let chars: Vec<char> = name.chars().collect();
+    let mut keep = chars.len();
+    loop {
+        let shown: String = if keep == chars.len() {
+            name.to_string()
+        } else {
+            let head = keep.div_ceil(2);
+            let tail = keep - head;
+            chars[..head]
+                .iter()
+                .chain(std::iter::once(&'…'))
+                .chain(&chars[chars.len() - tail..])
+                .collect()
+        };
+        let title = format!("{shown} {value}");
+        let (w, _) = area
+            .estimate_text_size(&title, style)
+            .map_err(|e| format!("drawing failed: {e}"))?;
+        if w <= width || keep == 0 {
+            return Ok(title);
+        }
+        keep -= 1;
+    }
 }
 
 /// Copies the `(cw, ch)` camera frame into `rgb` (a `width`-wide frame) at `(x, 0)`, resized to
@@ -441,5 +469,29 @@ mod tests {
         assert!(r[1].windows(2).all(|w| w[0].0 <= w[1].0), "frame order");
         assert!(r[1].contains(&(3217.0, 40.0)), "the spike survives");
         assert!(runs(&values, &vec![false; n]).is_empty());
+    }
+
+    /// A title wider than its chart loses characters from the middle of the name until it fits;
+    /// one that fits is left whole.
+    #[test]
+    fn a_long_slot_name_is_shortened_in_the_middle_to_fit_its_chart() {
+        font().unwrap();
+        let mut rgb = vec![0u8; 300 * 40 * 3];
+        let area = BitMapBackend::with_buffer(&mut rgb, (300, 40)).into_drawing_area();
+        let style = text_style(11);
+        let width = PANEL.0 - 6;
+        assert_eq!(
+            fit(&area, "right_gripper", "1.000", &style, width).unwrap(),
+            "right_gripper 1.000"
+        );
+        let t = fit(&area, "left_eef_rot_euler_x_rad", "-0.093", &style, width).unwrap();
+        assert!(
+            t.starts_with("left_") && t.ends_with("_rad -0.093") && t.contains('…'),
+            "{t}"
+        );
+        assert!(
+            area.estimate_text_size(&t, &style).unwrap().0 <= width,
+            "{t}"
+        );
     }
 }
