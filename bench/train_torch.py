@@ -5,7 +5,8 @@ number of threads.
 
 usage: python bench/train_torch.py [--paradigm lwpi] [--current-latent] [--dim 256] [--context-dim 128] [--heads 8]
        [--depth 6] [--context-depth DEPTH] [--image-size 64] [--patch 8] [--latent-tokens 64]
-       [--latent-dim 1024] [--batch 8] [--replicas 4] [--steps 10] [--threads N]
+       [--latent-dim 1024] [--text-len 64] [--description-len 128] [--batch 8] [--replicas 4]
+       [--steps 10] [--threads N] [--device cpu|cuda]
 """
 
 import argparse
@@ -23,17 +24,22 @@ ap = argparse.ArgumentParser()
 ap.add_argument("--paradigm", default="lwpi")
 ap.add_argument("--current-latent", action="store_true")
 for k, v in [("dim", 256), ("context-dim", 128), ("heads", 8), ("depth", 6), ("context-depth", None), ("image-size", 64),
-             ("patch", 8), ("latent-tokens", 64), ("latent-dim", 1024), ("batch", 8), ("replicas", 4),
+             ("patch", 8), ("latent-tokens", 64), ("latent-dim", 1024), ("text-len", 64), ("description-len", 128),
+             ("batch", 8), ("replicas", 4),
              ("steps", 10), ("threads", os.cpu_count())]:
     ap.add_argument(f"--{k}", type=int, default=v)
+ap.add_argument("--device", default="cpu")
 a = ap.parse_args()
+# Every tensor the model and the batch make, parameters included, on the device asked for.
+torch.set_default_device(a.device)
 if a.context_depth is None:
     a.context_depth = a.depth
 torch.set_num_threads(a.threads)
 torch.manual_seed(0)
 cfg = dict(paradigm=a.paradigm, dim=a.dim, context_dim=a.context_dim, heads=a.heads, depth=a.depth, context_depth=a.context_depth,
            mlp_ratio=4, image_size=a.image_size, patch=a.patch, current_latent=a.current_latent,
-           latent_tokens=a.latent_tokens, latent_dim=a.latent_dim, text_len=64, description_len=128)
+           latent_tokens=a.latent_tokens, latent_dim=a.latent_dim, text_len=a.text_len,
+           description_len=a.description_len)
 model = Model(cfg)
 b, r = a.batch, a.replicas
 n = b * r
@@ -53,8 +59,8 @@ mask = torch.zeros(b, CHUNK, ACTION_DIM)
 mask[:, :, 7:] = 1
 batch = {
     "replicas": r,
-    "text": tokens(64, 30),
-    "description": tokens(128, 60, BOS),
+    "text": tokens(a.text_len, min(30, a.text_len)),
+    "description": tokens(a.description_len, min(60, a.description_len - 1), BOS),
     "image": torch.rand(b, (a.image_size // a.patch) ** 2, 3 * a.patch ** 2) * 2 - 1,
     "z_cur": torch.randn(b, a.latent_tokens, a.latent_dim),
     "z_fut": torch.randn(b, a.latent_tokens, a.latent_dim),
@@ -79,9 +85,10 @@ def step():
 first = step()  # warm-up
 t0, c0 = time.perf_counter(), time.process_time()
 for _ in range(a.steps):
-    last = step()
+    last = step()  # .item() waits for the device
 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 print(json.dumps({
+    "stage": "train", "implementation": "PyTorch (tests/python/trainer_torch.py)", "device": a.device,
     "torch": torch.__version__, "parameters": sum(p.numel() for p in model.parameters()), "config": cfg,
     "batch": b, "replicas": r, "steps": a.steps, "threads": torch.get_num_threads(), "wall_s": wall,
     "cpu_s": cpu, "steps_per_s": a.steps / wall, "samples_per_s": a.steps * b / wall,

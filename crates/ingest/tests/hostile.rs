@@ -482,9 +482,12 @@ fn a_shard_template_leaving_the_dataset_directory_is_refused() {
 
 fn fixture_mcap(name: &str) -> Vec<u8> {
     std::fs::read(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/fixtures/mcap")
-            .join(name),
+        Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../tests/fixtures/mcap")
+        .join(name),
     )
     .unwrap()
 }
@@ -585,8 +588,10 @@ fn record_index(bytes: &[u8], target: usize) -> usize {
 /// back, in file order, from the zstd fixture.
 #[test]
 fn reading_some_topics_keeps_only_their_messages() {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/mcap/robot_zstd.mcap");
+    let path = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures/mcap/robot_zstd.mcap");
     let all = ingest::mcap::read_messages(&path).unwrap();
     let some = ingest::mcap::read_messages_of(&path, &|t| t == "/gripper").unwrap();
     assert_eq!(some.len(), 20);

@@ -13,7 +13,10 @@ use ingest::mcap::{decode, read_messages, summarize, Decoded};
 use serde_json::Value;
 
 fn dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/mcap")
+    Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures/mcap")
 }
 
 fn ns(stamp: &Value) -> u64 {

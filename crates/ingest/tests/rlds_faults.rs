@@ -11,7 +11,10 @@ use ingest::rlds::{RldsDataset, RldsError};
 use prost::Message;
 
 fn bridge() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/rlds/bridge_like")
+    Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures/rlds/bridge_like")
 }
 
 /// The records of the first shard, and a dataset handle.

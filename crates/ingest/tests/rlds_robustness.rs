@@ -47,9 +47,12 @@ fn mutate(rng: &mut Rng, data: &mut Vec<u8>) {
 #[test]
 fn mutated_records_and_shards_never_panic() {
     for name in ["bridge_like", "fractal_like", "droid_like"] {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../tests/fixtures/rlds")
-            .join(name);
+        let dir = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../tests/fixtures/rlds")
+        .join(name);
         let ds = RldsDataset::open(&dir).unwrap();
         let shard = std::fs::read(&ds.shards("train").unwrap()[0]).unwrap();
         let records: Vec<Vec<u8>> = TfRecordReader::new(&shard[..])

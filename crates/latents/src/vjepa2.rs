@@ -42,6 +42,69 @@ pub const MAX_TUBELET: usize = 64;
 pub const MAX_CHANNELS: usize = 16;
 pub const MAX_MLP_RATIO: f64 = 64.0;
 
+/// The weights of [`Encoder::seeded`], made on request by name.
+struct Seeded {
+    seed: u64,
+}
+
+impl Seeded {
+    fn values(&self, name: &str, shape: &candle_core::Shape) -> Vec<f32> {
+        // FNV-1a of the name, mixed with the seed: a stream per tensor, whatever the order.
+        let mut state = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+        }) ^ self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let mut next = move || {
+            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        };
+        let dims = shape.dims();
+        let n = shape.elem_count();
+        let (offset, scale) = if name.ends_with(".bias") {
+            (0.0, 0.02)
+        } else if name.contains("norm") {
+            (1.0, 0.1)
+        } else {
+            let fan_in = n / dims.first().copied().unwrap_or(1).max(1);
+            (0.0, (3.0 / fan_in.max(1) as f32).sqrt())
+        };
+        (0..n)
+            .map(|_| {
+                // A uniform draw in [-1, 1) that is exact in f32: a 24-bit integer over 2^23.
+                let u = (next() >> 40) as f32 / (1u32 << 23) as f32 - 1.0;
+                offset + u * scale
+            })
+            .collect()
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for Seeded {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        Tensor::from_vec(self.values(name, &s), s, &Device::Cpu)?
+            .to_dtype(dtype)?
+            .to_device(dev)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        Err(candle_core::Error::Msg(format!(
+            "seeded weights: {name} has no shape to make it in"
+        )))
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
 /// The encoder's configuration, with HuggingFace `config.json`'s field names.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Config {
@@ -200,6 +263,20 @@ impl Config {
         Ok(())
     }
 
+    /// Floating-point operations of one forward pass over one clip of `tubelets` tubelets at
+    /// the crop size (a multiply-add counts two): the tubelet embedding, each block's four
+    /// projections, its MLP and its two attention products. ViT-L at 256 px, one tubelet (one
+    /// frame repeated): about 162 GFLOP. Norms, softmax and RoPE are left out (under 1%).
+    pub fn forward_flops(&self, tubelets: usize) -> f64 {
+        let grid = (self.crop_size / self.patch_size.max(1)) as f64;
+        let n = grid * grid * tubelets as f64;
+        let d = self.hidden_size as f64;
+        let h = self.mlp_hidden() as f64;
+        let patch = (self.in_chans * self.tubelet_size * self.patch_size * self.patch_size) as f64;
+        let block = 2.0 * n * d * (4.0 * d + 2.0 * h) + 4.0 * n * n * d;
+        2.0 * n * d * patch + self.num_hidden_layers as f64 * block
+    }
+
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
     }
@@ -304,6 +381,23 @@ impl Encoder {
             device: vb.device().clone(),
             dtype: vb.dtype(),
         })
+    }
+
+    /// An encoder with random weights that are the same on every machine and device: each
+    /// tensor's values come from a splitmix64 stream keyed by `seed` and the tensor's name, as
+    /// uniform draws made exact in f32 (24-bit integers scaled by powers of two, then one
+    /// correctly rounded multiply), so a GPU run and a CPU run here build identical models
+    /// without carrying the weights. Matrices are scaled by sqrt(3 / fan_in) (unit variance in
+    /// and out), layer-norm gains are 1 +- 0.1 and biases +- 0.02. For benchmarks and
+    /// cross-device parity; the values mean nothing.
+    pub fn seeded(
+        config: Config,
+        seed: u64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Encoder, LatentsError> {
+        let vb = VarBuilder::from_backend(Box::new(Seeded { seed }), dtype, device.clone());
+        Encoder::new(config, vb)
     }
 
     /// Loads `model.safetensors`-style weights in `dtype` on `device`.

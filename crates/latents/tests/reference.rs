@@ -12,7 +12,10 @@ use latents::preprocess::{preprocess, Pipeline};
 use latents::{avg_pool_tokens, Config, Encoder};
 
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/latents")
+    Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures/latents")
 }
 
 fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
@@ -199,4 +202,28 @@ fn robot_preprocessing_matches_torch() {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     assert!(worst < 1e-4, "largest difference {worst}");
+}
+
+#[test]
+fn seeded_weights_are_the_same_however_made_and_count_vitls_flops() {
+    let mut c = Config::vit_large();
+    (
+        c.hidden_size,
+        c.num_hidden_layers,
+        c.num_attention_heads,
+        c.crop_size,
+    ) = (32, 2, 4, 32);
+    let x = Tensor::randn(0f32, 1f32, (2, 1, 3, 32, 32), &Device::Cpu).unwrap();
+    let a = Encoder::seeded(c.clone(), 7, DType::F32, &Device::Cpu).unwrap();
+    let b = Encoder::seeded(c.clone(), 7, DType::F32, &Device::Cpu).unwrap();
+    let other = Encoder::seeded(c.clone(), 8, DType::F32, &Device::Cpu).unwrap();
+    let (ya, yb, yo) = (
+        a.forward(&x).unwrap(),
+        b.forward(&x).unwrap(),
+        other.forward(&x).unwrap(),
+    );
+    assert_eq!(rel_err(&ya, &yb), 0.0);
+    assert!(rel_err(&yo, &ya) > 0.1, "another seed, other weights");
+    let f = Config::vit_large().forward_flops(1) / 1e9;
+    assert!((160.0..164.0).contains(&f), "ViT-L at 256 px: {f} GFLOP");
 }

@@ -34,9 +34,11 @@ fn mutate(rng: &mut Rng, data: &mut Vec<u8>) {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures")
-        .join(name)
+    Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures")
+    .join(name)
 }
 
 fn copy_dir(from: &Path, to: &Path) {

@@ -103,7 +103,10 @@ fn a_writer_killed_at_any_point_leaves_no_file_that_looks_complete() {
 
 #[test]
 fn corrupt_and_truncated_files_are_errors_never_panics() {
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/lerobot_v30");
+    let fixture = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures/lerobot_v30");
     let names: Vec<PathBuf> = files(&fixture)
         .into_iter()
         .map(|f| f.strip_prefix(&fixture).unwrap().to_path_buf())

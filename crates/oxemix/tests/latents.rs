@@ -19,7 +19,10 @@ use lerobot::LeRobotDataset;
 use oxemix::annotate::latents::{latents_corpus, LatentsOptions, Pool};
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../..")
 }
 
 fn options(corpus: &Path, pool: Pool) -> LatentsOptions {

@@ -21,6 +21,8 @@ const ALLOWED: &[(&str, &[&str])] = &[
         "oxemix",
         &["store", "video", "lerobot", "ingest", "latents", "train"],
     ),
+    // Beside `oxemix`, never below it: the GPU bench builds without the corpus readers.
+    ("gpu-bench", &["latents", "train", "video"]),
 ];
 
 /// The project crates a crate's Cargo.toml names outside its dev-dependencies.
@@ -75,6 +77,39 @@ fn crate_dependencies_only_run_down_the_stack() {
     assert_eq!(
         project_dependencies("lerobot"),
         BTreeSet::from(["store".to_string(), "video".to_string()])
+    );
+}
+
+/// Architecture invariant: the GPU bench travels to machines without FFmpeg, so it takes the
+/// trainer without its corpus readers and the video crate only behind its own `decode` feature.
+#[test]
+fn the_gpu_bench_takes_no_ffmpeg_unless_asked() {
+    let path = common::repo().join("crates/gpu-bench/Cargo.toml");
+    let manifest: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let deps = manifest["dependencies"].as_table().unwrap();
+    assert_eq!(
+        deps["train"]
+            .get("default-features")
+            .and_then(|v| v.as_bool()),
+        Some(false),
+        "gpu-bench must take train without its default `corpus` feature"
+    );
+    assert_eq!(
+        deps["video"].get("optional").and_then(|v| v.as_bool()),
+        Some(true),
+        "gpu-bench's video dependency must be optional"
+    );
+    let features = manifest["features"].as_table().unwrap();
+    let cuda: Vec<&str> = features["cuda"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_str())
+        .collect();
+    assert!(
+        cuda.iter()
+            .all(|f| !f.starts_with("video") && *f != "decode"),
+        "the cuda feature must not bring FFmpeg back: {cuda:?}"
     );
 }
 

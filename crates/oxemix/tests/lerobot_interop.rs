@@ -237,7 +237,10 @@ fn lerobot_loads_every_frame_oxemix_writes_and_oxemix_reads_it_back() {
         assert_reads_back_equal(w);
     }
     // lerobot-written fixtures, converted by oxemix (v2.1 is upgraded to v3.0 on the way).
-    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures");
+    let fixtures = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/fixtures");
     let mut roots: Vec<PathBuf> = written.iter().map(|w| w.root.clone()).collect();
     for v in ["v30", "v21"] {
         let out = dir.path().join(format!("converted_{v}"));

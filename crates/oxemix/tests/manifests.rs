@@ -23,7 +23,10 @@ const NOT_RECORDED: &[(&str, &str)] = &[
 
 #[test]
 fn manifests_with_recorded_schemas_fit_them() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
+    let dir = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../manifests");
     let mut checked = Vec::new();
     let mut rlds = Vec::new();
     let mut lerobot = Vec::new();

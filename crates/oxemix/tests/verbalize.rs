@@ -19,7 +19,10 @@ fn oxemix(args: &[&str]) -> String {
 
 fn built_sample(dir: &Path) -> PathBuf {
     let out = dir.join("corpus");
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests/sample.toml");
+    let sample = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../manifests/sample.toml");
     oxemix(&[
         "build",
         "--manifest",

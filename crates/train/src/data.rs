@@ -25,43 +25,10 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::model::{
-    description_tokens, patchify, text_tokens, Batch, LatentSource, ModelConfig, ACTION_DIM, CHUNK,
-};
-use crate::rng::{flow_time, Rng, Stream};
+use crate::model::{Batch, LatentSource, ModelConfig, ACTION_DIM, CHUNK};
+use crate::rng::{Rng, Stream};
 
-/// One training or evaluation sample, on the host.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Sample {
-    /// Which of the source's [`Source::datasets`] it comes from.
-    pub dataset: usize,
-    pub task: String,
-    /// The current frame: `image_size` x `image_size` RGB, row-major.
-    pub image: Vec<u8>,
-    /// (latent_tokens * latent_dim) values, as the model reads them; empty for a source opened
-    /// without latents.
-    pub z_cur: Vec<f32>,
-    pub z_fut: Option<Vec<f32>>,
-    /// (CHUNK * ACTION_DIM) normalised actions and their 0/1 mask.
-    pub actions: Vec<f32>,
-    pub mask: Vec<f32>,
-    pub description: String,
-}
-
-/// Where samples come from. Implementations must be deterministic: the same `rng` state gives
-/// the same sample.
-pub trait Source: Send + Sync {
-    /// (tokens, width) of one frame's latent as samples carry it; `None` for a source without
-    /// latents.
-    fn latent_shape(&self) -> Option<(usize, usize)>;
-    /// The side of the square images samples carry.
-    fn image_size(&self) -> usize;
-    /// The datasets samples name by position.
-    fn datasets(&self) -> Vec<String>;
-    fn train_sample(&self, rng: &mut Rng) -> Result<Sample, String>;
-    /// The held-out samples, in a fixed order.
-    fn eval_samples(&self) -> Result<Vec<Sample>, String>;
-}
+pub use crate::batch::{make_batch, Sample, Source};
 
 /// Which description a language paradigm learns to write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -1170,62 +1137,6 @@ impl Source for Corpus {
             })
             .collect()
     }
-}
-
-/// Builds the host batch of `samples`, each replicated `replicas` times with its own flow time
-/// and noise drawn from `noise`.
-pub fn make_batch(
-    cfg: &ModelConfig,
-    samples: &[Sample],
-    replicas: usize,
-    noise: &mut Rng,
-) -> Batch {
-    let b = samples.len();
-    let zn = cfg.latent_tokens * cfg.latent_dim;
-    let (latents, future) = (cfg.reads_latents(), cfg.paradigm.latent());
-    let mut batch = Batch {
-        b,
-        replicas,
-        text: Vec::with_capacity(b * cfg.text_len),
-        image: Vec::with_capacity(b * cfg.image_tokens() * cfg.patch_dim()),
-        z_cur: Vec::with_capacity(if latents { b * zn } else { 0 }),
-        z_fut: Vec::with_capacity(if future { b * zn } else { 0 }),
-        has_future: Vec::with_capacity(b),
-        actions: Vec::with_capacity(b * CHUNK * ACTION_DIM),
-        mask: Vec::with_capacity(b * CHUNK * ACTION_DIM),
-        description: Vec::with_capacity(b * cfg.description_len),
-        t: Vec::with_capacity(b * replicas),
-        noise: Vec::with_capacity(b * replicas * CHUNK * ACTION_DIM),
-    };
-    for s in samples {
-        text_tokens(&s.task, cfg.text_len, &mut batch.text);
-        patchify(&s.image, cfg.image_size, cfg.patch, &mut batch.image);
-        if latents {
-            batch.z_cur.extend_from_slice(&s.z_cur);
-        }
-        match &s.z_fut {
-            Some(z) if future => {
-                batch.z_fut.extend_from_slice(z);
-                batch.has_future.push(1.0);
-            }
-            _ => {
-                if future {
-                    batch.z_fut.extend(std::iter::repeat_n(0.0, zn));
-                }
-                batch.has_future.push(0.0);
-            }
-        }
-        batch.actions.extend_from_slice(&s.actions);
-        batch.mask.extend_from_slice(&s.mask);
-        description_tokens(&s.description, cfg.description_len, &mut batch.description);
-    }
-    for _ in 0..b * replicas {
-        batch.t.push(flow_time(noise) as f32);
-        batch
-            .noise
-            .extend((0..CHUNK * ACTION_DIM).map(|_| noise.normal() as f32));
-    }
-    batch
 }
 
 /// The batch of training step `step`: `b` samples from the data stream and the noise stream of

@@ -2,26 +2,34 @@
 //! built corpus, for VLAFlow's four paradigms (MindPI, MindLPI, MindWPI, MindLWPI), in candle.
 //!
 //! - [`model`]: the context encoder, the DiT action expert, the losses and Euler sampling.
-//! - [`data`]: samples from a corpus (actions, masks, latents, descriptions) and batches.
+//! - [`batch`]: what a step consumes ([`Sample`], [`Source`]) and the batches made of them.
+//! - [`data`]: samples from a corpus (actions, masks, latents, descriptions).
 //! - [`optim`]: AdamW with two learning-rate groups, warmup + cosine, gradient clipping.
 //! - [`run`]: the training loop, checkpoints, resume, evaluation and the [`run::Policy`] API.
 //! - [`nn`]: layers from differentiable ops only; [`rng`]: seeded host-side randomness.
+//!
+//! [`data`] and [`run`] read corpora (LeRobot parquet and video) and sit behind the default
+//! `corpus` feature; without it the crate is the model, its optimiser and its batches alone,
+//! with no FFmpeg (the GPU bench, `crates/gpu-bench`).
 
+pub mod batch;
+#[cfg(feature = "corpus")]
 pub mod data;
 mod fused;
 pub mod model;
 pub mod nn;
 pub mod optim;
 pub mod rng;
+#[cfg(feature = "corpus")]
 pub mod run;
 
-pub use data::{
-    ChunkTiming, Corpus, CorpusOptions, Language, NormMode, Normalization, Sample, Source,
-};
-pub use model::{LatentSource, Model, ModelConfig, Paradigm};
+pub use batch::{Sample, Source};
+#[cfg(feature = "corpus")]
+pub use data::{ChunkTiming, Corpus, CorpusOptions, Language, NormMode, Normalization};
+pub use model::{LatentSource, Model, ModelConfig, Paradigm, Stage};
+#[cfg(feature = "corpus")]
 pub use run::{
-    evaluate, train, EvalMetrics, Init, Observation, Policy, RunConfig, Stage, StepMetrics,
-    TrainError,
+    evaluate, train, EvalMetrics, Init, Observation, Policy, RunConfig, StepMetrics, TrainError,
 };
 
 /// Keeps freed tensor buffers in the process instead of handing them back to the kernel.

@@ -168,6 +168,35 @@ pub const MAX_SEQUENCE: usize = 65536;
 pub const MAX_PARAMETERS: u64 = 1 << 31;
 
 impl ModelConfig {
+    /// The default model (what `oxemix train` builds when no size is given): a 256-wide expert
+    /// of 6 DiT blocks with 8 heads, a 128-wide context of as many blocks, MLPs 4 times their
+    /// width, a 64 px image in 8 px patches, 64 task bytes and 128 description positions.
+    pub fn default_size(
+        paradigm: Paradigm,
+        current_latent: bool,
+        (latent_tokens, latent_dim): (usize, usize),
+    ) -> ModelConfig {
+        ModelConfig {
+            paradigm,
+            dim: 256,
+            context_dim: 128,
+            heads: 8,
+            depth: 6,
+            context_depth: 6,
+            mlp_ratio: 4,
+            image_size: 64,
+            patch: 8,
+            current_latent,
+            latent_tokens,
+            latent_dim,
+            text_len: 64,
+            description_len: 128,
+            longest_description: None,
+            detach_action_kv: false,
+            latent_source: None,
+        }
+    }
+
     /// A lower bound on the parameters a model of this configuration has: the expert blocks'
     /// MLPs, the context blocks' query-key-value projections the expert reads, the byte
     /// embedding, the image patch projection and the text and image position tables, which
@@ -962,4 +991,51 @@ pub fn description_len_for(bytes: usize) -> usize {
 pub fn description_tokens(s: &str, len: usize, out: &mut Vec<u32>) {
     out.push(BOS);
     text_tokens(s, len - 1, out);
+}
+/// Pre-training or fine-tuning: the loss weights of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Stage {
+    /// lambda_lat 1 (1:1 with the action loss), lambda_lang 0.1.
+    Pretrain,
+    /// lambda_lat 0.1, no language loss, from a pre-trained run's weights.
+    Finetune,
+    /// The paper's "w/o PT" rows: the fine-tuning weights and schedule from random weights.
+    FinetuneScratch,
+}
+
+impl Stage {
+    /// The names [`Stage::parse`] takes.
+    pub const NAMES: &'static [&'static str] = &["pretrain", "finetune", "finetune-scratch"];
+
+    pub fn parse(s: &str) -> std::result::Result<Stage, String> {
+        match s {
+            "pretrain" => Ok(Stage::Pretrain),
+            "finetune" => Ok(Stage::Finetune),
+            "finetune-scratch" => Ok(Stage::FinetuneScratch),
+            _ => Err(format!(
+                "unknown stage '{s}': use pretrain, finetune or finetune-scratch"
+            )),
+        }
+    }
+
+    pub fn weights(self) -> Weights {
+        match self {
+            Stage::Pretrain => Weights {
+                action: 1.0,
+                latent: 1.0,
+                language: 0.1,
+            },
+            Stage::Finetune | Stage::FinetuneScratch => Weights {
+                action: 1.0,
+                latent: 0.1,
+                language: 0.0,
+            },
+        }
+    }
+
+    /// Whether the stage fine-tunes (its warmup is the fine-tuning schedule's).
+    pub fn fine_tunes(self) -> bool {
+        self != Stage::Pretrain
+    }
 }

@@ -32,53 +32,7 @@ use crate::model::{Model, ModelConfig, Weights, ACTION_DIM, CHUNK};
 use crate::optim::{AdamW, OptimConfig};
 use crate::rng::{Rng, Stream};
 
-/// Pre-training or fine-tuning: the loss weights of the paper.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Stage {
-    /// lambda_lat 1 (1:1 with the action loss), lambda_lang 0.1.
-    Pretrain,
-    /// lambda_lat 0.1, no language loss, from a pre-trained run's weights.
-    Finetune,
-    /// The paper's "w/o PT" rows: the fine-tuning weights and schedule from random weights.
-    FinetuneScratch,
-}
-
-impl Stage {
-    /// The names [`Stage::parse`] takes.
-    pub const NAMES: &'static [&'static str] = &["pretrain", "finetune", "finetune-scratch"];
-
-    pub fn parse(s: &str) -> Result<Stage, String> {
-        match s {
-            "pretrain" => Ok(Stage::Pretrain),
-            "finetune" => Ok(Stage::Finetune),
-            "finetune-scratch" => Ok(Stage::FinetuneScratch),
-            _ => Err(format!(
-                "unknown stage '{s}': use pretrain, finetune or finetune-scratch"
-            )),
-        }
-    }
-
-    pub fn weights(self) -> Weights {
-        match self {
-            Stage::Pretrain => Weights {
-                action: 1.0,
-                latent: 1.0,
-                language: 0.1,
-            },
-            Stage::Finetune | Stage::FinetuneScratch => Weights {
-                action: 1.0,
-                latent: 0.1,
-                language: 0.0,
-            },
-        }
-    }
-
-    /// Whether the stage fine-tunes (its warmup is the fine-tuning schedule's).
-    pub fn fine_tunes(self) -> bool {
-        self != Stage::Pretrain
-    }
-}
+pub use crate::model::Stage;
 
 /// Everything that defines a run (`RUN/config.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -45,8 +45,10 @@ fn losses_and_gradients_equal_torch_autograd() {
         eprintln!("OXEMIX_SKIP_PYTHON=1: torch check skipped");
         return;
     };
-    let script =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/python/check_train_torch.py");
+    let script = Path::new(
+        &std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+    )
+    .join("../../tests/python/check_train_torch.py");
     let control = (Paradigm::Pi, true, "pi + current latent");
     let all = [
         (Paradigm::Pi, false, "pi"),

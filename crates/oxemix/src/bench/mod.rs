@@ -362,47 +362,6 @@ pub struct TrainBench {
     pub last_loss: f64,
 }
 
-/// The random batch both benchmarks use: text of 30 bytes, a 60-byte description, uniform
-/// random pixels, normal latents, uniform actions with the right arm valid.
-pub fn bench_batch(cfg: &train::ModelConfig, b: usize, replicas: usize) -> train::model::Batch {
-    use train::rng::Rng;
-    let mut r = Rng::new(1);
-    let samples: Vec<train::Sample> = (0..b)
-        .map(|_| {
-            let mut mask = vec![0f32; 16 * 14];
-            for k in 0..16 {
-                mask[k * 14 + 7..k * 14 + 14]
-                    .iter_mut()
-                    .for_each(|m| *m = 1.0);
-            }
-            let word = |r: &mut Rng, n: usize| -> String {
-                (0..n).map(|_| (b'a' + r.below(26) as u8) as char).collect()
-            };
-            train::Sample {
-                dataset: 0,
-                task: word(&mut r, 30),
-                image: (0..cfg.image_size * cfg.image_size * 3)
-                    .map(|_| r.below(256) as u8)
-                    .collect(),
-                z_cur: (0..cfg.latent_tokens * cfg.latent_dim)
-                    .map(|_| r.normal() as f32)
-                    .collect(),
-                z_fut: Some(
-                    (0..cfg.latent_tokens * cfg.latent_dim)
-                        .map(|_| r.normal() as f32)
-                        .collect(),
-                ),
-                actions: (0..16 * 14)
-                    .map(|_| r.uniform() as f32 * 2.0 - 1.0)
-                    .collect(),
-                mask,
-                description: word(&mut r, 60),
-            }
-        })
-        .collect();
-    train::data::make_batch(cfg, &samples, replicas, &mut Rng::new(2))
-}
-
 /// `tune_allocator` is applied unless `plain_allocator` (to measure what it gains).
 pub fn train_bench(
     cfg: train::ModelConfig,
@@ -431,7 +390,7 @@ pub fn train_bench(
             clip_norm: 1.0,
         },
     )?;
-    let b = bench_batch(&cfg, batch, replicas);
+    let b = train::batch::synthetic_batch(&cfg, batch, replicas);
     let weights = train::Stage::Pretrain.weights();
     let mut step = || -> anyhow::Result<f64> {
         let l = model.losses(&b, weights)?;

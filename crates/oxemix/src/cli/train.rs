@@ -65,30 +65,28 @@ pub struct ModelSize {
     pub description_len: Option<usize>,
 }
 
-/// `--description-len` where nothing is measured.
-const DESCRIPTION_LEN_WITHOUT_CORPUS: usize = 128;
-
 impl ModelSize {
     /// Each size as given, else `like`'s (the model of the run a command starts from or
     /// resumes, so `--init RUN` alone fine-tunes a model of RUN's shape), else the default.
     pub fn like(&self, like: Option<&ModelConfig>) -> ModelSize {
-        let pick = |given: Option<usize>, theirs: fn(&ModelConfig) -> usize, default: usize| {
-            Some(given.unwrap_or_else(|| like.map_or(default, theirs)))
+        let default = ModelConfig::default_size(Paradigm::Pi, false, (0, 0));
+        let pick = |given: Option<usize>, field: fn(&ModelConfig) -> usize| {
+            Some(given.unwrap_or_else(|| field(like.unwrap_or(&default))))
         };
-        let depth = pick(self.depth, |m| m.depth, 6);
+        let depth = pick(self.depth, |m| m.depth);
         ModelSize {
-            dim: pick(self.dim, |m| m.dim, 256),
-            heads: pick(self.heads, |m| m.heads, 8),
+            dim: pick(self.dim, |m| m.dim),
+            heads: pick(self.heads, |m| m.heads),
             depth,
-            context_dim: pick(self.context_dim, |m| m.context_dim, 128),
+            context_dim: pick(self.context_dim, |m| m.context_dim),
             context_depth: self
                 .context_depth
                 .or(like.map(|m| m.context_depth))
                 .or(depth),
-            mlp_ratio: pick(self.mlp_ratio, |m| m.mlp_ratio, 4),
-            image_size: pick(self.image_size, |m| m.image_size, 64),
-            patch: pick(self.patch, |m| m.patch, 8),
-            text_len: pick(self.text_len, |m| m.text_len, 64),
+            mlp_ratio: pick(self.mlp_ratio, |m| m.mlp_ratio),
+            image_size: pick(self.image_size, |m| m.image_size),
+            patch: pick(self.patch, |m| m.patch),
+            text_len: pick(self.text_len, |m| m.text_len),
             description_len: self.description_len,
         }
     }
@@ -115,9 +113,9 @@ impl ModelSize {
             latent_tokens,
             latent_dim,
             text_len: get(s.text_len),
-            description_len: self
-                .description_len
-                .unwrap_or(DESCRIPTION_LEN_WITHOUT_CORPUS),
+            description_len: self.description_len.unwrap_or(
+                ModelConfig::default_size(paradigm, current_latent, (0, 0)).description_len,
+            ),
             longest_description: None,
             detach_action_kv: false,
             latent_source: None,

@@ -1122,7 +1122,11 @@ mod tests {
     #[test]
     fn entry_filters_and_the_rotation_convention() {
         let dir = tempfile::tempdir().unwrap();
-        let m = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests/bridge_orig.toml");
+        let m = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../manifests/bridge_orig.toml");
         let text = |entry: &str, rotation: &str| {
             format!(
                 "[mixture]\nname = \"t\"\ndatasets = [\"bridge_orig\"]\n{rotation}\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"/b\"\n{entry}\n\n[mixtures.f]\ndatasets = [\"bridge_orig\"]\nfilters = [\"instruction\"]\nmin_length = 3\n\n[mixtures.r]\ndatasets = [\"bridge_orig\"]\nrotation = \"relative\"\n",
@@ -1168,7 +1172,11 @@ mod tests {
     #[test]
     fn errors_name_the_file_and_line() {
         let dir = tempfile::tempdir().unwrap();
-        let manifests = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
+        let manifests = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../manifests");
         let m = manifests.join("bridge_orig.toml");
         let good = format!(
             "[mixture]\nname = \"t\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"{{data_root}}/b\"\nweight = 2.0\n",
@@ -1273,7 +1281,11 @@ mod tests {
     #[test]
     fn entries_that_expand_are_checked_as_written() {
         let dir = tempfile::tempdir().unwrap();
-        let m = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
+        let m = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../manifests");
         let head = "[mixture]\nname = \"t\"\n\n[[dataset]]\n";
         for (body, want) in [
             (format!("manifest = \"{}/oxe_auge_{{robot}}.toml\"\ndata = \"/d/*_augmented\"\nrobots = [\"ur5e\"]\n", m.display()), "needs an `id`"),
