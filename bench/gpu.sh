@@ -46,7 +46,8 @@ if [ "$mode" = cpu ]; then
 else
   bin=.gpu-bench/gpu-bench
   inputs=.gpu-bench/inputs
-  [ -x "$bin" ] || { echo "gpu.sh: no $bin: run scripts/build-gpu-bench and carry .gpu-bench" >&2; exit 1; }
+  [ -f "$bin" ] || { echo "gpu.sh: no $bin: run scripts/build-gpu-bench and carry .gpu-bench" >&2; exit 1; }
+  [ -x "$bin" ] || chmod +x "$bin"  # a copy that lost its mode bits
   py="${PYTHON:-python3}"
   dev=cuda:0 torch_dev=cuda enc=vitl trainm=default
   enc_args=(--batch 1,8,32,64 --seconds 2) lat_args=(--batch 32 --passes 5) train_args=(--steps 20)
