@@ -1586,3 +1586,52 @@ fn out_of_descriptors(manifest: &str, data: &Path) {
     assert_eq!(corpus["datasets"][0]["quarantined"], 0, "{manifest}");
     assert_eq!(corpus["datasets"][0]["episodes"], 3, "{manifest}");
 }
+
+/// A corpus stamped by a newer oxemix (`oxemix-corpus/2`) or an older one: every command that
+/// reads it refuses it, naming the file and saying which side to upgrade, and changes nothing.
+#[test]
+fn a_corpus_of_another_format_version_is_refused_by_every_reader() {
+    let t = tempfile::tempdir().unwrap();
+    for (stamp, says) in [
+        ("oxemix-corpus/2", "newer oxemix"),
+        ("oxemix-corpus/0", "older oxemix"),
+    ] {
+        let corpus = t.path().join(stamp.replace('/', "_"));
+        common::copy_dir(&small_corpus(), &corpus);
+        edit_manifest(&corpus, |v| v["format"] = Value::String(stamp.into()));
+        let before = common::tree(&corpus);
+        let runs = [
+            vec!["report", s(&corpus)],
+            vec!["verbalize", "--corpus", s(&corpus)],
+            vec!["merge", s(&corpus), "--out", "/nonexistent/never-written"],
+            vec![
+                "train",
+                "--corpus",
+                s(&corpus),
+                "--paradigm",
+                "pi",
+                "--steps",
+                "1",
+                "--out",
+            ],
+        ];
+        let out = t.path().join(format!("run-{}", stamp.replace('/', "_")));
+        for mut args in runs {
+            if args.last() == Some(&"--out") {
+                args.push(s(&out));
+            }
+            let r = oxemix(&args);
+            assert_eq!(r.code, 2, "{args:?}: {}", r.stderr);
+            assert!(
+                r.stderr.contains(says) && r.stderr.contains("oxemix.json"),
+                "{args:?}: {}",
+                r.stderr
+            );
+        }
+        assert_eq!(
+            common::tree(&corpus),
+            before,
+            "{stamp}: the corpus is as it was"
+        );
+    }
+}

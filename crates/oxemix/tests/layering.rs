@@ -14,12 +14,15 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("store", &[]),
     ("video", &[]),
     ("lerobot", &["video", "store"]),
+    ("corpus", &["lerobot", "video"]),
     ("ingest", &["lerobot", "video", "store"]),
     ("latents", &[]),
-    ("train", &["lerobot", "latents", "video"]),
+    ("train", &["corpus", "lerobot", "latents", "video"]),
     (
         "oxemix",
-        &["store", "video", "lerobot", "ingest", "latents", "train"],
+        &[
+            "store", "video", "lerobot", "corpus", "ingest", "latents", "train",
+        ],
     ),
     // Beside `oxemix`, never below it: the GPU bench builds without the corpus readers.
     ("gpu-bench", &["latents", "train", "video"]),
@@ -110,6 +113,68 @@ fn the_gpu_bench_takes_no_ffmpeg_unless_asked() {
         cuda.iter()
             .all(|f| !f.starts_with("video") && *f != "decode"),
         "the cuda feature must not bring FFmpeg back: {cuda:?}"
+    );
+}
+
+/// Architecture invariant: the corpus contract has one owner. Outside `crates/corpus` no source
+/// spells the format stamps or the action space's constants (or names another constant as one
+/// of them), and nothing outside the trainer's own commands imports `train` for a corpus
+/// concept.
+#[test]
+fn the_corpus_contract_has_one_owner() {
+    let crates = common::repo().join("crates");
+    let owned = [
+        "\"oxemix-corpus/",
+        "\"oxemix-latents/",
+        "\"action@valid\"",
+        "\"annotation.action_text\"",
+        "\"annotation.action_int\"",
+        "GRIPPER_SLOTS: [usize",
+        "const ACTION_DIM",
+        "const CHUNK",
+    ];
+    let corpus_concepts = [
+        "train::NormMode",
+        "train::Normalization",
+        "train::data::NormMode",
+        "train::data::Normalization",
+        "train::data::each_valid_action",
+        "train::data::PRIMARY_CAMERA",
+        "train::data::TEXT_KEY",
+    ];
+    let mut wrong = Vec::new();
+    for entry in std::fs::read_dir(&crates).unwrap() {
+        let dir = entry.unwrap().path();
+        if dir.ends_with("corpus") {
+            continue;
+        }
+        for file in common::files(&dir.join("src")) {
+            let text = std::fs::read_to_string(&file).unwrap();
+            for needle in owned {
+                if text.contains(needle) {
+                    wrong.push(format!("{} spells {needle}", file.display()));
+                }
+            }
+            // The trainer's own commands use the trainer's re-exports.
+            let trainers = [
+                "oxemix/src/cli/train.rs",
+                "oxemix/src/cli/bench.rs",
+                "oxemix/src/bench",
+            ];
+            if file.starts_with(crates.join("oxemix/src"))
+                && !trainers.iter().any(|t| file.starts_with(crates.join(t)))
+            {
+                for needle in corpus_concepts {
+                    if text.contains(needle) {
+                        wrong.push(format!("{} imports {needle}", file.display()));
+                    }
+                }
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "the corpus contract redefined: {wrong:#?}"
     );
 }
 

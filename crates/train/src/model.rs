@@ -79,9 +79,8 @@ impl Paradigm {
     }
 }
 
-/// Action chunk length (VLAFlow's T = 16) and width (the 14-D space).
-pub const CHUNK: usize = 16;
-pub const ACTION_DIM: usize = 14;
+/// Action chunk length (VLAFlow's T = 16) and width (the 14-D space), the corpus's.
+pub use corpus::space::{ACTION_DIM, CHUNK};
 /// Byte vocabulary: 256 byte values, then padding, begin and end.
 pub const PAD: u32 = 256;
 pub const BOS: u32 = 257;

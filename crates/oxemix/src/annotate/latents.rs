@@ -29,7 +29,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
-use crate::corpus::{io_err, BuildError, CORPUS_MANIFEST};
+use crate::corpus::{io_err, BuildError};
 use lerobot::writer::write_atomic;
 
 /// How tokens are pooled before they are stored.
@@ -122,7 +122,7 @@ pub fn parse_dtype(s: &str) -> Result<DType, String> {
 
 fn settings(o: &LatentsOptions, weights_hash: &str) -> Value {
     json!({
-        "format": "oxemix-latents/1",
+        "format": corpus::latents::LATENTS_FORMAT,
         "model": "V-JEPA 2 encoder",
         "config": o.config,
         // The file's name and its hash, not the user's directory layout.
@@ -137,7 +137,7 @@ fn settings(o: &LatentsOptions, weights_hash: &str) -> Value {
         "crop": o.config.crop_size,
         "tokens_per_frame": (o.config.crop_size / o.config.patch_size).pow(2) / o.pool.k(),
         "hidden": o.config.hidden_size,
-        "index": ["episode_index", "frame_index", "shard", "row", "future_frame_index", "future_shard", "future_row"],
+        "index": corpus::latents::INDEX_COLUMNS,
     })
 }
 
@@ -431,14 +431,11 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
     let enc = Encoder::load(o.config.clone(), &o.weights, o.dtype, &o.device)
         .map_err(|e| BuildError::Plan(e.to_string()))?;
     let lock = crate::corpus::lock_corpus(&o.corpus, "this corpus (latents)")?;
-    let mpath = o.corpus.join(CORPUS_MANIFEST);
-    let text = std::fs::read_to_string(&mpath)
-        .map_err(|e| io_err(&mpath, format!("not a finished corpus: {e}")))?;
-    let manifest: Value = serde_json::from_str(&text).map_err(|e| io_err(&mpath, e))?;
+    let manifest = crate::corpus::CorpusManifest::read(&o.corpus)?;
     let datasets: Vec<(String, PathBuf, u64)> =
         crate::corpus::listed_datasets(&o.corpus, &manifest)?
             .into_iter()
-            .filter_map(|d| Some((d.name, d.root?, d.entry["episodes"].as_u64()?)))
+            .filter_map(|d| Some((d.name, d.root?, d.entry.episodes)))
             .collect();
     let bar = crate::corpus::progress::Stage::new(
         o.progress,

@@ -8,20 +8,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::corpus::GRIPPER_SLOTS;
 
-/// Steps per chunk.
-pub const CHUNK: usize = 16;
-/// The string feature holding the natural-language form.
-pub const TEXT_KEY: &str = "annotation.action_text";
-/// The string feature holding the integer form.
-pub const INT_KEY: &str = "annotation.action_int";
+/// Steps per chunk, and the string features holding the natural-language and integer forms.
+pub use corpus::space::{CHUNK, INT_KEY, TEXT_KEY};
 /// The normalisation epsilon of SPEC section 7.
 pub const NORM_EPS: f64 = 1e-6;
 
 /// Which statistics normalise the actions of the integer form: the trainer's choices
-/// ([`train::NormMode`]), so `lpi`/`lwpi` learn integers that describe the actions they are
+/// ([`corpus::norm::NormMode`]), so `lpi`/`lwpi` learn integers that describe the actions they are
 /// trained on. The text form is always clipped with the corpus-wide q01/q99 (the paper's
 /// appendix B).
-pub use train::NormMode as StatsSource;
+pub use corpus::norm::NormMode as StatsSource;
 
 /// How descriptions are made.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -31,7 +31,7 @@ use serde_json::{json, Value};
 use crate::annotate::verbalize::{
     int_form, text_form, Chunk, Norm, Options, CHUNK, INT_KEY, TEXT_KEY,
 };
-use crate::corpus::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST};
+use crate::corpus::{io_err, listed_datasets, BuildError, CorpusManifest, CORPUS_MANIFEST};
 use lerobot::writer::{huggingface_features, write_atomic, LeRobotWriter};
 
 const WORK_DIR: &str = ".oxemix-verbalize";
@@ -59,14 +59,6 @@ pub struct VerbalizeSummary {
 fn read_json(path: &Path) -> Result<Value, BuildError> {
     let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
     serde_json::from_str(&text).map_err(|e| io_err(path, format!("not JSON: {e}")))
-}
-
-fn slots(v: &Value) -> [f64; 14] {
-    let mut out = [f64::NAN; 14];
-    for (i, x) in out.iter_mut().enumerate() {
-        *x = v[i].as_f64().unwrap_or(f64::NAN);
-    }
-    out
 }
 
 /// What a dataset's descriptions are made with: the corpus-wide q01/q99 the text form is
@@ -368,9 +360,11 @@ pub fn verbalize_corpus(
     // Locked before anything is read: the manifest written back is the one this run read.
     let lock = crate::corpus::lock_corpus(corpus, "this corpus (verbalize)")?;
     let manifest_path = corpus.join(CORPUS_MANIFEST);
-    let manifest = read_json(&manifest_path)?;
-    let stats = &manifest["stats"]["action"];
-    let text_norm = norm_of(&slots(&stats["q01"]), &slots(&stats["q99"]));
+    let manifest = CorpusManifest::read(corpus)?;
+    let text_norm = match &manifest.stats.action {
+        Some(a) => norm_of(&a.q01, &a.q99),
+        None => norm_of(&[], &[]),
+    };
     let datasets: Vec<(String, PathBuf)> = listed_datasets(corpus, &manifest)?
         .into_iter()
         .filter_map(|d| Some((d.name, d.root?)))
@@ -395,8 +389,8 @@ pub fn verbalize_corpus(
     for (name, root) in &datasets {
         finish_swap(corpus, root, &work.join(name))?;
     }
-    let int_stats =
-        train::Normalization::open(corpus, opts.stats).map_err(|e| io_err(&manifest_path, e))?;
+    let int_stats = corpus::norm::Normalization::open(corpus, opts.stats)
+        .map_err(|e| io_err(&manifest_path, e))?;
     let results: Vec<DatasetVerbalized> = datasets
         .par_iter()
         .map(|(name, root)| {
@@ -413,15 +407,11 @@ pub fn verbalize_corpus(
     drop(bar);
     lerobot::files::remove_dir_within(corpus, &work)?;
     let mut m = manifest.clone();
-    m["verbalize"] =
-        json!({"options": opts, "chunk": CHUNK, "features": {"text": TEXT_KEY, "int": INT_KEY}});
+    m.verbalize = Some(
+        json!({"options": opts, "chunk": CHUNK, "features": {"text": TEXT_KEY, "int": INT_KEY}}),
+    );
     if m != manifest {
-        write_atomic(
-            &manifest_path,
-            serde_json::to_string_pretty(&m)
-                .map_err(|e| io_err(&manifest_path, e))?
-                .as_bytes(),
-        )?;
+        m.write(corpus)?;
     }
     lock.release()?;
     let frames: u64 = results

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
+use corpus::norm::NormMode;
 use oxemix::corpus::report::charts;
-use train::data::NormMode;
 
 /// Show what a corpus is made of: hours and trajectories per dataset and group as markdown
 /// (printed, and written to DIR/report.md) and HTML (DIR/report.html), what was filtered and

@@ -33,8 +33,8 @@ pub(crate) struct VerbalizeArgs {
     /// dataset's own q01/q99, the default), embodiment (VLAFlow's per-tag merge) or corpus (the
     /// corpus-wide q01/q99). The text form is clipped with the corpus-wide q01/q99 whatever this
     /// says.
-    #[arg(long, default_value = "dataset", value_parser = super::choice(train::NormMode::NAMES, train::NormMode::parse))]
-    stats: train::NormMode,
+    #[arg(long, default_value = "dataset", value_parser = super::choice(corpus::norm::NormMode::NAMES, corpus::norm::NormMode::parse))]
+    stats: corpus::norm::NormMode,
     /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long)]
     jobs: Option<usize>,

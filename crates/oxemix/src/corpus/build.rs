@@ -15,7 +15,6 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use lerobot::writer::{write_atomic, WriterOptions};
 use serde::Serialize;
 use serde_json::{json, Value};
-use video::FrameRate;
 
 use super::assemble::assemble_all;
 use super::prepare::{open_sources, prepare_all, Bars};
@@ -309,9 +308,8 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         filters: mixture.filters.clone(),
     };
     let shard = (opts.shard.count > 1).then_some(opts.shard);
-    let manifest = corpus_manifest(&head, &rows, &assembled, shard);
-    let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
-    write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())
+    corpus_manifest(&head, &rows, &assembled, shard)
+        .write(out)
         .map_err(|e| BuildError::from(e).blame_resources())?;
     // The parts and the plan go, then the lock (still ours), then the emptied work directory.
     lerobot::files::remove_dir_within(out, &parts)?;
@@ -352,29 +350,24 @@ pub(crate) fn total_filtered(datasets: &[DatasetSummary]) -> BTreeMap<String, u6
 
 /// The summary of a build that had already finished (a `--resume` with nothing left to do).
 fn finished_summary(out: &Path, shard: Shard, start: Instant) -> Result<BuildSummary, BuildError> {
-    let path = out.join(CORPUS_MANIFEST);
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
-    let bad = || io_err(&path, "not an oxemix corpus manifest");
-    let mut datasets = Vec::new();
-    for d in v["datasets"].as_array().ok_or_else(bad)? {
-        datasets.push(DatasetSummary {
-            name: d["name"].as_str().ok_or_else(bad)?.to_string(),
-            episodes: d["episodes"].as_u64().ok_or_else(bad)?,
-            frames: d["frames"].as_u64().ok_or_else(bad)?,
-            quarantined: d["quarantined"].as_u64().unwrap_or(0),
-            filtered: serde_json::from_value(d["filtered"].clone()).unwrap_or_default(),
-            video: serde_json::from_value(d["video"].clone()).unwrap_or_default(),
-            fps: d["fps"]
-                .as_f64()
-                .and_then(FrameRate::from_f64)
-                .ok_or_else(bad)?,
-            hours: d["hours"].as_f64().unwrap_or(0.0),
-        });
-    }
+    let v = crate::corpus::CorpusManifest::read(out)?;
+    let datasets: Vec<DatasetSummary> = v
+        .datasets
+        .iter()
+        .map(|d| DatasetSummary {
+            name: d.name.clone(),
+            episodes: d.episodes,
+            frames: d.frames,
+            quarantined: d.quarantined,
+            filtered: d.filtered.clone(),
+            video: d.video,
+            fps: d.fps,
+            hours: d.hours,
+        })
+        .collect();
     Ok(BuildSummary {
         output: out.display().to_string(),
-        mixture: v["mixture"].as_str().unwrap_or_default().to_string(),
+        mixture: v.mixture.clone(),
         shard,
         episodes: datasets.iter().map(|d| d.episodes).sum(),
         frames: datasets.iter().map(|d| d.frames).sum(),

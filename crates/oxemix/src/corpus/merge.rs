@@ -17,9 +17,9 @@ use serde_json::{json, Value};
 
 use crate::corpus::{
     add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_filtered_file,
-    write_quarantine_file, Assembled, BuildError, CorpusHead, DatasetRow, DatasetSummary,
-    GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, FILTERED_PATH, QUARANTINE_PATH,
-    VALID_ACTION,
+    write_quarantine_file, Assembled, BuildError, CorpusHead, CorpusManifest, DatasetRow,
+    DatasetSummary, GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, FILTERED_PATH,
+    QUARANTINE_PATH, VALID_ACTION,
 };
 use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator, QUANTILES};
 use lerobot::writer::{
@@ -39,19 +39,17 @@ pub struct MergeSummary {
 
 struct Input {
     root: PathBuf,
-    manifest: Value,
+    manifest: CorpusManifest,
     shard: Shard,
 }
 
 fn read_corpus(root: &Path) -> Result<Input, BuildError> {
     let path = root.join(CORPUS_MANIFEST);
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| io_err(&path, format!("not a finished corpus: {e}")))?;
-    let manifest: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let manifest = CorpusManifest::read(root)?;
     // Every name is joined onto the output and the inputs below: refuse any that is not a plain
     // directory entry before anything is written.
     crate::corpus::listed_datasets(root, &manifest)?;
-    let shard = match manifest.get("shard") {
+    let shard = match &manifest.shard {
         Some(s) => serde_json::from_value(s.clone())
             .map_err(|e| io_err(&path, format!("'shard' is malformed: {e}")))?,
         None => Shard::WHOLE,
@@ -265,29 +263,28 @@ fn merge_dataset(
     let mut cameras_copied = false;
     let mut valid = NumericAccumulator::default();
     for input in inputs {
-        let entry = input.manifest["datasets"]
-            .as_array()
-            .and_then(|l| l.iter().find(|d| d["name"] == name))
+        let entry = input
+            .manifest
+            .datasets
+            .iter()
+            .find(|d| d.name == name)
             .ok_or_else(|| {
                 io_err(
                     &input.root.join(CORPUS_MANIFEST),
                     format!("no dataset '{name}'"),
                 )
             })?;
-        quarantined = quarantined.saturating_add(entry["quarantined"].as_u64().unwrap_or(0));
-        if let Some(counts) = entry["filtered"].as_object() {
-            for (reason, n) in counts {
-                let total = filtered.entry(reason.clone()).or_default();
-                *total = total.saturating_add(n.as_u64().unwrap_or(0));
-            }
+        quarantined = quarantined.saturating_add(entry.quarantined);
+        for (reason, n) in &entry.filtered {
+            let total = filtered.entry(reason.clone()).or_default();
+            *total = total.saturating_add(*n);
         }
-        let counts: VideoCounts =
-            serde_json::from_value(entry["video"].clone()).unwrap_or_default();
+        let counts = entry.video;
         video += counts;
         let copied = counts.copied > 0;
         let src = input.root.join(name);
         if !src.join("meta/info.json").is_file() {
-            if entry["episodes"].as_u64().unwrap_or(0) > 0 {
+            if entry.episodes > 0 {
                 return Err(io_err(
                     &src,
                     "the corpus lists episodes here but the dataset is missing",
@@ -489,11 +486,10 @@ fn merge_into(
     let first = corpora
         .first()
         .ok_or_else(|| BuildError::Plan("merge needs at least one corpus".into()))?;
-    let hash = first.manifest["manifest_hash"].clone();
+    let hash = first.manifest.manifest_hash.clone();
     let count = first.shard.count;
     for c in &corpora {
-        if c.manifest["manifest_hash"] != hash || c.manifest["mixture"] != first.manifest["mixture"]
-        {
+        if c.manifest.manifest_hash != hash || c.manifest.mixture != first.manifest.mixture {
             return Err(io_err(
                 &c.root,
                 format!(
@@ -555,44 +551,35 @@ fn merge_into(
         ));
     }
     let head_json = &corpora[0].manifest;
-    let rows: Vec<DatasetRow> =
-        serde_json::from_value(head_json["datasets"].clone()).map_err(|e| {
+    let rows: Vec<DatasetRow> = serde_json::to_value(&head_json.datasets)
+        .and_then(serde_json::from_value)
+        .map_err(|e| {
             io_err(
                 &corpora[0].root.join(CORPUS_MANIFEST),
                 format!("'datasets' is malformed: {e}"),
             )
         })?;
-    let method: GlobalQuantiles =
-        serde_json::from_value(head_json["stats"]["action"]["quantile_method"].clone())
-            .unwrap_or(GlobalQuantiles::Merged);
+    let method: GlobalQuantiles = head_json
+        .stats
+        .action
+        .as_ref()
+        .and_then(|a| serde_json::from_value(a.quantile_method.clone()).ok())
+        .unwrap_or(GlobalQuantiles::Merged);
     let head = CorpusHead {
-        mixture: head_json["mixture"]
-            .as_str()
-            .unwrap_or_default()
-            .to_string(),
-        manifest: head_json["manifest"]
-            .as_str()
-            .unwrap_or_default()
-            .to_string(),
-        manifest_hash: hash.as_str().unwrap_or_default().to_string(),
-        alpha: head_json["sampling"]["alpha"].as_f64().unwrap_or(1.0),
+        mixture: head_json.mixture.clone(),
+        manifest: head_json.manifest.clone(),
+        manifest_hash: hash,
+        alpha: head_json.sampling.alpha,
         method,
         // The shards agree on it: it is part of their manifest hash.
-        rotation: serde_json::from_value(head_json["rotation_difference"].clone())
-            .unwrap_or_default(),
-        padding_valid: head_json["padding"] == "valid",
+        rotation: serde_json::from_value(head_json.rotation_difference.clone()).unwrap_or_default(),
+        padding_valid: head_json.padding == "valid",
         // So do the filters (the mixture file's text is hashed).
-        filters: serde_json::from_value(head_json["filters"].clone()).unwrap_or_default(),
+        filters: serde_json::from_value(head_json.filters.clone()).unwrap_or_default(),
     };
     let episodes: u64 = corpora
         .iter()
-        .flat_map(|c| {
-            c.manifest["datasets"]
-                .as_array()
-                .cloned()
-                .unwrap_or_default()
-        })
-        .filter_map(|d| d["episodes"].as_u64())
+        .flat_map(|c| c.manifest.datasets.iter().map(|d| d.episodes))
         // A claim of the inputs' oxemix.json, for the progress bar only: saturating.
         .fold(0u64, u64::saturating_add);
     let bar = super::progress::Stage::new(
@@ -607,9 +594,7 @@ fn merge_into(
         .map(|r| merge_dataset(&r.name, &corpora, out, &bar))
         .collect::<Result<_, _>>()?;
     drop(bar);
-    let manifest = corpus_manifest(&head, &rows, &assembled, None);
-    let text = serde_json::to_string_pretty(&manifest).map_err(|e| io_err(out, e))?;
-    lerobot::writer::write_atomic(&out.join(CORPUS_MANIFEST), text.as_bytes())?;
+    corpus_manifest(&head, &rows, &assembled, None).write(out)?;
     lock.release()?;
     let datasets = dataset_summaries(&rows, &assembled);
     Ok(MergeSummary {

@@ -23,8 +23,10 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use video::FrameRate;
 
-use crate::manifest::mapping::ACTION_NAMES;
 use crate::manifest::mixture::{sampling_probabilities, MixtureDataset};
+use corpus::manifest::{ActionStats, CorpusStats, DatasetEntry, Sampling, Totals};
+use corpus::space::ACTION_NAMES;
+pub use corpus::{CorpusManifest, ListedDataset};
 
 mod assemble;
 pub mod build;
@@ -35,22 +37,11 @@ mod prepare;
 pub mod progress;
 pub mod report;
 
-/// The name of a dataset's accumulator of valid (mask 1) action values, per slot.
-pub const VALID_ACTION: &str = "action@valid";
-
-/// A dataset's quarantine list: one JSON object per skipped episode.
-pub const QUARANTINE_PATH: &str = "meta/oxemix_quarantine.jsonl";
-/// The episodes a mixture's filters left out, one JSON line each (episode, origin, reason).
-pub const FILTERED_PATH: &str = "meta/oxemix_filtered.jsonl";
-
-/// The corpus manifest at the root of a corpus.
-pub const CORPUS_MANIFEST: &str = "oxemix.json";
+pub use corpus::manifest::{VideoCounts, CORPUS_MANIFEST};
+pub use corpus::space::{FILTERED_PATH, GRIPPER_SLOTS, QUARANTINE_PATH, VALID_ACTION};
 
 /// The work directory of a corpus: build's parts and plan, and the writers' lock file.
 pub(crate) const WORK_DIR: &str = ".oxemix";
-
-/// Gripper slots (left, right): binary, left out of normalisation.
-pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
 
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
@@ -75,6 +66,8 @@ pub enum BuildError {
     Plan(String),
     #[error(transparent)]
     Files(#[from] lerobot::files::FilesError),
+    #[error(transparent)]
+    Corpus(#[from] corpus::CorpusError),
     /// The machine failed, not the data: nothing was quarantined for it.
     #[error("{context}{error}\n  the machine failed, not the data (a full disk, no memory, too many open files, a failing device or a permission): nothing was quarantined; fix that, then run the same command with --resume")]
     Resource {
@@ -233,23 +226,6 @@ pub(crate) fn add_valid_actions(acc: &mut NumericAccumulator, ep: &Episode) {
     acc.add_episode(&moments, &columns);
 }
 
-/// How a dataset's episodes got their video: copied packet for packet from a LeRobot source, or
-/// encoded (every RLDS and MCAP episode; a LeRobot one whose video could not be copied, or
-/// under `build --reencode`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
-pub struct VideoCounts {
-    pub copied: u64,
-    pub encoded: u64,
-}
-
-impl std::ops::AddAssign for VideoCounts {
-    fn add_assign(&mut self, o: VideoCounts) {
-        // Counts read back from an oxemix.json are claims: saturating, never a panic.
-        self.copied = self.copied.saturating_add(o.copied);
-        self.encoded = self.encoded.saturating_add(o.encoded);
-    }
-}
-
 /// A finished dataset of the corpus: counts and the accumulators for corpus-wide statistics.
 pub(crate) struct Assembled {
     pub episodes: u64,
@@ -368,7 +344,10 @@ pub(crate) fn write_quarantine_file(root: &Path, lines: &[Value]) -> Result<(), 
 }
 
 /// Corpus-wide statistics of the valid action values of every dataset.
-pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantiles) -> Value {
+pub(crate) fn global_action_stats(
+    datasets: &[Assembled],
+    method: GlobalQuantiles,
+) -> Option<ActionStats> {
     let mut merged = NumericAccumulator::default();
     let mut per_dataset_q = Vec::new();
     for d in datasets {
@@ -378,9 +357,8 @@ pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantile
         }
     }
     if merged.moments.is_empty() {
-        return Value::Null;
+        return None;
     }
-    let opt = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
     let slots = merged.moments.len();
     let quantile = |acc: &NumericAccumulator, d: usize, q: f64| {
         let m = &acc.moments[d];
@@ -390,12 +368,9 @@ pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantile
             acc.histograms[d].quantile(q, m.min, m.max)
         }
     };
-    let (q01, q99): (Vec<Value>, Vec<Value>) = (0..slots)
+    let (q01, q99): (Vec<f64>, Vec<f64>) = (0..slots)
         .map(|d| match method {
-            GlobalQuantiles::Merged => (
-                opt(quantile(&merged, d, 0.01)),
-                opt(quantile(&merged, d, 0.99)),
-            ),
+            GlobalQuantiles::Merged => (quantile(&merged, d, 0.01), quantile(&merged, d, 0.99)),
             GlobalQuantiles::MinMaxOfDatasets => {
                 let lo = per_dataset_q
                     .iter()
@@ -407,25 +382,32 @@ pub(crate) fn global_action_stats(datasets: &[Assembled], method: GlobalQuantile
                     .map(|a| quantile(a, d, 0.99))
                     .filter(|v| v.is_finite())
                     .fold(f64::NEG_INFINITY, f64::max);
-                (opt(lo), opt(hi))
+                (lo, hi)
             }
         })
         .unzip();
     let m = &merged.moments;
-    json!({
-        "names": ACTION_NAMES,
-        "over": "frames whose mask.action slot is 1",
-        "quantile_method": method,
-        "quantile_error_bound": "merged: within 6.2e-5 of each slot's range of the exact (numpy linear) quantile",
-        "count": m.iter().map(|m| m.count).collect::<Vec<_>>(),
-        "min": m.iter().map(|m| opt(m.min)).collect::<Vec<_>>(),
-        "max": m.iter().map(|m| opt(m.max)).collect::<Vec<_>>(),
-        "mean": m.iter().map(|m| if m.count > 0 { opt(m.mean) } else { Value::Null }).collect::<Vec<_>>(),
-        "std": m.iter().map(|m| if m.count > 0 { opt(m.std()) } else { Value::Null }).collect::<Vec<_>>(),
-        "q01": q01,
-        "q99": q99,
-        "binary_slots": GRIPPER_SLOTS,
-        "normalization": "a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1; binary_slots are left as they are",
+    let counted = |f: fn(&Moments) -> f64| -> Vec<f64> {
+        m.iter()
+            .map(|m| if m.count > 0 { f(m) } else { f64::NAN })
+            .collect()
+    };
+    Some(ActionStats {
+        names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+        over: "frames whose mask.action slot is 1".into(),
+        quantile_method: json!(method),
+        quantile_error_bound:
+            "merged: within 6.2e-5 of each slot's range of the exact (numpy linear) quantile".into(),
+        count: m.iter().map(|m| m.count).collect(),
+        min: m.iter().map(|m| m.min).collect(),
+        max: m.iter().map(|m| m.max).collect(),
+        mean: counted(|m| m.mean),
+        std: counted(|m| m.std()),
+        q01,
+        q99,
+        binary_slots: GRIPPER_SLOTS.to_vec(),
+        normalization:
+            "a_n = 2 (a - q01) / (q99 - q01 + 1e-6) - 1; binary_slots are left as they are".into(),
     })
 }
 
@@ -491,135 +473,77 @@ pub(crate) fn corpus_manifest(
     rows: &[DatasetRow],
     datasets: &[Assembled],
     shard: Option<Shard>,
-) -> Value {
+) -> CorpusManifest {
     let weights: Vec<f64> = rows.iter().map(|r| r.weight).collect();
     let frames: Vec<u64> = datasets.iter().map(|a| a.frames).collect();
     let p = sampling_probabilities(&weights, &frames, head.alpha);
-    let mut total_frames = 0;
-    let mut total_episodes = 0;
-    let mut total_hours = 0.0;
-    let list: Vec<Value> = rows
+    let mut totals = Totals {
+        episodes: 0,
+        frames: 0,
+        hours: 0.0,
+    };
+    let list: Vec<DatasetEntry> = rows
         .iter()
         .zip(datasets)
         .zip(&p)
         .map(|((r, a), p)| {
             let hours = a.frames as f64 / r.fps.as_f64() / 3600.0;
-            total_frames += a.frames;
-            total_episodes += a.episodes;
-            total_hours += hours;
-            json!({
-                "name": r.name,
-                "group": r.group,
-                "path": if a.episodes > 0 { json!(r.name) } else { Value::Null },
-                "source": r.source,
-                "manifest": r.manifest,
-                "units": r.units,
-                "robot_type": r.robot_type,
-                "embodiment": r.embodiment,
-                "weight": r.weight,
-                "filters": r.filters,
-                "episodes": a.episodes,
-                "frames": a.frames,
-                "quarantined": a.quarantined,
-                "filtered": a.filtered,
-                "video": a.video,
-                "fps": r.fps,
-                "hours": hours,
-                "probability": p,
-            })
+            totals.frames += a.frames;
+            totals.episodes += a.episodes;
+            totals.hours += hours;
+            DatasetEntry {
+                name: r.name.clone(),
+                group: r.group.clone(),
+                path: (a.episodes > 0).then(|| r.name.clone()),
+                source: r.source.clone(),
+                manifest: r.manifest.clone(),
+                units: r.units.clone(),
+                robot_type: r.robot_type.clone(),
+                embodiment: r.embodiment.clone(),
+                weight: r.weight,
+                filters: json!(r.filters),
+                episodes: a.episodes,
+                frames: a.frames,
+                quarantined: a.quarantined,
+                filtered: a.filtered.clone(),
+                video: a.video,
+                fps: r.fps,
+                hours,
+                probability: *p,
+            }
         })
         .collect();
-    let mut v = json!({
-        "format": "oxemix-corpus/1",
-        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        "mixture": head.mixture,
-        "manifest": head.manifest,
-        "manifest_hash": head.manifest_hash,
-        "rotation_difference": head.rotation,
-        "padding": if head.padding_valid { "valid" } else { "masked" },
-        "filters": head.filters,
-        "sampling": {"alpha": head.alpha, "rule": "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length"},
-        "datasets": list,
-        "totals": {"episodes": total_episodes, "frames": total_frames, "hours": total_hours},
-        "stats": {"action": global_action_stats(datasets, head.method)},
-    });
-    if let Some(s) = shard {
-        v["shard"] = json!(s);
+    CorpusManifest {
+        format: corpus::FORMAT.into(),
+        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        mixture: head.mixture.clone(),
+        manifest: head.manifest.clone(),
+        manifest_hash: head.manifest_hash.clone(),
+        rotation_difference: json!(head.rotation),
+        padding: if head.padding_valid { "valid" } else { "masked" }.into(),
+        filters: json!(head.filters),
+        sampling: Sampling {
+            alpha: head.alpha,
+            rule: "p_i proportional to (weight_i * frames_i)^alpha; within a dataset, episodes in proportion to their length".into(),
+        },
+        datasets: list,
+        totals,
+        stats: CorpusStats {
+            action: global_action_stats(datasets, head.method),
+        },
+        shard: shard.map(|s| json!(s)),
+        verbalize: None,
+        other: Default::default(),
     }
-    v
 }
 
-/// One dataset listed in a corpus manifest, its name and directory validated: `oxemix.json` is
-/// read back from disk, so a name in it is never trusted to be a plain directory entry.
-pub(crate) struct ListedDataset {
-    pub name: String,
-    /// `CORPUS/<path>`; `None` for a dataset with no episodes (the manifest's `path: null`).
-    pub root: Option<PathBuf>,
-    pub entry: Value,
-}
-
-/// The datasets of the corpus manifest `manifest` of `corpus`, in order. A name or path that is
-/// not a plain directory entry ([`lerobot::files::EntryName`]) is an error naming the entry.
+/// The datasets of `corpus`'s manifest, in order, names and directories validated
+/// ([`CorpusManifest::listed`]).
 pub(crate) fn listed_datasets(
     corpus: &Path,
-    manifest: &Value,
+    manifest: &CorpusManifest,
 ) -> Result<Vec<ListedDataset>, BuildError> {
-    let path = corpus.join(CORPUS_MANIFEST);
-    let list = manifest["datasets"]
-        .as_array()
-        .ok_or_else(|| io_err(&path, "no 'datasets' list"))?;
-    let listed: Vec<ListedDataset> = list
-        .iter()
-        .enumerate()
-        .map(|(i, d)| {
-            let bad = |reason: String| io_err(&path, format!("datasets[{i}]: {reason}"));
-            let name = d["name"].as_str().ok_or_else(|| bad("no 'name'".into()))?;
-            lerobot::files::EntryName::new(name).map_err(|e| bad(format!("'name': {e}")))?;
-            let root = match &d["path"] {
-                Value::Null => None,
-                Value::String(p) => {
-                    let p = lerobot::files::EntryName::new(p)
-                        .map_err(|e| bad(format!("'path': {e}")))?;
-                    Some(corpus.join(p.as_str()))
-                }
-                other => return Err(bad(format!("'path' is {other}, not a string"))),
-            };
-            Ok(ListedDataset {
-                name: name.to_string(),
-                root,
-                entry: d.clone(),
-            })
-        })
-        .collect::<Result<_, _>>()?;
-    // A dataset listed twice would be rewritten by two passes at once (verbalize's hard-link
-    // fallback copying a file onto itself empties it): refuse it before any work.
-    let mut seen: BTreeMap<&Path, usize> = BTreeMap::new();
-    for (i, d) in listed.iter().enumerate() {
-        let Some(root) = &d.root else { continue };
-        if let Some(first) = seen.insert(root.as_path(), i) {
-            return Err(io_err(
-                &path,
-                format!(
-                    "datasets[{i}] ('{}') is datasets[{first}]'s directory {} again: each dataset is listed once",
-                    d.name,
-                    root.display()
-                ),
-            ));
-        }
-    }
-    let mut names: BTreeMap<&str, usize> = BTreeMap::new();
-    for (i, d) in listed.iter().enumerate() {
-        if let Some(first) = names.insert(&d.name, i) {
-            return Err(io_err(
-                &path,
-                format!(
-                    "datasets[{i}]: the name '{}' is datasets[{first}]'s too: each dataset is listed once",
-                    d.name
-                ),
-            ));
-        }
-    }
-    Ok(listed)
+    Ok(manifest.listed(corpus)?)
 }
 
 /// One writer at a time on a corpus: `verbalize`, `latents` and `merge` hold the lock file that

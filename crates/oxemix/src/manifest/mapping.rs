@@ -15,22 +15,7 @@ use lerobot::{Column, Episode, ImageStream, Values};
 use crate::manifest::{Arm, KeyRef, Slots, SourceManifest};
 
 /// The names of the 14 action slots, as written into `info.json`.
-pub const ACTION_NAMES: [&str; 14] = [
-    "left_x",
-    "left_y",
-    "left_z",
-    "left_roll",
-    "left_pitch",
-    "left_yaw",
-    "left_gripper",
-    "right_x",
-    "right_y",
-    "right_z",
-    "right_roll",
-    "right_pitch",
-    "right_yaw",
-    "right_gripper",
-];
+pub use corpus::space::ACTION_NAMES;
 
 /// A mapping failure, naming the episode (shard, byte offset, index) and the reason.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -13,13 +13,13 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use corpus::norm::{NormMode, Normalization};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
-use train::data::{NormMode, Normalization};
 
 use super::{hours, Report};
-use crate::corpus::{io_err, listed_datasets, BuildError, CORPUS_MANIFEST};
+use crate::corpus::{io_err, listed_datasets, BuildError};
 use crate::manifest::mapping::ACTION_NAMES;
 
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
@@ -83,9 +83,7 @@ pub struct DatasetSample {
 /// metadata, and the valid actions of up to [`ACTION_EPISODES`] episodes normalised as a training
 /// run with `--normalization mode` would normalise them.
 pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>, BuildError> {
-    let path = corpus.join(CORPUS_MANIFEST);
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    let manifest: serde_json::Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let manifest = crate::corpus::CorpusManifest::read(corpus)?;
     let listed = listed_datasets(corpus, &manifest)?;
     // A corpus whose every dataset came out empty has nothing to draw but its tables.
     if listed.iter().all(|l| l.root.is_none()) {
@@ -109,7 +107,7 @@ pub fn read_samples(corpus: &Path, mode: NormMode) -> Result<Vec<DatasetSample>,
             // Evenly spread: the k-th of `sampled` equal parts of the episodes, its first.
             let e = k * n / sampled;
             let ep = ds.read_episode_data(e)?;
-            train::data::each_valid_action(&ep, stats, |i, a| {
+            corpus::norm::each_valid_action(&ep, stats, |i, a| {
                 actions[i % ACTION_NAMES.len()][bin(a, -1.0, 1.0, ACTION_BINS)] += 1;
             })
             .map_err(|e| io_err(&root, e))?;

@@ -10,7 +10,8 @@ use std::path::Path;
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::corpus::{io_err, BuildError, CORPUS_MANIFEST, QUARANTINE_PATH};
+use crate::corpus::{io_err, BuildError, CorpusManifest, CORPUS_MANIFEST, QUARANTINE_PATH};
+use corpus::DatasetEntry;
 
 pub mod charts;
 pub mod view;
@@ -47,30 +48,29 @@ pub const MAX_HOURS: f64 = 1e9;
 /// Reads a corpus's `oxemix.json` and quarantine lists.
 pub fn report(corpus: &Path) -> Result<Report, BuildError> {
     let path = corpus.join(CORPUS_MANIFEST);
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| io_err(&path, format!("not a finished corpus: {e}")))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    let v = CorpusManifest::read(corpus)?;
     let bad = |what: &str| io_err(&path, format!("'{what}' is missing or malformed"));
     // Counts and hours are claims of the file: bounded, so the totals cannot overflow (and
     // plotters is never handed an infinite axis).
-    let count = |d: &Value, what: &str| {
-        d[what].as_u64().filter(|&n| n <= MAX_COUNT).ok_or_else(|| {
-            io_err(
+    let count = |n: u64, what: &str| {
+        if n <= MAX_COUNT {
+            Ok(n)
+        } else {
+            Err(io_err(
                 &path,
                 format!("'{what}' is missing, malformed or above {MAX_COUNT}"),
-            )
-        })
+            ))
+        }
     };
-    let real = |d: &Value, what: &str, max: f64| {
-        d[what]
-            .as_f64()
-            .filter(|h| h.is_finite() && (0.0..=max).contains(h))
-            .ok_or_else(|| {
-                io_err(
-                    &path,
-                    format!("'{what}' is missing, malformed or not a number from 0 to {max}"),
-                )
-            })
+    let real = |h: f64, what: &str, max: f64| {
+        if h.is_finite() && (0.0..=max).contains(&h) {
+            Ok(h)
+        } else {
+            Err(io_err(
+                &path,
+                format!("'{what}' is missing, malformed or not a number from 0 to {max}"),
+            ))
+        }
     };
     let mut datasets = Vec::new();
     let mut groups: Vec<(String, u64, f64)> = Vec::new();
@@ -80,26 +80,16 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
         let name = listed.name.clone();
         let group = group_of(d);
         let row = ReportRow {
-            episodes: count(d, "episodes")?,
-            frames: count(d, "frames")?,
-            hours: real(d, "hours", MAX_HOURS)?,
-            probability: if d["probability"].is_null() {
-                0.0
-            } else {
-                real(d, "probability", 1.0)?
-            },
-            quarantined: if d["quarantined"].is_null() {
-                0
-            } else {
-                count(d, "quarantined")?
-            },
+            episodes: count(d.episodes, "episodes")?,
+            frames: count(d.frames, "frames")?,
+            hours: real(d.hours, "hours", MAX_HOURS)?,
+            probability: real(d.probability, "probability", 1.0)?,
+            quarantined: count(d.quarantined, "quarantined")?,
             filtered: {
-                let f: BTreeMap<String, u64> =
-                    serde_json::from_value(d["filtered"].clone()).unwrap_or_default();
-                if f.values().any(|&n| n > MAX_COUNT) {
+                if d.filtered.values().any(|&n| n > MAX_COUNT) {
                     return Err(bad("filtered"));
                 }
-                f
+                d.filtered.clone()
             },
             name: name.clone(),
             group: group.clone(),
@@ -128,7 +118,7 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
         datasets.push(row);
     }
     Ok(Report {
-        mixture: v["mixture"].as_str().unwrap_or_default().to_string(),
+        mixture: v.mixture.clone(),
         datasets,
         groups,
         quarantine,
@@ -320,10 +310,10 @@ impl Report {
 }
 
 /// A corpus manifest entry's group, `other` where it names none.
-fn group_of(entry: &Value) -> String {
-    match entry["group"].as_str() {
-        Some(g) if !g.is_empty() => g.to_string(),
-        _ => "other".to_string(),
+fn group_of(entry: &DatasetEntry) -> String {
+    match entry.group.as_str() {
+        "" => "other".to_string(),
+        g => g.to_string(),
     }
 }
 

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use train::data::{PRIMARY_CAMERA, TEXT_KEY};
+use corpus::space::{PRIMARY_CAMERA, TEXT_KEY};
 
 use super::charts::{font, text_style, PALETTE};
 use crate::corpus::{io_err, BuildError};
@@ -22,7 +22,7 @@ const PANEL: (u32, u32) = (112, 96);
 const CAMERA_BOX: (u32, u32) = (COLUMNS as u32 * PANEL.0, 360);
 const TEXT_HEIGHT: u32 = 66;
 /// Camera frames decoded at a time.
-const CHUNK: usize = 64;
+const DECODE_AT_ONCE: usize = 64;
 const GREY: RGBColor = RGBColor(0xaa, 0xaa, 0xaa);
 
 #[derive(Debug, Clone)]
@@ -231,8 +231,8 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
         // The camera decoded a chunk at a time: an episode's frames need not fit in memory.
         let mut chunk: Vec<video::DecodedFrame> = Vec::new();
         for f in 0..n {
-            if f % CHUNK == 0 {
-                let end = (f + CHUNK).min(n);
+            if f % DECODE_AT_ONCE == 0 {
+                let end = (f + DECODE_AT_ONCE).min(n);
                 let t0 = span.from_timestamp;
                 chunk = reader.decode_range_at_most(
                     t0 + fps.time_of(f as u64),
@@ -269,7 +269,7 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
             blit(
                 &mut rgb,
                 width,
-                &chunk[f % CHUNK].rgb,
+                &chunk[f % DECODE_AT_ONCE].rgb,
                 (cw, ch),
                 ((width - iw) / 2, (iw, ih)),
             );
