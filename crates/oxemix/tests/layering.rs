@@ -1,7 +1,8 @@
-//! The layering rules of `docs/ARCHITECTURE.md`, checked rather than hoped for: the crates form
-//! a stack (`video` <- `lerobot` <- `ingest` <- `oxemix`, `latents` beside, `train` on `lerobot`
-//! and `latents`), no dependency runs upward or sideways, and a stage folder of `oxemix` imports
-//! only the manifests and the corpus model, never another stage.
+//! The layering rules of `docs/ARCHITECTURE.md`, checked rather than hoped for: each crate
+//! depends only on the crates its row of the document's crate table allows (so no dependency
+//! runs upward or sideways), no module folder of any crate has modules importing each other in a
+//! circle, a stage folder of `oxemix` imports only the manifests and the corpus model, never
+//! another stage, and the corpus contract (`crates/corpus`) has one owner.
 
 #![allow(clippy::unwrap_used)]
 
@@ -9,30 +10,46 @@ mod common;
 
 use std::collections::{BTreeMap, BTreeSet};
 
-/// The project crates each crate may depend on (normal and build dependencies).
-const ALLOWED: &[(&str, &[&str])] = &[
-    ("store", &[]),
-    ("video", &[]),
-    ("lerobot", &["video", "store"]),
-    ("corpus", &["lerobot", "video"]),
-    ("ingest", &["lerobot", "video", "store"]),
-    ("latents", &[]),
-    ("train", &["corpus", "lerobot", "latents", "video"]),
-    (
-        "oxemix",
-        &[
-            "store", "video", "lerobot", "corpus", "ingest", "latents", "train",
-        ],
-    ),
-    // Beside `oxemix`, never below it: the GPU bench builds without the corpus readers.
-    ("gpu-bench", &["latents", "train", "video"]),
-];
+/// The project crates each crate may depend on (normal and build dependencies), read from the
+/// crate table of `docs/ARCHITECTURE.md` (its last column: backticked crate names, or `none`).
+fn allowed() -> Vec<(String, Vec<String>)> {
+    let path = common::repo().join("docs/ARCHITECTURE.md");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let ticked = |cell: &str| -> Vec<String> {
+        cell.split('`')
+            .skip(1)
+            .step_by(2)
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let rows: Vec<(String, Vec<String>)> = text
+        .lines()
+        .filter(|l| l.starts_with("| `crates/"))
+        .map(|l| {
+            let cells: Vec<&str> = l.trim_matches('|').split(" | ").collect();
+            let krate = cells[0]
+                .trim()
+                .trim_matches('`')
+                .trim_start_matches("crates/");
+            let deps = cells.last().unwrap().trim();
+            let deps = if deps == "none" {
+                Vec::new()
+            } else {
+                ticked(deps)
+            };
+            (krate.to_string(), deps)
+        })
+        .collect();
+    assert!(!rows.is_empty(), "no crate table in {}", path.display());
+    rows
+}
 
 /// The project crates a crate's Cargo.toml names outside its dev-dependencies.
 fn project_dependencies(krate: &str) -> BTreeSet<String> {
     let path = common::repo().join("crates").join(krate).join("Cargo.toml");
     let manifest: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let projects: BTreeSet<&str> = ALLOWED.iter().map(|(c, _)| *c).collect();
+    let table = allowed();
+    let projects: BTreeSet<&str> = table.iter().map(|(c, _)| c.as_str()).collect();
     let mut out = BTreeSet::new();
     let mut tables: Vec<&toml::Table> = Vec::new();
     for key in ["dependencies", "build-dependencies"] {
@@ -58,15 +75,16 @@ fn crate_dependencies_only_run_down_the_stack() {
         .filter(|e| e.path().join("Cargo.toml").is_file())
         .map(|e| e.file_name().into_string().unwrap())
         .collect();
-    let listed: BTreeSet<String> = ALLOWED.iter().map(|(c, _)| c.to_string()).collect();
+    let table = allowed();
+    let listed: BTreeSet<String> = table.iter().map(|(c, _)| c.clone()).collect();
     assert_eq!(
         on_disk, listed,
         "a crate is missing from the layering table"
     );
     let mut wrong = Vec::new();
-    for (krate, allowed) in ALLOWED {
+    for (krate, allowed) in &table {
         for dep in project_dependencies(krate) {
-            if !allowed.contains(&dep.as_str()) {
+            if !allowed.contains(&dep) {
                 wrong.push(format!("{krate} depends on {dep}"));
             }
         }
@@ -175,6 +193,115 @@ fn the_corpus_contract_has_one_owner() {
     assert!(
         wrong.is_empty(),
         "the corpus contract redefined: {wrong:#?}"
+    );
+}
+
+/// The sibling modules of `dir` (a module's folder): `X.rs` and `X/`, not `mod.rs`, `lib.rs` or
+/// `main.rs`; each with the files that make it up.
+fn sibling_modules(dir: &std::path::Path) -> BTreeMap<String, Vec<std::path::PathBuf>> {
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_stem().unwrap().to_string_lossy().into_owned();
+        if p.is_dir() {
+            out.insert(name, common::files(&p));
+        } else if p.extension().is_some_and(|x| x == "rs")
+            && !["mod", "lib", "main"].contains(&name.as_str())
+        {
+            out.insert(name, vec![p]);
+        }
+    }
+    out
+}
+
+/// `dir`'s module path from its crate's `src` (`crate::corpus` for `src/corpus`).
+fn module_path(src: &std::path::Path, dir: &std::path::Path) -> String {
+    let rel = dir.strip_prefix(src).unwrap();
+    std::iter::once("crate".to_string())
+        .chain(
+            rel.components()
+                .map(|c| c.as_os_str().to_string_lossy().into_owned()),
+        )
+        .collect::<Vec<_>>()
+        .join("::")
+}
+
+/// Architecture invariant: in every module folder of every crate, the sibling modules'
+/// imports (`super::Y` from a file directly in the folder, `crate::path::Y` from anywhere in
+/// it) form no cycle, so each folder reads from its leaves up.
+#[test]
+fn no_module_imports_another_in_a_circle() {
+    let mut cycles = Vec::new();
+    for krate in std::fs::read_dir(common::repo().join("crates")).unwrap() {
+        let src = krate.unwrap().path().join("src");
+        if !src.is_dir() {
+            continue;
+        }
+        let mut dirs = vec![src.clone()];
+        dirs.extend(
+            common::files(&src)
+                .into_iter()
+                .filter_map(|f| f.parent().map(|p| p.to_path_buf()))
+                .collect::<BTreeSet<_>>(),
+        );
+        for dir in dirs.into_iter().collect::<BTreeSet<_>>() {
+            let modules = sibling_modules(&dir);
+            let path = module_path(&src, &dir);
+            let mut edges: BTreeMap<&str, BTreeSet<&str>> = BTreeMap::new();
+            for (name, files) in &modules {
+                for file in files {
+                    let text = std::fs::read_to_string(file).unwrap();
+                    let direct = file.parent() == Some(dir.as_path());
+                    for line in text.lines() {
+                        let code = line.split("//").next().unwrap_or_default();
+                        for other in modules.keys().filter(|o| *o != name) {
+                            let sup = format!("super::{other}");
+                            let abs = format!("{path}::{other}");
+                            let names = |pat: &str| {
+                                code.match_indices(pat).any(|(i, _)| {
+                                    !code[i + pat.len()..]
+                                        .starts_with(|c: char| c.is_alphanumeric() || c == '_')
+                                })
+                            };
+                            if (direct && names(&sup)) || names(&abs) {
+                                edges.entry(name).or_default().insert(other);
+                            }
+                        }
+                    }
+                }
+            }
+            // Depth-first search for a back edge.
+            fn visit<'a>(
+                n: &'a str,
+                edges: &BTreeMap<&'a str, BTreeSet<&'a str>>,
+                stack: &mut Vec<&'a str>,
+                done: &mut BTreeSet<&'a str>,
+                found: &mut Vec<String>,
+            ) {
+                if let Some(at) = stack.iter().position(|s| *s == n) {
+                    found.push(stack[at..].join(" -> ") + " -> " + n);
+                    return;
+                }
+                if !done.insert(n) {
+                    return;
+                }
+                stack.push(n);
+                for m in edges.get(n).into_iter().flatten() {
+                    visit(m, edges, stack, done, found);
+                }
+                stack.pop();
+            }
+            let mut done = BTreeSet::new();
+            for n in modules.keys() {
+                let mut found = Vec::new();
+                visit(n, &edges, &mut Vec::new(), &mut done, &mut found);
+                cycles.extend(found.into_iter().map(|c| format!("{path}: {c}")));
+            }
+        }
+    }
+    assert!(
+        cycles.is_empty(),
+        "modules importing each other in a circle: {cycles:#?}"
     );
 }
 

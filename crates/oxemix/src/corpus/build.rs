@@ -8,11 +8,11 @@
 //! `OUT` (`lock_corpus`).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
-use lerobot::writer::{write_atomic, WriterOptions};
+use lerobot::writer::write_atomic;
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -20,43 +20,13 @@ use super::assemble::assemble_all;
 use super::prepare::{open_sources, prepare_all, Bars};
 use super::{
     corpus_manifest, dataset_summaries, io_err, lock_corpus, BuildError, CorpusHead, DatasetRow,
-    DatasetSummary, GlobalQuantiles, Shard, CORPUS_MANIFEST, WORK_DIR,
+    DatasetSummary, Shard, CORPUS_MANIFEST, WORK_DIR,
 };
 use crate::manifest::mixture::Mixture;
 use crate::manifest::RotationDifference;
 
-#[derive(Debug, Clone)]
-pub struct BuildOptions {
-    pub mixture: PathBuf,
-    /// A named sub-mixture of the file.
-    pub select: Option<String>,
-    pub data_root: Option<PathBuf>,
-    pub out: PathBuf,
-    pub shard: Shard,
-    /// Continue an interrupted build in `out` (otherwise `out` must be new or empty).
-    pub resume: bool,
-    /// Stop at the first bad episode instead of quarantining it.
-    pub strict: bool,
-    pub writer: WriterOptions,
-    /// Overrides the mixture's alpha.
-    pub alpha: Option<f64>,
-    pub global_quantiles: GlobalQuantiles,
-    /// How rotations derived from consecutive poses are expressed, in every manifest that
-    /// derives them; `None`: as the mixture says (`rotation = ...`), else each manifest's own.
-    pub rotation: Option<RotationDifference>,
-    /// Write OpenVLA's padding constants (each manifest's `padded`) as valid values instead of
-    /// masking the slots they fill.
-    pub openvla_padding: bool,
-    /// Re-encode every camera, even a LeRobot source's whose packets could be copied as they are.
-    pub reencode: bool,
-    /// Draw progress bars (on stderr).
-    pub progress: bool,
-    /// Instead of bars, a progress line on stderr every so often (for logs: a cluster job, a
-    /// pipe); wins over `progress`.
-    pub progress_lines: Option<ProgressLines>,
-}
-
 pub use super::progress::ProgressLines;
+pub use super::BuildOptions;
 
 /// The progress line of `bar` (the build's overall bar) `elapsed` into the build.
 fn progress_line(bar: &ProgressBar, elapsed: std::time::Duration, json: bool) -> String {

@@ -40,6 +40,38 @@ pub mod report;
 pub use corpus::manifest::{VideoCounts, CORPUS_MANIFEST};
 pub use corpus::space::{FILTERED_PATH, GRIPPER_SLOTS, QUARANTINE_PATH, VALID_ACTION};
 
+#[derive(Debug, Clone)]
+/// What `oxemix build` is asked to do ([`build::build`]); shared by its stages.
+pub struct BuildOptions {
+    pub mixture: PathBuf,
+    /// A named sub-mixture of the file.
+    pub select: Option<String>,
+    pub data_root: Option<PathBuf>,
+    pub out: PathBuf,
+    pub shard: Shard,
+    /// Continue an interrupted build in `out` (otherwise `out` must be new or empty).
+    pub resume: bool,
+    /// Stop at the first bad episode instead of quarantining it.
+    pub strict: bool,
+    pub writer: lerobot::writer::WriterOptions,
+    /// Overrides the mixture's alpha.
+    pub alpha: Option<f64>,
+    pub global_quantiles: GlobalQuantiles,
+    /// How rotations derived from consecutive poses are expressed, in every manifest that
+    /// derives them; `None`: as the mixture says (`rotation = ...`), else each manifest's own.
+    pub rotation: Option<crate::manifest::RotationDifference>,
+    /// Write OpenVLA's padding constants (each manifest's `padded`) as valid values instead of
+    /// masking the slots they fill.
+    pub openvla_padding: bool,
+    /// Re-encode every camera, even a LeRobot source's whose packets could be copied as they are.
+    pub reencode: bool,
+    /// Draw progress bars (on stderr).
+    pub progress: bool,
+    /// Instead of bars, a progress line on stderr every so often (for logs: a cluster job, a
+    /// pipe); wins over `progress`.
+    pub progress_lines: Option<progress::ProgressLines>,
+}
+
 /// The work directory of a corpus: build's parts and plan, and the writers' lock file.
 pub(crate) const WORK_DIR: &str = ".oxemix";
 

@@ -23,8 +23,7 @@ use lerobot::{Episode, LeRobotDataset, Values};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
-use super::build::BuildOptions;
-use super::{files_io, io_err, BuildError, Shard};
+use super::{files_io, io_err, BuildError, BuildOptions, Shard};
 use crate::manifest::filter::{success_of, verdict, EpisodeFilters, FilterReason};
 use crate::manifest::mapping::map_episode;
 use crate::manifest::mixture::{Mixture, MixtureDataset};
