@@ -207,6 +207,54 @@ pub struct DatasetEntry {
     /// Its sampling probability (the datasets' sum to 1).
     #[serde(default)]
     pub probability: f64,
+    /// Which statistics the per-embodiment normalisation takes for it; absent in a corpus
+    /// built before it was recorded (then its group decides, [`StatsKind::of`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats_kind: Option<StatsKind>,
+}
+
+/// Which statistics the per-embodiment normalisation (VLAFlow's, [`crate::norm::NormMode::Embodiment`])
+/// scales a dataset's actions with: its valid values' q01/q99, clipped, or their min/max,
+/// unclipped. Chosen per dataset in the mixture (`stats = "min/max"`) and recorded in
+/// `oxemix.json` (`datasets[].stats_kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StatsKind {
+    #[serde(rename = "q01/q99")]
+    Quantiles,
+    #[serde(rename = "min/max")]
+    MinMax,
+}
+
+impl StatsKind {
+    /// The names [`StatsKind::parse`] takes.
+    pub const NAMES: &'static [&'static str] = &["q01/q99", "min/max"];
+
+    pub fn parse(s: &str) -> Result<StatsKind, String> {
+        match s {
+            "q01/q99" => Ok(StatsKind::Quantiles),
+            "min/max" => Ok(StatsKind::MinMax),
+            _ => Err(format!("unknown statistics '{s}': use q01/q99 or min/max")),
+        }
+    }
+
+    /// VLAFlow's choice for a source group, where the mixture names none: min/max for
+    /// OXE-AugE and RoboCOIN (a group name holding `aug` or `robocoin`, any case), q01/q99
+    /// otherwise. Also how a corpus built before `stats_kind` was recorded is read.
+    pub fn for_group(group: &str) -> StatsKind {
+        let g = group.to_ascii_lowercase();
+        if g.contains("aug") || g.contains("robocoin") {
+            StatsKind::MinMax
+        } else {
+            StatsKind::Quantiles
+        }
+    }
+
+    /// The kind a manifest entry records, else its group's.
+    pub fn of(entry: &DatasetEntry) -> StatsKind {
+        entry
+            .stats_kind
+            .unwrap_or_else(|| StatsKind::for_group(&entry.group))
+    }
 }
 
 /// A dataset of the manifest with its directory checked: `CORPUS/<path>`, or `None` for a

@@ -196,12 +196,7 @@ fn valid_stats(root: &Path) -> Result<ValidStats, String> {
     Ok(out)
 }
 
-/// Whether VLAFlow normalises a source group with min/max, unclipped (OXE-AugE and RoboCOIN),
-/// rather than q01/q99, clipped.
-fn min_max_group(group: &str) -> bool {
-    let g = group.to_ascii_lowercase();
-    g.contains("aug") || g.contains("robocoin")
-}
+pub use crate::manifest::StatsKind;
 
 impl Normalization {
     /// The statistics of every listed dataset (name, root, corpus manifest entry) under `mode`.
@@ -259,7 +254,7 @@ impl Normalization {
                         .or(entry.robot_type.as_deref())
                         .unwrap_or(name)
                         .to_string();
-                    let min_max = min_max_group(&entry.group);
+                    let min_max = StatsKind::of(entry) == StatsKind::MinMax;
                     let [q01, q99, lo, hi] = valid_stats(root)?;
                     let (low, high) = if min_max { (lo, hi) } else { (q01, q99) };
                     let slot = tags.entry(tag.clone()).or_insert_with(|| {

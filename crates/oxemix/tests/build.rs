@@ -113,6 +113,16 @@ fn the_sample_corpus_is_valid_and_its_statistics_and_probabilities_are_right() {
     assert_eq!(datasets[3]["group"], "RoboCOIN");
     assert_eq!(datasets[2]["group"], "DROID");
     assert_eq!(datasets[4]["group"], "MCAP");
+    // Which statistics the per-embodiment normalisation takes, recorded per dataset: min/max
+    // for RoboCOIN (VLAFlow's choice for its group), q01/q99 for the others.
+    for d in datasets {
+        let want = if d["group"] == "RoboCOIN" {
+            "min/max"
+        } else {
+            "q01/q99"
+        };
+        assert_eq!(d["stats_kind"], want, "{}", d["name"]);
+    }
     let wn: Vec<f64> = datasets
         .iter()
         .map(|d| d["weight"].as_f64().unwrap() * d["frames"].as_f64().unwrap())

@@ -1,8 +1,8 @@
 //! `manifests/oxemix.toml` is VLAFlow's `oxe_mix_full` with its sub-mixtures, and a mixture
 //! resolves against a data root to exactly the datasets VLAFlow's registry would take from it.
 //!
-//! The expected lists are written here from VLAFlow's registry rules as
-//! `../shared/reference/vlaflow_code.md` section 1 records them (`oxe_no_lang`, the AugE
+//! The expected lists are written here from VLAFlow's registry rules (its dataset registry in
+//! MindVLA-Team/VLAFlow: `oxe_no_lang`, the AugE
 //! `*_augmented` listing without `language_table_*` times 8 robots, RoboCOIN's three prefixes
 //! with the storage_towel exclusion), not from the code under test. The data root is laid out
 //! with copies of the fixtures the real writers made (tensorflow-datasets for RLDS, lerobot

@@ -461,6 +461,9 @@ pub(crate) struct DatasetRow {
     /// The episode filters applied to it (the mixture's and its entry's).
     #[serde(default)]
     pub filters: crate::manifest::filter::EpisodeFilters,
+    /// The statistics the per-embodiment normalisation takes for it (absent: its group's).
+    #[serde(default)]
+    pub stats_kind: Option<corpus::norm::StatsKind>,
 }
 
 impl DatasetRow {
@@ -481,6 +484,7 @@ impl DatasetRow {
             weight: m.weight,
             filters: m.filters.clone(),
             fps: m.manifest.fps,
+            stats_kind: Some(m.stats_kind),
         }
     }
 }
@@ -542,6 +546,7 @@ pub(crate) fn corpus_manifest(
                 fps: r.fps,
                 hours,
                 probability: *p,
+                stats_kind: r.stats_kind,
             }
         })
         .collect();

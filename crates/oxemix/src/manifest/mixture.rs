@@ -108,6 +108,11 @@ struct DatasetEntry {
     /// per-embodiment merge); the manifest's `robot_type` by default.
     #[serde(default)]
     embodiment: Option<String>,
+    /// Which statistics the per-embodiment normalisation takes for it: `q01/q99` (clipped) or
+    /// `min/max` (unclipped); by default min/max for a group named like OXE-AugE or RoboCOIN
+    /// and q01/q99 otherwise, as VLAFlow normalises them.
+    #[serde(default)]
+    stats: Option<Spanned<String>>,
     /// The frame rate, for a manifest shared by datasets recorded at different rates; the
     /// manifest's by default, and for a LeRobot pattern each match's own `info.json`.
     #[serde(default)]
@@ -173,6 +178,8 @@ pub struct Entry {
     pub split: String,
     pub group: Option<String>,
     pub embodiment: Option<String>,
+    /// The statistics kind the entry asks for (see the raw entry's `stats`).
+    pub stats: Option<corpus::norm::StatsKind>,
     pub fps: Option<(f64, usize)>,
     /// The entry's own episode filters (added to the mixture's).
     pub filters: EpisodeFilters,
@@ -272,6 +279,9 @@ pub struct MixtureDataset {
     pub group: String,
     /// The embodiment tag (see [`Entry::embodiment`]).
     pub embodiment: String,
+    /// The statistics the per-embodiment normalisation takes for it: the entry's, else its
+    /// group's ([`corpus::norm::StatsKind::for_group`]).
+    pub stats_kind: corpus::norm::StatsKind,
     /// The episode filters applied to it: the mixture's and its entry's own.
     pub filters: EpisodeFilters,
     pub manifest_path: PathBuf,
@@ -516,6 +526,13 @@ impl MixtureFile {
                 split: e.split.clone().unwrap_or_else(|| "train".into()),
                 group: e.group.clone(),
                 embodiment: e.embodiment.clone(),
+                stats: match &e.stats {
+                    None => None,
+                    Some(s) => Some(
+                        corpus::norm::StatsKind::parse(s.get_ref())
+                            .map_err(|r| fail(s.span().start, r))?,
+                    ),
+                },
                 fps: number(&e.fps, "fps")
                     .map_err(|(at, r)| fail(at, r))?
                     .map(|(f, at)| (f, line_of(text, at))),
@@ -1027,6 +1044,9 @@ impl Selection {
                         split: e.split.clone(),
                         group: entry_group(e),
                         embodiment,
+                        stats_kind: e
+                            .stats
+                            .unwrap_or_else(|| corpus::norm::StatsKind::for_group(&entry_group(e))),
                         filters: self.filters.union(&e.filters),
                         manifest_path: mpath.clone(),
                         manifest,
@@ -1165,6 +1185,44 @@ mod tests {
         let err = Mixture::load(&p, None, None).unwrap_err().to_string();
         assert!(
             err.contains("r.toml:4:") && err.contains("unknown rotation 'euler'"),
+            "{err}"
+        );
+    }
+
+    /// The statistics kind is data: an entry's `stats`, else its group's VLAFlow choice; a
+    /// wrong name is an error at its line.
+    #[test]
+    fn an_entrys_statistics_kind_is_its_own_else_its_groups() {
+        use corpus::norm::StatsKind;
+        let dir = tempfile::tempdir().unwrap();
+        let m = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../manifests/bridge_orig.toml");
+        let text = |entry: &str| {
+            format!(
+                "[mixture]\nname = \"t\"\ndatasets = [\"bridge_orig\"]\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"/b\"\n{entry}\n",
+                m.display()
+            )
+        };
+        for (entry, want) in [
+            ("", StatsKind::Quantiles),
+            ("group = \"OXE-AugE\"", StatsKind::MinMax),
+            (
+                "group = \"RoboCOIN\"\nstats = \"q01/q99\"",
+                StatsKind::Quantiles,
+            ),
+            ("stats = \"min/max\"", StatsKind::MinMax),
+        ] {
+            let p = write(dir.path(), "s.toml", &text(entry));
+            let got = Mixture::load(&p, None, None).unwrap().datasets[0].stats_kind;
+            assert_eq!(got, want, "{entry}");
+        }
+        let p = write(dir.path(), "bad.toml", &text("stats = \"median\""));
+        let err = Mixture::load(&p, None, None).unwrap_err().to_string();
+        assert!(
+            err.contains("bad.toml:8:") && err.contains("unknown statistics 'median'"),
             "{err}"
         );
     }
