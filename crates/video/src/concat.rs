@@ -16,7 +16,7 @@ pub struct Piece {
 }
 
 /// Joins runs of frames from MP4 files into one MP4 without re-encoding: packets are copied and
-/// re-stamped so frame `i` of the output has the time `i / fps`, as [`Mp4Writer`] writes them.
+/// re-stamped so frame `i` of the output has the time `i / fps`, as [`Mp4Writer`](crate::Mp4Writer) writes them.
 ///
 /// Every piece must start on a keyframe and carry the same codec parameters (codec, size, pixel
 /// format, extradata) as the first; anything else would decode wrongly, so it is an error.

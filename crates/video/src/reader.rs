@@ -100,7 +100,7 @@ impl Mp4Reader {
     }
 
     /// Why frames `from_frame..from_frame + frames` of this file (frame `i` at time `i / fps`)
-    /// cannot be copied as they are into a stream at `fps` with [`Mp4Concat::append`], or `None`
+    /// cannot be copied as they are into a stream at `fps` with [`Mp4Concat::append`](crate::Mp4Concat::append), or `None`
     /// when they can: the stream is AV1 or H.264 in yuv420p (what LeRobot declares), the first of
     /// them is a keyframe, and each of them is one packet. Reads packets only, from the keyframe
     /// before the first.
