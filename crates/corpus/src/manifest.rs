@@ -154,6 +154,16 @@ pub mod nan_as_null {
     }
 }
 
+/// `null` read as the type's default (0): how `oxemix report` has always read a missing count or
+/// probability.
+fn null_as_default<'de, D, T>(d: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Default + Deserialize<'de>,
+{
+    Ok(Option::<T>::deserialize(d)?.unwrap_or_default())
+}
+
 /// How many of a dataset's episodes kept their source's video (copied) and how many were
 /// encoded.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -195,7 +205,7 @@ pub struct DatasetEntry {
     pub filters: Value,
     pub episodes: u64,
     pub frames: u64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_as_default")]
     pub quarantined: u64,
     /// Episodes left out by each filter, by its name.
     #[serde(default)]
@@ -205,7 +215,7 @@ pub struct DatasetEntry {
     pub fps: FrameRate,
     pub hours: f64,
     /// Its sampling probability (the datasets' sum to 1).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_as_default")]
     pub probability: f64,
     /// Which statistics the per-embodiment normalisation takes for it; absent in a corpus
     /// built before it was recorded (then its group decides, [`StatsKind::of`]).
@@ -369,6 +379,15 @@ mod tests {
             "older manifests without it read as masked"
         );
         assert_eq!(m.other["someday"]["kept"], true);
+        let nulls = ONE.replace(
+            r#""probability": 1.0"#,
+            r#""probability": null, "quarantined": null"#,
+        );
+        let n = CorpusManifest::parse(p, &minimal(&nulls)).unwrap();
+        assert_eq!(
+            (n.datasets[0].probability, n.datasets[0].quarantined),
+            (0.0, 0)
+        );
         let again = CorpusManifest::parse(p, &m.to_json()).unwrap();
         assert_eq!(again, m);
     }
