@@ -516,47 +516,17 @@ fn train_steps(
 ) -> anyhow::Result<Value> {
     let dev = device(device_name)?;
     let cfg = model.config();
-    let m = train::Model::new(cfg.clone(), 0, &dev).map_err(anyhow::Error::msg)?;
-    let mut opt = train::optim::AdamW::new(
-        &m.params,
-        train::optim::OptimConfig {
-            lr_context: 1e-4,
-            lr_expert: 1e-4,
-            min_lr: 1e-4,
-            warmup: 0,
-            steps: steps as u64 + 1,
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: 1e-8,
-            clip_norm: 1.0,
-        },
-    )?;
-    let b = train::batch::synthetic_batch(&cfg, batch, replicas);
-    let weights = train::Stage::Pretrain.weights();
-    let mut step = || -> anyhow::Result<f64> {
-        let l = m.losses(&b, weights)?;
-        let g = l.total.backward()?;
-        opt.step(&g)?;
-        Ok(l.total.to_scalar::<f32>()? as f64)
-    };
-    let first_loss = step()?;
-    dev.synchronize()?;
-    let start = Instant::now();
-    let mut last_loss = first_loss;
-    for _ in 0..steps {
-        last_loss = step()?;
-    }
-    dev.synchronize()?;
-    let wall = start.elapsed().as_secs_f64();
+    let r = train::batch::fixed_batch_steps(&cfg, batch, replicas, steps, &dev, || 0.0)
+        .map_err(anyhow::Error::msg)?;
+    let wall = r.wall_s;
     Ok(merge(
         header("train", device_name),
         json!({
             "implementation": "oxemix (candle)", "model": model.name(),
-            "parameters": m.params.count(), "config": cfg, "batch": batch, "replicas": replicas,
+            "parameters": r.parameters, "config": cfg, "batch": batch, "replicas": replicas,
             "steps": steps, "wall_s": wall, "steps_per_s": steps as f64 / wall,
             "samples_per_s": (steps * batch) as f64 / wall,
-            "first_loss": first_loss, "last_loss": last_loss,
+            "first_loss": r.first_loss, "last_loss": r.last_loss,
         }),
     ))
 }

@@ -137,3 +137,70 @@ pub fn synthetic_batch(cfg: &ModelConfig, b: usize, replicas: usize) -> Batch {
         .collect();
     make_batch(cfg, &samples, replicas, &mut Rng::new(2))
 }
+
+/// What [`fixed_batch_steps`] measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixedBatchSteps {
+    pub parameters: usize,
+    pub first_loss: f64,
+    pub last_loss: f64,
+    /// Seconds of the timed steps, wall-clock and CPU (as `cpu_seconds` reads it).
+    pub wall_s: f64,
+    pub cpu_s: f64,
+}
+
+/// The trainer benchmarks' measurement (`oxemix bench train`, `gpu-bench train`): a new model
+/// of `cfg` on `device` takes one untimed warm-up step and then `steps` timed full training
+/// steps (forward, backward, AdamW at a constant 1e-4, betas (0.9, 0.95), clipping at 1.0, the
+/// pre-training loss weights) on [`synthetic_batch`]. `cpu_seconds` reads the process's CPU
+/// time; the device is synchronised before each reading of the clocks.
+pub fn fixed_batch_steps(
+    cfg: &ModelConfig,
+    batch: usize,
+    replicas: usize,
+    steps: usize,
+    device: &candle_core::Device,
+    cpu_seconds: impl Fn() -> f64,
+) -> Result<FixedBatchSteps, String> {
+    let e = |e: candle_core::Error| e.to_string();
+    let model = crate::Model::new(cfg.clone(), 0, device)?;
+    let mut opt = crate::optim::AdamW::new(
+        &model.params,
+        crate::optim::OptimConfig {
+            lr_context: 1e-4,
+            lr_expert: 1e-4,
+            min_lr: 1e-4,
+            warmup: 0,
+            steps: steps as u64 + 1,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 1e-8,
+            clip_norm: 1.0,
+        },
+    )
+    .map_err(e)?;
+    let b = synthetic_batch(cfg, batch, replicas);
+    let weights = crate::Stage::Pretrain.weights();
+    let mut step = || -> candle_core::Result<f64> {
+        let l = model.losses(&b, weights)?;
+        let g = l.total.backward()?;
+        opt.step(&g)?;
+        Ok(l.total.to_scalar::<f32>()? as f64)
+    };
+    let first_loss = step().map_err(e)?;
+    device.synchronize().map_err(e)?;
+    let (t0, c0) = (std::time::Instant::now(), cpu_seconds());
+    let mut last_loss = first_loss;
+    for _ in 0..steps {
+        last_loss = step().map_err(e)?;
+    }
+    device.synchronize().map_err(e)?;
+    Ok(FixedBatchSteps {
+        parameters: model.params.count(),
+        first_loss,
+        last_loss,
+        wall_s: t0.elapsed().as_secs_f64(),
+        cpu_s: cpu_seconds() - c0,
+    })
+}

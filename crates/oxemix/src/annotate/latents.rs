@@ -369,15 +369,7 @@ fn dataset_latents(
         col(&|x| fut(x).and_then(|t| place(x.episode, t)).map(|p| p.0 as i64)),
         col(&|x| fut(x).and_then(|t| place(x.episode, t)).map(|p| p.1 as i64)),
     ];
-    let names = [
-        "episode_index",
-        "frame_index",
-        "shard",
-        "row",
-        "future_frame_index",
-        "future_shard",
-        "future_row",
-    ];
+    let names = corpus::latents::INDEX_COLUMNS;
     let schema = Arc::new(Schema::new(
         names
             .iter()

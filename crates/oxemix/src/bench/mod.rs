@@ -373,40 +373,18 @@ pub fn train_bench(
     if !plain_allocator {
         train::tune_allocator();
     }
-    let dev = candle_core::Device::Cpu;
-    let model = train::Model::new(cfg.clone(), 0, &dev).map_err(anyhow::Error::msg)?;
-    let mut opt = train::optim::AdamW::new(
-        &model.params,
-        train::optim::OptimConfig {
-            lr_context: 1e-4,
-            lr_expert: 1e-4,
-            min_lr: 1e-4,
-            warmup: 0,
-            steps: steps as u64 + 1,
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: 1e-8,
-            clip_norm: 1.0,
-        },
-    )?;
-    let b = train::batch::synthetic_batch(&cfg, batch, replicas);
-    let weights = train::Stage::Pretrain.weights();
-    let mut step = || -> anyhow::Result<f64> {
-        let l = model.losses(&b, weights)?;
-        let g = l.total.backward()?;
-        opt.step(&g)?;
-        Ok(l.total.to_scalar::<f32>()? as f64)
-    };
-    let first_loss = step()?; // warm-up
-    let (t0, c0) = (Instant::now(), cpu_seconds());
-    let mut last_loss = first_loss;
-    for _ in 0..steps {
-        last_loss = step()?;
-    }
-    let (wall_s, cpu_s) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
+    let r = train::batch::fixed_batch_steps(
+        &cfg,
+        batch,
+        replicas,
+        steps,
+        &candle_core::Device::Cpu,
+        cpu_seconds,
+    )
+    .map_err(anyhow::Error::msg)?;
+    let (wall_s, cpu_s) = (r.wall_s, r.cpu_s);
     Ok(TrainBench {
-        parameters: model.params.count(),
+        parameters: r.parameters,
         config: cfg,
         batch,
         replicas,
@@ -416,8 +394,8 @@ pub fn train_bench(
         cpu_s,
         steps_per_s: steps as f64 / wall_s,
         samples_per_s: (steps * batch) as f64 / wall_s,
-        first_loss,
-        last_loss,
+        first_loss: r.first_loss,
+        last_loss: r.last_loss,
     })
 }
 
