@@ -2,7 +2,8 @@
 //! depends only on the crates its row of the document's crate table allows (so no dependency
 //! runs upward or sideways), no module folder of any crate has modules importing each other in a
 //! circle, a stage folder of `oxemix` imports only the manifests and the corpus model, never
-//! another stage, and the corpus contract (`crates/corpus`) has one owner.
+//! another stage, the corpus contract (`crates/corpus`) has one owner, and a source kind is named
+//! only by its table and its registry line.
 
 #![allow(clippy::unwrap_used)]
 
@@ -193,6 +194,37 @@ fn the_corpus_contract_has_one_owner() {
     assert!(
         wrong.is_empty(),
         "the corpus contract redefined: {wrong:#?}"
+    );
+}
+
+/// A source kind is named in two places: its facts (`manifest/kind.rs`) and the registry line
+/// that opens it (`corpus/sources/mod.rs`); everything else works through `EpisodeSource` and
+/// `SourceKind`'s methods, so a new kind is one module and those two lines.
+#[test]
+fn only_the_kind_table_and_the_source_registry_name_a_source_kind() {
+    let src = common::repo().join("crates/oxemix/src");
+    let allowed = [src.join("manifest/kind.rs"), src.join("corpus/sources/mod.rs")];
+    let mut wrong = Vec::new();
+    for file in common::files(&src) {
+        if allowed.contains(&file) {
+            continue;
+        }
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or_default();
+            // A variant (`SourceKind::Mcap`), not an associated item (`ALL`, `from_name`).
+            let names_a_variant = code.match_indices("SourceKind::").any(|(at, m)| {
+                let rest = &code[at + m.len()..];
+                rest.starts_with(|c: char| c.is_ascii_uppercase()) && !rest.starts_with("ALL")
+            });
+            if names_a_variant {
+                wrong.push(format!("{}:{}: {}", file.display(), i + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "a source kind matched on outside its table and registry: {wrong:#?}"
     );
 }
 

@@ -14,7 +14,8 @@ use rayon::prelude::*;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
-use super::prepare::{finished_ranges, part_dir, range_dir, Bars, Source, SourceData};
+use super::prepare::{finished_ranges, part_dir, range_dir, Bars};
+use super::sources::Source;
 use super::{
     add_valid_actions, io_err, read_assembled, spec_for, write_filtered_file,
     write_quarantine_file, Assembled, BuildError, VideoCounts, GRIPPER_SLOTS, VALID_ACTION,
@@ -154,26 +155,8 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
 }
 
 /// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
-fn provenance(entry: &MixtureDataset, m: &SourceManifest, data: &SourceData) -> Value {
-    let source = match data {
-        SourceData::Rlds { rlds, .. } => {
-            json!({"format": "rlds", "path": entry.source,
-            "name": rlds.info.name, "version": rlds.info.version, "split": entry.split})
-        }
-        SourceData::LeRobot {
-            version,
-            name,
-            notes,
-            ..
-        } => json!({"format": "lerobot",
-            "path": entry.source, "name": name, "version": version,
-            "notes": notes}),
-        SourceData::Mcap { files } => json!({"format": "mcap",
-            "path": entry.source, "episodes": files.len(),
-            "marker": m.marker, "clock": m.clock,
-            "resampling": format!("zero-order hold onto {} fps; a topic more than {} frames behind refuses the episode",
-                m.fps, crate::manifest::mcap_source::GAP_FRAMES)}),
-    };
+fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -> Value {
+    let source = source.data.provenance(entry, m);
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
         .unwrap_or_default();
@@ -280,17 +263,13 @@ fn assemble(
     };
     write_quarantine_file(&root, &quarantine)?;
     write_filtered_file(&root, &filtered_list)?;
-    let mut prov = provenance(entry, m, &source.kind);
+    let mut prov = provenance(entry, m, source);
     prov["video"] = json!(video);
     writer.set_provenance(prov);
     // Copied cameras keep the source's declared encoder settings.
-    if let (SourceData::LeRobot { features, .. }, true) = (&source.kind, video.copied > 0) {
+    if video.copied > 0 {
         for (role, k) in &m.cameras {
-            if let Some(info) = features
-                .iter()
-                .find(|f| f.key == k.key)
-                .and_then(|f| f.info.as_ref())
-            {
+            if let Some(info) = source.data.video_info(&k.key) {
                 writer.set_video_encoding(&format!("observation.images.{role}"), info);
             }
         }

@@ -17,7 +17,8 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use super::assemble::assemble_all;
-use super::prepare::{open_sources, prepare_all, Bars};
+use super::prepare::{prepare_all, Bars};
+use super::sources::open_sources;
 use super::{
     corpus_manifest, dataset_summaries, io_err, lock_corpus, BuildError, CorpusHead, DatasetRow,
     DatasetSummary, Shard, CORPUS_MANIFEST, WORK_DIR,

@@ -4,7 +4,8 @@
 //!   valid-action statistics), the datasets it lists (names validated, `listed_datasets`), its
 //!   lock (`lock_corpus`), its corpus-wide statistics and sampling, shards, and [`BuildError`];
 //! - [`build`]: `oxemix build`, a mixture in, a corpus out, in two stages: `prepare` (read, map
-//!   and encode every episode into journaled parts) and `assemble` (parts into datasets);
+//!   and encode every episode into journaled parts) and `assemble` (parts into datasets), reading
+//!   every kind of source through one seam, `sources::EpisodeSource`;
 //! - [`merge`]: shard corpora into one; [`convert`]: one LeRobot dataset re-written;
 //!   [`report`]: what a corpus is made of.
 //!
@@ -36,6 +37,7 @@ pub mod plan;
 mod prepare;
 pub mod progress;
 pub mod report;
+mod sources;
 
 pub use corpus::manifest::{VideoCounts, CORPUS_MANIFEST};
 pub use corpus::space::{FILTERED_PATH, GRIPPER_SLOTS, QUARANTINE_PATH, VALID_ACTION};

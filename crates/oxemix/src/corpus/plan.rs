@@ -15,12 +15,9 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::prepare::{open_sources, SourceData};
-use super::{io_err, BuildError, Shard};
-use crate::manifest::filter::{success_of, verdict, EpisodeFilters};
-use crate::manifest::mapping::map_episode;
+use super::sources::open_sources;
+use super::{BuildError, Shard};
 use crate::manifest::mixture::{sampling_probabilities, Mixture};
-use crate::manifest::SourceManifest;
 
 /// VLAFlow's README figures per source group ("OXEMix Pre-training Corpus"): (group, hours,
 /// episodes). Its OpenX-Augmented row does not say whether an episode rendered onto 8 robots
@@ -90,73 +87,6 @@ pub struct Plan {
     pub filtered: BTreeMap<String, u64>,
 }
 
-/// What records of one RLDS shard hold: the episodes kept, their frames, and the episodes the
-/// filters leave out per reason.
-#[derive(Default)]
-struct Counted {
-    episodes: u64,
-    frames: u64,
-    filtered: BTreeMap<String, u64>,
-}
-
-/// Counts records `skip..end` of RLDS shard `file` (the records before `skip` are read past, not
-/// decoded). Without filters only feature `key` of each is decoded, for its step count; with
-/// them, everything `manifest` (its cameras removed) reads, mapped as the build maps it, so an
-/// episode is left out for the reason the build would give. An episode that does not map is
-/// counted as kept: the build quarantines it with its reason.
-fn count_records(
-    rlds: &ingest::rlds::RldsDataset,
-    file: &Path,
-    key: &str,
-    (skip, end): (u64, u64),
-    manifest: &SourceManifest,
-    filters: &EpisodeFilters,
-) -> Result<Counted, BuildError> {
-    store::ensure(file).map_err(|e| io_err(file, e))?;
-    let f = std::fs::File::open(file).map_err(|e| io_err(file, e))?;
-    let reader =
-        ingest::rlds::tfrecord::TfRecordReader::new(std::io::BufReader::with_capacity(1 << 20, f));
-    let mut blind = manifest.clone();
-    blind.cameras.clear();
-    let keys: Vec<String> = if filters.any() {
-        blind
-            .key_refs()
-            .into_iter()
-            .map(|k| k.key.clone())
-            .collect()
-    } else {
-        vec![key.to_string()]
-    };
-    let mut counted = Counted::default();
-    for (i, rec) in reader.enumerate().take(end as usize) {
-        let rec = rec.map_err(|e| io_err(file, format!("record {i}: {e}")))?;
-        if (i as u64) < skip {
-            continue;
-        }
-        let ep = rlds
-            .decode_record_only(file, rec.offset, i, &rec.data, &|k| {
-                keys.iter().any(|x| x == k)
-            })
-            .map_err(|e| BuildError::Plan(e.to_string()))?;
-        let steps = ep.steps as u64;
-        if filters.any() {
-            let success = match &blind.success {
-                Some(rule) => success_of(rule, &ep).ok(),
-                None => None,
-            };
-            if let Ok(mapped) = map_episode(&blind, &ep, &BTreeMap::new()) {
-                if let Some(reason) = verdict(filters, success, &mapped) {
-                    *counted.filtered.entry(reason.as_str().into()).or_default() += 1;
-                    continue;
-                }
-            }
-        }
-        counted.episodes += 1;
-        counted.frames += steps.saturating_sub(manifest.drop_first as u64);
-    }
-    Ok(counted)
-}
-
 /// Resolves and checks mixture `select` of `manifest` and lists what a build of `shard` would
 /// read; with `count`, reads every RLDS record in range for its step count.
 pub fn plan(
@@ -174,50 +104,10 @@ pub fn plan(
     for src in &sources {
         let e = src.entry;
         let (from, to) = src.range;
-        let mut episodes = to - from;
-        let mut filtered = BTreeMap::new();
-        let (format, frames) = match &src.kind {
-            SourceData::LeRobot { lengths, .. } => (
-                "lerobot",
-                Some(
-                    lengths[from as usize..to as usize]
-                        .iter()
-                        .map(|n| n.saturating_sub(e.manifest.drop_first as u64))
-                        .sum(),
-                ),
-            ),
-            SourceData::Rlds { rlds, files, keys } if count => {
-                // Any per-step feature the manifest reads gives the step count.
-                let key = rlds
-                    .leaves
-                    .iter()
-                    .find(|l| l.per_step && keys.contains(&l.key))
-                    .map(|l| l.key.clone())
-                    .ok_or_else(|| {
-                        BuildError::Plan(format!(
-                            "{}: the manifest reads no per-step feature to count steps by",
-                            e.data.display()
-                        ))
-                    })?;
-                let (mut n, mut kept) = (0, 0);
-                for (file, first, len) in files {
-                    let (lo, hi) = (from.max(*first), to.min(first + len));
-                    if lo >= hi {
-                        continue;
-                    }
-                    let range = (lo - first, hi - first);
-                    let c = count_records(rlds, file, &key, range, &e.manifest, &src.filters)?;
-                    n += c.frames;
-                    kept += c.episodes;
-                    for (reason, k) in c.filtered {
-                        *filtered.entry(reason).or_default() += k;
-                    }
-                }
-                episodes = kept;
-                ("rlds", Some(n))
-            }
-            SourceData::Rlds { .. } => ("rlds", None),
-            SourceData::Mcap { .. } => ("mcap", None),
+        let format = src.data.format();
+        let (episodes, frames, filtered) = match src.data.count(src, count)? {
+            Some(c) => (c.episodes, Some(c.frames), c.filtered),
+            None => (to - from, None, BTreeMap::new()),
         };
         let fps = e.manifest.fps.as_f64();
         datasets.push(PlannedDataset {

@@ -46,7 +46,7 @@ use sha2::{Digest, Sha256};
 use toml::Spanned;
 
 use crate::manifest::filter::{EpisodeFilters, FILTER_NAMES};
-use crate::manifest::{line_of, ManifestError, RotationDifference, SourceKind, SourceManifest};
+use crate::manifest::{line_of, ManifestError, RotationDifference, SourceManifest};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -797,17 +797,6 @@ fn entry_group(e: &Entry) -> String {
     })
 }
 
-/// What a directory must hold to be a dataset of `kind`, if it does not.
-fn not_a_dataset(dir: &Path, kind: SourceKind) -> Option<&'static str> {
-    match kind {
-        SourceKind::LeRobot => (!dir.join("meta/info.json").is_file())
-            .then_some("a LeRobot dataset has meta/info.json"),
-        SourceKind::Rlds => (!dir.join("dataset_info.json").is_file())
-            .then_some("a TFDS dataset has dataset_info.json"),
-        SourceKind::Mcap => None,
-    }
-}
-
 impl Selection {
     /// The datasets of the selected entries: `{data_root}` replaced and each pattern listed.
     /// A pattern that matches nothing, or matches a directory that is not a dataset, is an error
@@ -852,7 +841,7 @@ impl Selection {
             let data_str = data.to_string_lossy().into_owned();
             let remote = store::is_remote(&data_str);
             let open_remote = |url: &str| -> Result<PathBuf, ManifestError> {
-                let opened = if kind == SourceKind::Mcap && url.ends_with(".mcap") {
+                let opened = if kind.is_one_file(url) {
                     store::open_file(url)
                 } else {
                     store::open_dir(url)
@@ -888,7 +877,7 @@ impl Selection {
                 for n in names {
                     let url = format!("{parent}/{n}");
                     let dir = open_remote(&url)?;
-                    if let Some(why) = not_a_dataset(&dir, kind) {
+                    if let Some(why) = kind.not_a_dataset(&dir) {
                         return Err(fail(
                             e.data_line,
                             format!(
@@ -947,7 +936,7 @@ impl Selection {
                 let mut dirs = Vec::new();
                 for n in names {
                     let dir = parent.join(&n);
-                    if let Some(why) = not_a_dataset(&dir, kind) {
+                    if let Some(why) = kind.not_a_dataset(&dir) {
                         return Err(fail(
                             e.data_line,
                             format!(
@@ -964,16 +953,16 @@ impl Selection {
                 vec![(data, None)]
             };
             for (dir, dir_name) in dirs {
-                // A LeRobot pattern's matches run at the rate their info.json says.
-                let own_fps = match (&dir_name, kind, e.fps) {
-                    (Some(_), SourceKind::LeRobot, None) => {
-                        let info = lerobot::read_info(&dir)
+                // A pattern's matches run at the rate their own metadata says, where it does.
+                let declared = match (&dir_name, e.fps) {
+                    (Some(_), None) => kind.declared_fps(&dir),
+                    _ => None,
+                };
+                let own_fps = match declared {
+                    Some(fps) => {
+                        let (fps, file) = fps
                             .map_err(|err| fail(e.data_line, format!("entry '{}': {err}", e.id)))?;
-                        Some((
-                            info.fps,
-                            e.data_line,
-                            dir.join("meta/info.json").display().to_string(),
-                        ))
+                        Some((fps, e.data_line, file.display().to_string()))
                     }
                     _ => e.fps.map(|(f, line)| (f, line, "the entry".to_string())),
                 };

@@ -14,10 +14,13 @@
 
 pub mod filter;
 pub mod inspect;
+mod kind;
 pub mod lerobot_source;
 pub mod mapping;
 pub mod mcap_source;
 pub mod mixture;
+
+pub use kind::SourceKind;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -379,17 +382,6 @@ pub struct Arm {
     pub padded: PaddedSection,
 }
 
-/// What a source manifest reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SourceKind {
-    /// A TFDS/RLDS version directory (features.json, dataset_info.json, TFRecord shards).
-    Rlds,
-    /// A LeRobot v2.1 or v3.0 dataset; keys are its feature names, plus `task`.
-    LeRobot,
-    /// A directory of ROS 2 MCAP recordings, one episode each; keys are topic fields.
-    Mcap,
-}
-
 /// A checked source manifest.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SourceManifest {
@@ -489,21 +481,38 @@ impl SourceManifest {
                 format!("fps {} is not {}", d.fps.get_ref(), video::NOT_A_RATE),
             )
         })?;
-        let source = match d.source.get_ref().as_str() {
-            "rlds" => SourceKind::Rlds,
-            "lerobot" => SourceKind::LeRobot,
-            "mcap" => SourceKind::Mcap,
-            other => {
-                return Err(err(
-                    line(&d.source.span()),
-                    format!("unknown source '{other}' (expected rlds, lerobot or mcap)"),
-                ))
-            }
-        };
-        let mcap_only = |v: &Option<Spanned<String>>, what: &str| match v {
-            Some(c) if source != SourceKind::Mcap => Err(err(
+        let source = SourceKind::from_name(d.source.get_ref()).ok_or_else(|| {
+            let names: Vec<&str> = SourceKind::ALL.iter().map(|k| k.name()).collect();
+            err(
+                line(&d.source.span()),
+                format!(
+                    "unknown source '{}' (expected {} or {})",
+                    d.source.get_ref(),
+                    names[..names.len() - 1].join(", "),
+                    names[names.len() - 1]
+                ),
+            )
+        })?;
+        let marked: Vec<SourceKind> = SourceKind::ALL
+            .into_iter()
+            .filter(|k| k.has_episode_markers())
+            .collect();
+        let marked_only = |v: &Option<Spanned<String>>, what: &str| match v {
+            Some(c) if !source.has_episode_markers() => Err(err(
                 line(&c.span()),
-                format!("episode.{what} is for MCAP sources (source = \"mcap\")"),
+                format!(
+                    "episode.{what} is for {} sources ({})",
+                    marked
+                        .iter()
+                        .map(|k| k.label())
+                        .collect::<Vec<_>>()
+                        .join(" or "),
+                    marked
+                        .iter()
+                        .map(|k| format!("source = \"{}\"", k.name()))
+                        .collect::<Vec<_>>()
+                        .join(" or ")
+                ),
             )),
             Some(c) => Ok(Some(c.get_ref().clone())),
             None => Ok(None),
@@ -701,8 +710,8 @@ impl SourceManifest {
             state_names: file.state.names.as_ref().map(|n| n.get_ref().clone()),
             drop_first: file.episode.drop_first,
             padding_valid: false,
-            clock: mcap_only(&file.episode.clock, "clock")?,
-            marker: mcap_only(&file.episode.marker, "marker")?,
+            clock: marked_only(&file.episode.clock, "clock")?,
+            marker: marked_only(&file.episode.marker, "marker")?,
             arms,
             success: match &file.filters.success {
                 Some(r) => {
