@@ -23,8 +23,7 @@
 //!     rotation: None,
 //!     openvla_padding: false,
 //!     reencode: false,
-//!     progress: false,
-//!     progress_lines: None,
+//!     report: Default::default(),
 //! })?;
 //! println!("{} episodes, {} quarantined", summary.episodes, summary.quarantined);
 //! # Ok::<(), oxemix::corpus::BuildError>(())

@@ -713,10 +713,19 @@ fn progress_off_a_terminal_is_lines_of_text_or_json() {
         .collect();
     assert!(!lines.is_empty(), "no progress line in:\n{err}");
     assert!(
+        lines.iter().all(|l| l.contains("elapsed")
+            && (l.starts_with("oxemix build: prepare ") && l.contains(" episodes (")
+                || l.starts_with("oxemix build: assemble ") && l.contains(" datasets ("))),
+        "{lines:?}"
+    );
+    // Each stage's last line is printed when it ends, however short the build.
+    assert!(
         lines
             .iter()
-            .all(|l| l.contains("elapsed")
-                && (l.contains(" episodes (") || l.contains("assembling"))),
+            .any(|l| l.contains("prepare 20/20 episodes (100%)"))
+            && lines
+                .iter()
+                .any(|l| l.contains("assemble 5/5 datasets (100%)")),
         "{lines:?}"
     );
     let (out, err) = run(
@@ -736,11 +745,24 @@ fn progress_off_a_terminal_is_lines_of_text_or_json() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert!(!objects.is_empty(), "no JSON progress in:\n{err}");
+    // One schema for every command's progress (docs/PROGRESS.md).
     for o in &objects {
-        assert!(o["episodes"].as_u64().unwrap() == 20, "{o}");
-        assert!(o["episodes_done"].as_u64().unwrap() <= 20, "{o}");
-        assert!(["prepare", "assemble"].contains(&o["stage"].as_str().unwrap()));
+        assert_eq!(o["schema"], "oxemix-progress/1", "{o}");
+        assert_eq!(o["command"], "build", "{o}");
+        assert!(["progress", "finish"].contains(&o["event"].as_str().unwrap()));
+        let (done, total) = (o["done"].as_u64().unwrap(), o["total"].as_u64().unwrap());
+        match o["stage"].as_str().unwrap() {
+            "prepare" => assert!(total == 20 && done <= 20 && o["unit"] == "episodes", "{o}"),
+            // The sample's five datasets.
+            "assemble" => assert!(total == 5 && done <= 5 && o["unit"] == "datasets", "{o}"),
+            other => panic!("stage {other}: {o}"),
+        }
     }
+    let last = objects.last().unwrap();
+    assert!(
+        last["event"] == "finish" && last["stage"] == "assemble",
+        "{last}"
+    );
     let (_, err) = run("quiet", &["--json"]);
     assert!(
         !err.contains("oxemix build: ") && !err.contains("\"stage\""),

@@ -228,6 +228,12 @@ fn logs_and_progress_lines_off_a_terminal() {
         .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
         .collect();
     let last = lines.last().expect("progress lines");
+    // The schema every command's progress lines share (docs/PROGRESS.md).
+    for l in &lines {
+        assert_eq!(l["schema"], "oxemix-progress/1", "{l}");
+        assert_eq!(l["command"], "merge", "{l}");
+    }
+    assert_eq!(last["event"], "finish");
     assert_eq!(last["stage"], "merge");
     assert_eq!(last["unit"], "episodes");
     assert!(last["total"].as_u64().unwrap() > 0 && last["done"] == last["total"]);

@@ -42,7 +42,7 @@ fn options(corpus: &Path, pool: Pool) -> LatentsOptions {
         device: Device::Cpu,
         pipeline: Pipeline::Robot,
         shard_rows: 16,
-        progress: oxemix::corpus::progress::Progress::Off,
+        report: Default::default(),
     }
 }
 

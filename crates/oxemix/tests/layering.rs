@@ -3,7 +3,7 @@
 //! runs upward or sideways), no module folder of any crate has modules importing each other in a
 //! circle, a stage folder of `oxemix` imports only the manifests and the corpus model, never
 //! another stage, the corpus contract (`crates/corpus`) has one owner, and a source kind is named
-//! only by its table and its registry line.
+//! only by its table and its registry line, and only the binaries print.
 
 #![allow(clippy::unwrap_used)]
 
@@ -203,7 +203,10 @@ fn the_corpus_contract_has_one_owner() {
 #[test]
 fn only_the_kind_table_and_the_source_registry_name_a_source_kind() {
     let src = common::repo().join("crates/oxemix/src");
-    let allowed = [src.join("manifest/kind.rs"), src.join("corpus/sources/mod.rs")];
+    let allowed = [
+        src.join("manifest/kind.rs"),
+        src.join("corpus/sources/mod.rs"),
+    ];
     let mut wrong = Vec::new();
     for file in common::files(&src) {
         if allowed.contains(&file) {
@@ -226,6 +229,49 @@ fn only_the_kind_table_and_the_source_registry_name_a_source_kind() {
         wrong.is_empty(),
         "a source kind matched on outside its table and registry: {wrong:#?}"
     );
+}
+
+/// Libraries report, binaries print: outside the binaries' own code (`oxemix`'s `cli/`,
+/// `main.rs` and `bench/`, the GPU bench), nothing writes to stdout or stderr or draws a bar; a
+/// long stage sends its events to the observer its caller passed (`corpus::progress`).
+#[test]
+fn libraries_report_and_only_binaries_print() {
+    let crates = common::repo().join("crates");
+    let binaries = [
+        crates.join("oxemix/src/cli"),
+        crates.join("oxemix/src/main.rs"),
+        crates.join("oxemix/src/bench"),
+        crates.join("gpu-bench"),
+    ];
+    let mut wrong = Vec::new();
+    let sources = std::fs::read_dir(&crates)
+        .unwrap()
+        .map(|e| e.unwrap().path().join("src"))
+        .filter(|src| src.is_dir());
+    for file in sources.flat_map(|src| common::files(&src)) {
+        if binaries.iter().any(|b| file.starts_with(b))
+            || file.extension().is_none_or(|e| e != "rs")
+        {
+            continue;
+        }
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or_default();
+            if [
+                "println!",
+                "eprintln!",
+                "print!(",
+                "eprint!(",
+                "indicatif::",
+            ]
+            .iter()
+            .any(|p| code.contains(p))
+            {
+                wrong.push(format!("{}:{}: {}", file.display(), i + 1, line.trim()));
+            }
+        }
+    }
+    assert!(wrong.is_empty(), "a library printing: {wrong:#?}");
 }
 
 /// The sibling modules of `dir` (a module's folder): `X.rs` and `X/`, not `mod.rs`, `lib.rs` or

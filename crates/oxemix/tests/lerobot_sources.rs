@@ -1239,6 +1239,7 @@ fn refuses_a_galaxea_action_without_a_gripper(root: &Path) {
         oxemix::corpus::Shard::WHOLE,
         None,
         false,
+        &Default::default(),
     )
     .unwrap_err()
     .to_string();

@@ -365,6 +365,7 @@ fn plan(
         oxemix::corpus::Shard::WHOLE,
         None,
         count,
+        &Default::default(),
     )
 }
 

@@ -21,7 +21,6 @@ use std::time::Instant;
 use arrow_array::{ArrayRef, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use candle_core::{DType, Device, Tensor};
-use indicatif::ProgressBar;
 use latents::preprocess::{preprocess, Pipeline};
 use latents::{avg_pool_tokens, Config, Encoder};
 use lerobot::LeRobotDataset;
@@ -80,7 +79,7 @@ pub struct LatentsOptions {
     /// Rows per safetensors shard.
     pub shard_rows: usize,
     /// Progress on stderr: a bar, lines, or nothing.
-    pub progress: crate::corpus::progress::Progress,
+    pub report: crate::corpus::progress::Report,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -236,7 +235,7 @@ fn dataset_latents(
     enc: &Encoder,
     o: &LatentsOptions,
     weights_hash: &str,
-    bar: &ProgressBar,
+    bar: &crate::corpus::progress::Stage,
 ) -> Result<DatasetLatents, BuildError> {
     let done = root.join("latents");
     let want = settings(o, weights_hash);
@@ -429,13 +428,14 @@ pub fn latents_corpus(o: &LatentsOptions) -> Result<LatentsSummary, BuildError> 
             .into_iter()
             .filter_map(|d| Some((d.name, d.root?, d.entry.episodes)))
             .collect();
-    let bar = crate::corpus::progress::Stage::new(
-        o.progress,
-        "latents",
-        "episodes",
-        datasets.iter().map(|d| d.2).sum(),
-        "latents [{bar:30}] {pos}/{len} episodes {elapsed} ETA {eta}",
-    );
+    let bar = o.report.stage(crate::corpus::progress::Start {
+        command: "latents",
+        stage: "latents",
+        unit: "episodes",
+        total: datasets.iter().map(|d| d.2).sum(),
+        done: 0,
+        parts: Vec::new(),
+    });
     let mut out = Vec::new();
     for (name, root, _) in &datasets {
         out.push(dataset_latents(

@@ -18,7 +18,6 @@ use std::time::Instant;
 
 use arrow_array::{ArrayRef, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
-use indicatif::ProgressBar;
 use lerobot::arrow_values::extend_numeric;
 use lerobot::nested_parquet_files;
 use lerobot::Values;
@@ -282,7 +281,7 @@ fn verbalize_dataset(
     work: &Path,
     norms: &Norms,
     opts: &Options,
-    bar: &ProgressBar,
+    bar: &crate::corpus::progress::Stage,
 ) -> Result<DatasetVerbalized, BuildError> {
     finish_swap(corpus, root, work)?;
     let prov_path = root.join("meta/oxemix.json");
@@ -342,7 +341,7 @@ fn verbalize_dataset(
 pub fn verbalize_corpus(
     corpus: &Path,
     opts: &Options,
-    progress: crate::corpus::progress::Progress,
+    report: &crate::corpus::progress::Report,
 ) -> Result<VerbalizeSummary, BuildError> {
     let start = Instant::now();
     if opts.int_levels != 1000 && opts.int_levels != 1001 {
@@ -377,13 +376,14 @@ pub fn verbalize_corpus(
                 .unwrap_or(0)
         })
         .sum();
-    let bar = crate::corpus::progress::Stage::new(
-        progress,
-        "verbalize",
-        "data files",
-        total_files as u64,
-        "verbalize [{bar:30}] {pos}/{len} data files {elapsed} ETA {eta}",
-    );
+    let bar = report.stage(crate::corpus::progress::Start {
+        command: "verbalize",
+        stage: "verbalize",
+        unit: "data files",
+        total: total_files as u64,
+        done: 0,
+        parts: Vec::new(),
+    });
     let work = corpus.join(WORK_DIR);
     // A run killed mid-swap is finished first: the statistics are read from the datasets.
     for (name, root) in &datasets {

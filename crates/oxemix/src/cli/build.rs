@@ -107,7 +107,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         progress,
         json,
     } = args;
-    let progress = progress.resolve(json)?;
+    let report = progress.report(json)?;
     let shard = shard.unwrap_or(oxemix::corpus::Shard::WHOLE);
     if plan {
         let plan = pool(jobs)?.install(|| {
@@ -118,6 +118,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
                 shard,
                 alpha,
                 count,
+                &report,
             )
         })?;
         if json {
@@ -144,11 +145,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         rotation,
         openvla_padding,
         reencode,
-        progress: progress == oxemix::corpus::progress::Progress::Bar,
-        progress_lines: match progress {
-            oxemix::corpus::progress::Progress::Lines(lines) => Some(lines),
-            _ => None,
-        },
+        report,
     };
     let summary = pool(jobs)?.install(|| oxemix::corpus::build::build(&opts))?;
     if json {

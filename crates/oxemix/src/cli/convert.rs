@@ -6,7 +6,6 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::Encoding;
 
@@ -43,8 +42,7 @@ pub(crate) struct ConvertArgs {
 }
 
 pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
-    let progress = args.progress.resolve(args.json)?;
-    let mut lines = super::ProgressLines::new("convert", progress);
+    let report = args.progress.report(args.json)?;
     let args = ConvertArgs {
         source: super::local_source(&args.source, false)?,
         ..args
@@ -82,6 +80,9 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             ..
         } if source.join("features.json").is_file() => {
             let manifest = manifest.context("an RLDS source needs --manifest (see manifests/)")?;
+            // The episodes are counted as they are read (TFRecords have no index).
+            let stage = report.stage(convert_stage(0));
+            let mut before = 0;
             let summary = oxemix::corpus::convert::convert_rlds(
                 &source,
                 &manifest,
@@ -89,17 +90,13 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 encoding.options(),
                 episodes,
                 skip_bad,
-                {
-                    let mut frames = 0;
-                    move |done, f| {
-                        frames += f;
-                        if let Some(l) = lines.as_mut() {
-                            l.tick(done as u64, None, frames);
-                        }
-                    }
+                |done, f| {
+                    stage.advance(None, (done as u64).saturating_sub(before), f);
+                    before = done as u64;
                 },
             )
             .with_context(|| format!("converting {}", source.display()))?;
+            drop(stage);
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
@@ -133,19 +130,8 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             let total = lerobot::read_info(&source)
                 .map(|i| episodes.map_or(i.total_episodes, |n| i.total_episodes.min(n as u64)))
                 .unwrap_or(0);
-            let bar = if progress == oxemix::corpus::progress::Progress::Bar {
-                ProgressBar::new(total)
-            } else {
-                ProgressBar::hidden()
-            };
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{bar:40} {pos}/{len} episodes, {msg} [{elapsed} < {eta}]",
-                )
-                .expect("valid template"),
-            );
-            let mut frames = 0u64;
-            let started = std::time::Instant::now();
+            let stage = report.stage(convert_stage(total));
+            let mut before = 0;
             let summary = oxemix::corpus::convert::convert(
                 &source,
                 &out,
@@ -154,19 +140,12 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
                 reencode,
                 skip_bad,
                 |done, f| {
-                    frames += f;
-                    if let Some(l) = lines.as_mut() {
-                        l.tick(done as u64, Some(total), frames);
-                    }
-                    bar.set_position(done as u64);
-                    bar.set_message(format!(
-                        "{:.0} frames/s",
-                        frames as f64 / started.elapsed().as_secs_f64()
-                    ));
+                    stage.advance(None, (done as u64).saturating_sub(before), f);
+                    before = done as u64;
                 },
             )
             .with_context(|| format!("converting {}", source.display()))?;
-            bar.finish_and_clear();
+            drop(stage);
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
@@ -189,5 +168,17 @@ pub(crate) fn run(args: ConvertArgs) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// The one stage of a convert: `total` episodes (0 where they are not known before reading).
+fn convert_stage(total: u64) -> oxemix::corpus::progress::Start {
+    oxemix::corpus::progress::Start {
+        command: "convert",
+        stage: "convert",
+        unit: "episodes",
+        total,
+        done: 0,
+        parts: Vec::new(),
     }
 }

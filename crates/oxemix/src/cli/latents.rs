@@ -74,7 +74,7 @@ pub(crate) fn run(args: LatentsArgs) -> anyhow::Result<ExitCode> {
         progress,
         json,
     } = args;
-    let progress = progress.resolve(json)?;
+    let report = progress.report(json)?;
     let config = match model {
         Some(m) => latents::Config::preset(&m)
             .with_context(|| format!("unknown --model '{m}' (vitl, vith, vitg, vitg-384)"))?,
@@ -106,7 +106,7 @@ pub(crate) fn run(args: LatentsArgs) -> anyhow::Result<ExitCode> {
             p => anyhow::bail!("--preprocess '{p}': use robot, eval or hf"),
         },
         shard_rows,
-        progress,
+        report,
     };
     let s = oxemix::annotate::latents::latents_corpus(&opts)?;
     if json {

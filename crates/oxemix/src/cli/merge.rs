@@ -36,8 +36,8 @@ pub(crate) fn run(args: MergeArgs) -> anyhow::Result<ExitCode> {
         progress,
         json,
     } = args;
-    let progress = progress.resolve(json)?;
-    let summary = pool(jobs)?.install(|| oxemix::corpus::merge::merge(&corpora, &out, progress))?;
+    let report = progress.report(json)?;
+    let summary = pool(jobs)?.install(|| oxemix::corpus::merge::merge(&corpora, &out, &report))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -8,6 +8,7 @@ pub(crate) mod fetch;
 pub(crate) mod inspect;
 pub(crate) mod latents;
 pub(crate) mod merge;
+pub(crate) mod progress;
 pub(crate) mod report;
 pub(crate) mod train;
 pub(crate) mod validate;
@@ -214,77 +215,26 @@ pub(crate) struct ProgressArgs {
 
 impl ProgressArgs {
     /// What the flags ask for, `json` being whether stdout carries a JSON summary.
-    pub(crate) fn resolve(&self, json: bool) -> anyhow::Result<oxemix::corpus::progress::Progress> {
-        use oxemix::corpus::progress::{Progress, ProgressLines};
+    pub(crate) fn mode(&self, json: bool) -> anyhow::Result<progress::Mode> {
+        use progress::Mode;
         if !(self.progress_interval.is_finite() && self.progress_interval > 0.0) {
             anyhow::bail!("--progress-interval is a number of seconds > 0");
         }
-        let lines = |json| {
-            Progress::Lines(ProgressLines {
-                every: std::time::Duration::from_secs_f64(self.progress_interval),
-                json,
-            })
+        let lines = |json| Mode::Lines {
+            every: std::time::Duration::from_secs_f64(self.progress_interval),
+            json,
         };
         Ok(match progress_mode(&self.progress, json) {
-            "bar" => Progress::Bar,
+            "bar" => Mode::Bar,
             "plain" => lines(false),
             "json" => lines(true),
-            _ => Progress::Off,
+            _ => Mode::Off,
         })
     }
-}
 
-/// Progress lines on stderr for a long command (`--progress plain|json`): at most one a
-/// `every`, each saying how far it is.
-pub(crate) struct ProgressLines {
-    what: &'static str,
-    every: std::time::Duration,
-    json: bool,
-    start: std::time::Instant,
-    last: std::time::Instant,
-}
-
-impl ProgressLines {
-    /// Lines when `progress` asks for them (`None` otherwise).
-    pub(crate) fn new(
-        what: &'static str,
-        progress: oxemix::corpus::progress::Progress,
-    ) -> Option<ProgressLines> {
-        let now = std::time::Instant::now();
-        match progress {
-            oxemix::corpus::progress::Progress::Lines(l) => Some(ProgressLines {
-                what,
-                every: l.every,
-                json: l.json,
-                start: now,
-                last: now,
-            }),
-            _ => None,
-        }
-    }
-
-    /// `done` of `total` episodes and `frames` frames so far: a line if `every` has passed.
-    pub(crate) fn tick(&mut self, done: u64, total: Option<u64>, frames: u64) {
-        if self.last.elapsed() < self.every {
-            return;
-        }
-        self.last = std::time::Instant::now();
-        let elapsed = self.start.elapsed().as_secs_f64();
-        let fps = frames as f64 / elapsed.max(1e-9);
-        if self.json {
-            eprintln!(
-                "{}",
-                serde_json::json!({"command": self.what, "episodes_done": done,
-                    "episodes": total, "frames": frames, "frames_per_second": fps,
-                    "elapsed_s": elapsed as u64})
-            );
-        } else {
-            let of = total.map_or(String::new(), |t| format!("/{t}"));
-            eprintln!(
-                "oxemix {}: {done}{of} episodes, {frames} frames, {fps:.0} frames/s, elapsed {:.0} s",
-                self.what, elapsed
-            );
-        }
+    /// The report the command's library call makes: to the observer the flags ask for.
+    pub(crate) fn report(&self, json: bool) -> anyhow::Result<oxemix::corpus::progress::Report> {
+        Ok(progress::report(self.mode(json)?))
     }
 }
 

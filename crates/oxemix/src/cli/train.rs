@@ -529,17 +529,21 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             eprintln!("  {name:<28} {train:>8} training frames {held:>7} held out");
         }
     }
-    let bar = oxemix::corpus::progress::Stage::new(
-        a.progress.resolve(a.json)?,
-        "train",
-        "steps",
-        cfg.optim.steps,
-        "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
-    );
+    let bar = a
+        .progress
+        .report(a.json)?
+        .stage(oxemix::corpus::progress::Start {
+            command: "train",
+            stage: "train",
+            unit: "steps",
+            total: cfg.optim.steps,
+            done: 0,
+            parts: Vec::new(),
+        });
     let source: Arc<dyn Source> = Arc::new(corpus);
     let summary = train::run::train(out, &cfg, source, a.resume, &device, &mut |m| {
         bar.set_position(m.step);
-        bar.set_message(format!("loss {:.4} (action {:.4})", m.loss, m.action));
+        bar.set_message(&format!("loss {:.4} (action {:.4})", m.loss, m.action));
     })?;
     drop(bar);
     let last = summary.history.last();

@@ -76,7 +76,7 @@ pub(crate) fn run(args: VerbalizeArgs) -> anyhow::Result<ExitCode> {
             ..
         } => {
             let corpus = corpus.context("--corpus or --parse is required")?;
-            let progress = progress.resolve(json)?;
+            let report = progress.report(json)?;
             let opts = oxemix::annotate::verbalize::Options {
                 int_levels,
                 rot_step,
@@ -84,7 +84,7 @@ pub(crate) fn run(args: VerbalizeArgs) -> anyhow::Result<ExitCode> {
                 stats,
             };
             let summary = pool(jobs)?.install(|| {
-                oxemix::annotate::verbalize_corpus::verbalize_corpus(&corpus, &opts, progress)
+                oxemix::annotate::verbalize_corpus::verbalize_corpus(&corpus, &opts, &report)
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -14,7 +14,8 @@ use rayon::prelude::*;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
-use super::prepare::{finished_ranges, part_dir, range_dir, Bars};
+use super::prepare::{finished_ranges, part_dir, range_dir};
+use super::progress::{Report, Start};
 use super::sources::Source;
 use super::{
     add_valid_actions, io_err, read_assembled, spec_for, write_filtered_file,
@@ -293,20 +294,23 @@ pub(super) fn assemble_all(
     parts: &Path,
     out: &Path,
     options: &WriterOptions,
-    bars: &Bars,
+    report: &Report,
 ) -> Result<Vec<Assembled>, BuildError> {
-    let overall = &bars.overall;
-    let bars = &bars.per_source;
     // Stage 2: assemble each dataset from its parts, in episode order.
-    overall.set_prefix("all (assemble)");
+    let stage = report.stage(Start {
+        command: "build",
+        stage: "assemble",
+        unit: "datasets",
+        total: sources.len() as u64,
+        done: 0,
+        parts: Vec::new(),
+    });
     sources
         .par_iter()
-        .enumerate()
-        .map(|(s, src)| {
-            bars[s].set_message("assembling");
+        .map(|src| {
             let started = std::time::Instant::now();
             let a = assemble(src, parts, out, options);
-            bars[s].finish_with_message("done");
+            stage.inc(1);
             tracing::info!(
                 "{}: assembled in {:.1} s",
                 src.entry.name,

@@ -11,13 +11,12 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use lerobot::writer::write_atomic;
 use serde::Serialize;
 use serde_json::{json, Value};
 
 use super::assemble::assemble_all;
-use super::prepare::{prepare_all, Bars};
+use super::prepare::prepare_all;
 use super::sources::open_sources;
 use super::{
     corpus_manifest, dataset_summaries, io_err, lock_corpus, BuildError, CorpusHead, DatasetRow,
@@ -26,44 +25,7 @@ use super::{
 use crate::manifest::mixture::Mixture;
 use crate::manifest::RotationDifference;
 
-pub use super::progress::ProgressLines;
 pub use super::BuildOptions;
-
-/// The progress line of `bar` (the build's overall bar) `elapsed` into the build.
-fn progress_line(bar: &ProgressBar, elapsed: std::time::Duration, json: bool) -> String {
-    let (done, total) = (bar.position(), bar.length().unwrap_or(0));
-    let stage = if bar.prefix().contains("assemble") {
-        "assemble"
-    } else {
-        "prepare"
-    };
-    let eta = (done > 0 && done < total).then(|| bar.eta().as_secs());
-    // The prepare stage's rate, as its workers report it ("N frames/s").
-    let fps: Option<f64> = bar
-        .message()
-        .split_whitespace()
-        .next()
-        .and_then(|n| n.parse().ok());
-    if json {
-        return json!({"stage": stage, "episodes_done": done, "episodes": total,
-            "frames_per_second": fps, "elapsed_s": elapsed.as_secs(), "eta_s": eta})
-        .to_string();
-    }
-    let clock = super::progress::clock;
-    if stage == "assemble" {
-        return format!(
-            "oxemix build: assembling the datasets ({done} episodes prepared), elapsed {}",
-            clock(elapsed.as_secs())
-        );
-    }
-    format!(
-        "oxemix build: {stage} {done}/{total} episodes ({:.0}%){}, elapsed {}{}",
-        100.0 * done as f64 / total.max(1) as f64,
-        fps.map_or(String::new(), |f| format!(", {f:.0} frames/s")),
-        clock(elapsed.as_secs()),
-        eta.map_or(String::new(), |e| format!(", ETA {}", clock(e)))
-    )
-}
 
 /// What a build did.
 #[derive(Debug, Clone, Serialize)]
@@ -99,13 +61,6 @@ fn plan_key(mixture: &Mixture, opts: &BuildOptions) -> Value {
     })
 }
 
-fn bar_style() -> ProgressStyle {
-    ProgressStyle::with_template(
-        "{prefix:>22} [{bar:30}] {pos}/{len} episodes, {msg} {elapsed} ETA {eta}",
-    )
-    .expect("static template")
-    .progress_chars("=> ")
-}
 /// Builds (or, with `resume`, finishes building) the corpus a mixture manifest describes.
 pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     let start = Instant::now();
@@ -193,7 +148,7 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
     } else {
         write_atomic(&plan_path, key.to_string().as_bytes())?;
     }
-    let sources = open_sources(&mixture, opts.shard)?;
+    let sources = open_sources(&mixture, opts.shard, &opts.report)?;
     for s in &sources {
         tracing::info!(
             "{}: episodes {} to {} of {}",
@@ -204,68 +159,10 @@ pub fn build(opts: &BuildOptions) -> Result<BuildSummary, BuildError> {
         );
     }
 
-    let multi =
-        MultiProgress::with_draw_target(if opts.progress && opts.progress_lines.is_none() {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        });
-    let bars: Vec<ProgressBar> = sources
-        .iter()
-        .map(|s| {
-            let b = multi.add(ProgressBar::new(s.range.1 - s.range.0));
-            b.set_style(bar_style());
-            b.set_prefix(s.entry.name.clone());
-            b
-        })
-        .collect();
-    let overall = multi.add(ProgressBar::new(
-        sources.iter().map(|s| s.range.1 - s.range.0).sum(),
-    ));
-    overall.set_style(bar_style());
-    overall.set_prefix("all (prepare)");
-
-    let bars = Bars {
-        multi,
-        per_source: bars,
-        overall,
-    };
-    let done = std::sync::atomic::AtomicBool::new(false);
-    let stages = std::thread::scope(|scope| {
-        // Progress lines, every `every` while the stages run, and one at the end.
-        if let Some(lines) = opts.progress_lines {
-            let (overall, done) = (&bars.overall, &done);
-            scope.spawn(move || {
-                let mut last = Instant::now();
-                while !done.load(std::sync::atomic::Ordering::Relaxed) {
-                    std::thread::sleep(std::time::Duration::from_millis(100));
-                    if last.elapsed() >= lines.every {
-                        last = Instant::now();
-                        eprintln!("{}", progress_line(overall, start.elapsed(), lines.json));
-                    }
-                }
-            });
-        }
-        let result = (|| {
-            // Stage 1: prepare every episode not yet prepared, in parallel.
-            let (frames_now, prepared_now) = prepare_all(&sources, &parts, opts, &bars, start)?;
-            // Stage 2: assemble each dataset from its parts, in episode order.
-            let assembled = assemble_all(&sources, &parts, out, &opts.writer, &bars)?;
-            Ok::<_, BuildError>((frames_now, prepared_now, assembled))
-        })();
-        done.store(true, std::sync::atomic::Ordering::Relaxed);
-        result
-    });
-    let (frames_now, prepared_now, assembled) = stages?;
-    let Bars {
-        per_source: bars,
-        overall,
-        ..
-    } = bars;
-    overall.finish_and_clear();
-    for b in &bars {
-        b.finish_and_clear();
-    }
+    // Stage 1: prepare every episode not yet prepared, in parallel.
+    let (frames_now, prepared_now) = prepare_all(&sources, &parts, opts, &opts.report)?;
+    // Stage 2: assemble each dataset from its parts, in episode order.
+    let assembled = assemble_all(&sources, &parts, out, &opts.writer, &opts.report)?;
 
     let rows: Vec<DatasetRow> = sources.iter().map(|s| DatasetRow::of(s.entry)).collect();
     let head = CorpusHead {

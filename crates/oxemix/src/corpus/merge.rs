@@ -244,7 +244,7 @@ fn merge_dataset(
     name: &str,
     inputs: &[Input],
     out: &Path,
-    bar: &indicatif::ProgressBar,
+    bar: &super::progress::Stage,
 ) -> Result<Assembled, BuildError> {
     let root = out.join(name);
     let mut writer: Option<LeRobotWriter> = None;
@@ -461,10 +461,10 @@ fn merge_dataset(
 pub fn merge(
     inputs: &[PathBuf],
     out: &Path,
-    progress: super::progress::Progress,
+    report: &super::progress::Report,
 ) -> Result<MergeSummary, BuildError> {
     let existed = out.exists();
-    let merged = merge_into(inputs, out, progress);
+    let merged = merge_into(inputs, out, report);
     if merged.is_err() && !existed {
         // A merge that made `out` and then failed leaves no empty directory behind.
         let _ = std::fs::remove_dir(out);
@@ -475,7 +475,7 @@ pub fn merge(
 fn merge_into(
     inputs: &[PathBuf],
     out: &Path,
-    progress: super::progress::Progress,
+    report: &super::progress::Report,
 ) -> Result<MergeSummary, BuildError> {
     use rayon::prelude::*;
     let start = Instant::now();
@@ -582,13 +582,14 @@ fn merge_into(
         .flat_map(|c| c.manifest.datasets.iter().map(|d| d.episodes))
         // A claim of the inputs' oxemix.json, for the progress bar only: saturating.
         .fold(0u64, u64::saturating_add);
-    let bar = super::progress::Stage::new(
-        progress,
-        "merge",
-        "episodes",
-        episodes,
-        "merge [{bar:30}] {pos}/{len} episodes {elapsed} ETA {eta}",
-    );
+    let bar = report.stage(super::progress::Start {
+        command: "merge",
+        stage: "merge",
+        unit: "episodes",
+        total: episodes,
+        done: 0,
+        parts: Vec::new(),
+    });
     let assembled: Vec<Assembled> = rows
         .par_iter()
         .map(|r| merge_dataset(&r.name, &corpora, out, &bar))

@@ -67,11 +67,9 @@ pub struct BuildOptions {
     pub openvla_padding: bool,
     /// Re-encode every camera, even a LeRobot source's whose packets could be copied as they are.
     pub reencode: bool,
-    /// Draw progress bars (on stderr).
-    pub progress: bool,
-    /// Instead of bars, a progress line on stderr every so often (for logs: a cluster job, a
-    /// pipe); wins over `progress`.
-    pub progress_lines: Option<progress::ProgressLines>,
+    /// Where the build reports its progress, quarantined episodes and notices (it prints
+    /// nothing itself).
+    pub report: progress::Report,
 }
 
 /// The work directory of a corpus: build's parts and plan, and the writers' lock file.

@@ -88,7 +88,8 @@ pub struct Plan {
 }
 
 /// Resolves and checks mixture `select` of `manifest` and lists what a build of `shard` would
-/// read; with `count`, reads every RLDS record in range for its step count.
+/// read; with `count`, reads every RLDS record in range for its step count. What a source's
+/// metadata says that the user should read goes to `report`.
 pub fn plan(
     manifest: &Path,
     select: Option<&str>,
@@ -96,10 +97,11 @@ pub fn plan(
     shard: Shard,
     alpha: Option<f64>,
     count: bool,
+    report: &super::progress::Report,
 ) -> Result<Plan, BuildError> {
     let mixture = Mixture::load(manifest, select, data_root)?;
     let alpha = alpha.unwrap_or(mixture.alpha);
-    let sources = open_sources(&mixture, shard)?;
+    let sources = open_sources(&mixture, shard, report)?;
     let mut datasets = Vec::new();
     for src in &sources {
         let e = src.entry;

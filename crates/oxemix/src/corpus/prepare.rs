@@ -11,9 +11,7 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Instant;
 
-use indicatif::{MultiProgress, ProgressBar};
 use lerobot::writer::{
     copy_or_encode_cameras, encode_cameras, write_atomic, CameraStats, PreparedCamera,
 };
@@ -21,6 +19,7 @@ use lerobot::{Episode, Values};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
+use super::progress::{Part, Report, Start};
 use super::sources::{Mapped, Source, SourceVideos, Work};
 use super::{files_io, BuildError, BuildOptions};
 use crate::manifest::filter::{verdict, FilterReason};
@@ -153,25 +152,15 @@ fn write_quarantined(
     Ok(())
 }
 
-/// The progress bars of a build: one per dataset and one for all.
-pub(super) struct Bars {
-    pub multi: MultiProgress,
-    pub per_source: Vec<ProgressBar>,
-    pub overall: ProgressBar,
-}
-
 /// Prepares every episode of `sources` not prepared yet, in parallel; returns the frames and the
 /// episodes this run prepared.
 pub(super) fn prepare_all(
     sources: &[Source<'_>],
     parts: &Path,
     opts: &BuildOptions,
-    bars: &Bars,
-    start: Instant,
+    report: &Report,
 ) -> Result<(u64, u64), BuildError> {
     let out = &opts.out;
-    let (multi, overall) = (&bars.multi, &bars.overall);
-    let bars = &bars.per_source;
     // Stage 1: prepare every episode not yet prepared, in parallel.
     let ranges: BTreeMap<&str, Vec<(u64, u64)>> = sources
         .iter()
@@ -183,13 +172,24 @@ pub(super) fn prepare_all(
                 .get(name)
                 .is_some_and(|r| r.iter().any(|&(a, b)| a <= e && e < b))
     };
-    for (s, src) in sources.iter().enumerate() {
-        let already = (src.range.0..src.range.1)
-            .filter(|&e| done(&src.entry.name, e))
-            .count() as u64;
-        bars[s].inc(already);
-        overall.inc(already);
-    }
+    let parts_of: Vec<Part> = sources
+        .iter()
+        .map(|src| Part {
+            name: src.entry.name.clone(),
+            total: src.range.1 - src.range.0,
+            done: (src.range.0..src.range.1)
+                .filter(|&e| done(&src.entry.name, e))
+                .count() as u64,
+        })
+        .collect();
+    let stage = report.stage(Start {
+        command: "build",
+        stage: "prepare",
+        unit: "episodes",
+        total: parts_of.iter().map(|p| p.total).sum(),
+        done: parts_of.iter().map(|p| p.done).sum(),
+        parts: parts_of,
+    });
     let frames_now = AtomicU64::new(0);
     let prepared_now = AtomicU64::new(0);
     let done_in: Vec<Box<dyn Fn(u64) -> bool + Sync>> = sources
@@ -279,26 +279,25 @@ pub(super) fn prepare_all(
                 finish(read.mapped, read.origin, read.videos)?
             }
         };
-        match outcome {
+        let frames = match outcome {
             Ok(frames) => {
-                let total = frames_now.fetch_add(frames, Ordering::Relaxed) + frames;
-                let rate = total as f64 / start.elapsed().as_secs_f64().max(1e-9);
-                overall.set_message(format!("{rate:.0} frames/s"));
+                frames_now.fetch_add(frames, Ordering::Relaxed);
+                frames
             }
             Err((origin, reason)) => {
                 if opts.strict {
                     let _ = lerobot::files::remove_dir_within(out, &dir);
                     return Err(BuildError::Strict { origin, reason });
                 }
-                multi.suspend(|| eprintln!("quarantined {origin}: {reason}"));
                 write_quarantined(out, &dir, (e, through), &origin, &reason)?;
+                stage.quarantined(Some(s), &origin, &reason);
+                0
             }
-        }
+        };
         // A run of unreadable episodes is one part but all of its episodes.
         let n = through.map_or(1, |t| t.saturating_sub(e).max(1));
         prepared_now.fetch_add(n, Ordering::Relaxed);
-        bars[s].inc(n);
-        overall.inc(n);
+        stage.advance(Some(s), n, frames);
         Ok(())
     };
     work_items

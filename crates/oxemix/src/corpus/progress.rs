@@ -1,166 +1,210 @@
-//! Progress of a long stage on stderr: a bar on a terminal or, for logs (a cluster job, a pipe),
-//! a line every so often, as text or as JSON. A stage counts on an indicatif bar, drawn or
-//! hidden; the lines are read off that bar by a thread of their own, so counting costs the same
-//! either way.
+//! What a long job reports while it runs. The library reports and prints nothing: each stage
+//! (a build's prepare and assemble, merge, verbalize, latents, the trainer's steps, a convert)
+//! sends [`Event`]s to the [`Observer`] its caller chose, and the binary's observers draw them
+//! as bars, lines or JSON (`crates/oxemix/src/cli/progress.rs`, the schema in
+//! `docs/PROGRESS.md`). A library user passes its own observer, or none.
+//!
+//! Events come from the workers' threads, concurrently: an observer keeps its own counts.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
 
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use serde_json::json;
-
-/// Progress as lines, for stderr that is not a terminal.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ProgressLines {
-    pub every: Duration,
-    /// One JSON object a line instead of text.
-    pub json: bool,
+/// One thing a running stage tells its observer.
+#[derive(Debug, Clone, Copy)]
+pub enum Event<'a> {
+    /// A stage begins.
+    Start(&'a Start),
+    /// `n` more units of the stage are done (of part `part`, where the stage has parts), with
+    /// `frames` frames.
+    Advance {
+        part: Option<usize>,
+        n: u64,
+        frames: u64,
+    },
+    /// The stage has done `done` units in all (a stage that counts steps, not items).
+    Position { done: u64 },
+    /// Episode `origin` (of part `part`) was quarantined, for `reason`.
+    Quarantined {
+        part: Option<usize>,
+        origin: &'a str,
+        reason: &'a str,
+    },
+    /// What the stage is doing besides counting: the trainer's loss.
+    Message { text: &'a str },
+    /// Something the user should read that is no error: a source's metadata the data
+    /// contradicted, and which was believed.
+    Notice { text: &'a str },
+    /// The stage is over.
+    Finish,
 }
 
-/// How a stage shows its progress.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub enum Progress {
-    #[default]
-    Off,
-    /// A bar on stderr (a terminal).
-    Bar,
-    /// A line every so often, and one at the end.
-    Lines(ProgressLines),
+/// A stage as it begins.
+#[derive(Debug, Clone)]
+pub struct Start {
+    /// The command it belongs to: `build`, `merge`, `verbalize`, `latents`, `train`, `convert`.
+    pub command: &'static str,
+    /// The stage: the command's name, or for a build `prepare` and `assemble`.
+    pub stage: &'static str,
+    /// What it counts: `episodes`, `datasets`, `data files`, `steps`.
+    pub unit: &'static str,
+    pub total: u64,
+    /// Of `total`, what was done before this run (a resumed build).
+    pub done: u64,
+    /// The parts it is made of (a build's datasets), each with its total and what was done
+    /// before; empty for a stage without parts.
+    pub parts: Vec<Part>,
 }
 
-/// A stage's progress: count on it as on a [`ProgressBar`]. Dropped, it clears its bar, or
-/// prints its last line.
-pub struct Stage {
-    bar: ProgressBar,
-    stop: Arc<AtomicBool>,
-    printer: Option<std::thread::JoinHandle<()>>,
+/// One part of a stage (a dataset of a build).
+#[derive(Debug, Clone)]
+pub struct Part {
+    pub name: String,
+    pub total: u64,
+    pub done: u64,
 }
 
-impl Stage {
-    /// The progress of `what` (the command: "latents"), counting `total` `unit`s ("episodes");
-    /// `template` is the bar's indicatif template.
-    pub fn new(
-        progress: Progress,
-        what: &'static str,
-        unit: &'static str,
-        total: u64,
-        template: &str,
-    ) -> Stage {
-        let target = if progress == Progress::Bar {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        };
-        let bar = ProgressBar::with_draw_target(Some(total), target);
-        if let Ok(style) = ProgressStyle::with_template(template) {
-            bar.set_style(style.progress_chars("=> "));
+/// Receives a running stage's events.
+pub trait Observer: Send + Sync {
+    fn event(&self, event: Event<'_>);
+}
+
+/// Where a job reports: nowhere (the default), or an observer its caller chose.
+#[derive(Clone, Default)]
+pub struct Report(Option<Arc<dyn Observer>>);
+
+impl Report {
+    /// Reports to `observer`.
+    pub fn to(observer: Arc<dyn Observer>) -> Report {
+        Report(Some(observer))
+    }
+
+    /// Reports nowhere.
+    pub fn none() -> Report {
+        Report(None)
+    }
+
+    /// Begins stage `start`: its events go to this report's observer until the handle drops.
+    pub fn stage(&self, start: Start) -> Stage {
+        self.send(Event::Start(&start));
+        Stage {
+            report: self.clone(),
         }
-        let stop = Arc::new(AtomicBool::new(false));
-        let printer = match progress {
-            Progress::Lines(lines) => {
-                let (bar, stop) = (bar.clone(), stop.clone());
-                let start = Instant::now();
-                Some(std::thread::spawn(move || {
-                    let mut last = Instant::now();
-                    loop {
-                        let stopping = stop.load(Ordering::Relaxed);
-                        if stopping || last.elapsed() >= lines.every {
-                            last = Instant::now();
-                            eprintln!("{}", line(what, unit, &bar, start.elapsed(), lines.json));
-                        }
-                        if stopping {
-                            return;
-                        }
-                        std::thread::sleep(Duration::from_millis(50));
-                    }
-                }))
-            }
-            _ => None,
-        };
-        Stage { bar, stop, printer }
+    }
+
+    /// Something the user should read, outside any stage.
+    pub fn notice(&self, text: &str) {
+        self.send(Event::Notice { text });
+    }
+
+    fn send(&self, event: Event<'_>) {
+        if let Some(o) = &self.0 {
+            o.event(event);
+        }
     }
 }
 
-impl std::ops::Deref for Stage {
-    type Target = ProgressBar;
+impl std::fmt::Debug for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "Report(observed)"
+        } else {
+            "Report(none)"
+        })
+    }
+}
 
-    fn deref(&self) -> &ProgressBar {
-        &self.bar
+/// A running stage: what it counts goes to its observer; dropped, it reports its end.
+pub struct Stage {
+    report: Report,
+}
+
+impl Stage {
+    /// `n` more units done.
+    pub fn inc(&self, n: u64) {
+        self.advance(None, n, 0);
+    }
+
+    /// `n` more units of part `part` done, with `frames` frames.
+    pub fn advance(&self, part: Option<usize>, n: u64, frames: u64) {
+        self.report.send(Event::Advance { part, n, frames });
+    }
+
+    /// `done` units done in all.
+    pub fn set_position(&self, done: u64) {
+        self.report.send(Event::Position { done });
+    }
+
+    pub fn quarantined(&self, part: Option<usize>, origin: &str, reason: &str) {
+        self.report.send(Event::Quarantined {
+            part,
+            origin,
+            reason,
+        });
+    }
+
+    pub fn set_message(&self, text: &str) {
+        self.report.send(Event::Message { text });
+    }
+
+    pub fn notice(&self, text: &str) {
+        self.report.send(Event::Notice { text });
     }
 }
 
 impl Drop for Stage {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(p) = self.printer.take() {
-            let _ = p.join();
-        }
-        self.bar.finish_and_clear();
+        self.report.send(Event::Finish);
     }
-}
-
-/// `1h02m03s`.
-pub fn clock(s: u64) -> String {
-    format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60)
-}
-
-/// One progress line of `bar`, `elapsed` into the stage:
-/// `oxemix latents: 12/40 episodes (30%), 2.4 episodes/s, elapsed 0h00m05s, ETA 0h00m12s`, or
-/// the same as a JSON object.
-pub fn line(what: &str, unit: &str, bar: &ProgressBar, elapsed: Duration, json: bool) -> String {
-    let (done, total) = (bar.position(), bar.length().unwrap_or(0));
-    let rate = done as f64 / elapsed.as_secs_f64().max(1e-9);
-    let eta = (done > 0 && done < total).then(|| ((total - done) as f64 / rate).round() as u64);
-    // What the stage says besides its count (the trainer: its loss).
-    let message = bar.message();
-    if json {
-        let mut v = json!({"stage": what, "done": done, "total": total, "unit": unit,
-            "per_second": rate, "elapsed_s": elapsed.as_secs(), "eta_s": eta});
-        if !message.is_empty() {
-            v["message"] = json!(message);
-        }
-        return v.to_string();
-    }
-    format!(
-        "oxemix {what}: {done}/{total} {unit} ({:.0}%), {rate:.1} {unit}/s, elapsed {}{}{}",
-        100.0 * done as f64 / total.max(1) as f64,
-        clock(elapsed.as_secs()),
-        eta.map_or(String::new(), |e| format!(", ETA {}", clock(e))),
-        if message.is_empty() {
-            String::new()
-        } else {
-            format!(", {message}")
-        }
-    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Mutex;
+
+    struct Recorder(Mutex<Vec<String>>);
+
+    impl Observer for Recorder {
+        fn event(&self, event: Event<'_>) {
+            let text = match event {
+                Event::Start(s) => format!("start {} {} {}", s.stage, s.total, s.unit),
+                Event::Advance { n, .. } => format!("advance {n}"),
+                Event::Finish => "finish".into(),
+                other => format!("{other:?}"),
+            };
+            self.0.lock().unwrap_or_else(|e| e.into_inner()).push(text);
+        }
+    }
 
     #[test]
-    fn lines_say_how_far_how_fast_and_how_long_to_go() {
-        let bar = ProgressBar::hidden();
-        bar.set_length(40);
-        bar.set_position(10);
-        let text = line("latents", "episodes", &bar, Duration::from_secs(5), false);
+    fn a_stage_reports_its_start_its_counts_and_its_end_to_the_observer() {
+        let recorder = Arc::new(Recorder(Mutex::new(Vec::new())));
+        let report = Report::to(recorder.clone());
+        let stage = report.stage(Start {
+            command: "merge",
+            stage: "merge",
+            unit: "episodes",
+            total: 3,
+            done: 0,
+            parts: Vec::new(),
+        });
+        stage.inc(2);
+        stage.inc(1);
+        drop(stage);
+        let seen = recorder.0.lock().map(|v| v.clone()).unwrap_or_default();
         assert_eq!(
-            text,
-            "oxemix latents: 10/40 episodes (25%), 2.0 episodes/s, elapsed 0h00m05s, ETA 0h00m15s"
+            seen,
+            ["start merge 3 episodes", "advance 2", "advance 1", "finish"]
         );
-        let v: serde_json::Value = serde_json::from_str(&line(
-            "merge",
-            "episodes",
-            &bar,
-            Duration::from_secs(5),
-            true,
-        ))
-        .unwrap_or_default();
-        assert_eq!(v["stage"], "merge");
-        assert_eq!(v["done"], 10);
-        assert_eq!(v["eta_s"], 15);
-        bar.set_position(40);
-        assert!(!line("x", "steps", &bar, Duration::from_secs(5), false).contains("ETA"));
+        // No observer: nothing to report to, and nothing fails.
+        Report::none()
+            .stage(Start {
+                command: "x",
+                stage: "x",
+                unit: "steps",
+                total: 1,
+                done: 0,
+                parts: Vec::new(),
+            })
+            .inc(1);
     }
 }

@@ -104,8 +104,7 @@ pub fn build_options(mixture: &Path, out: &Path) -> oxemix::corpus::build::Build
         rotation: None,
         openvla_padding: false,
         reencode: false,
-        progress: false,
-        progress_lines: None,
+        report: Default::default(),
     }
 }
 
@@ -116,7 +115,7 @@ pub fn verbalized_sample(out: &Path) -> oxemix::corpus::build::BuildSummary {
     oxemix::annotate::verbalize_corpus::verbalize_corpus(
         out,
         &oxemix::annotate::verbalize::Options::default(),
-        oxemix::corpus::progress::Progress::Off,
+        &Default::default(),
     )
     .unwrap();
     summary
@@ -142,7 +141,7 @@ pub fn small_latents(corpus: &Path) {
         device: candle_core::Device::Cpu,
         pipeline: latents::preprocess::Pipeline::Robot,
         shard_rows: 4096,
-        progress: oxemix::corpus::progress::Progress::Off,
+        report: Default::default(),
     })
     .unwrap();
 }

@@ -13,6 +13,7 @@ use super::{
     each_episode, in_dataset, map_with_success, Counted, EpisodeSource, Mapped, Read, Record,
     Source, SourceVideos, Work,
 };
+use crate::corpus::progress::Report;
 use crate::corpus::BuildError;
 use crate::manifest::filter::{success_of, verdict};
 use crate::manifest::lerobot_source;
@@ -44,6 +45,7 @@ struct LeRobotDir {
 pub(super) fn open(
     entry: &MixtureDataset,
     generation: u64,
+    report: &Report,
 ) -> Result<(Box<dyn EpisodeSource>, SourceManifest), BuildError> {
     let ds = LeRobotDataset::open(&entry.data)?;
     let manifest = entry
@@ -64,7 +66,7 @@ pub(super) fn open(
         )));
     }
     for note in &ds.shape_notes {
-        eprintln!("{}: {note}", entry.data.display());
+        report.notice(&format!("{}: {note}", entry.data.display()));
     }
     let dir = LeRobotDir {
         generation,

@@ -14,6 +14,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use lerobot::Episode;
 use serde_json::Value;
 
+use super::progress::Report;
 use super::{BuildError, Shard};
 use crate::manifest::filter::{success_of, EpisodeFilters};
 use crate::manifest::mapping::map_episode;
@@ -88,14 +89,16 @@ pub(crate) trait EpisodeSource: Send + Sync {
 }
 
 /// Opens `entry`'s dataset as its kind reads it: the one place a kind is named. `build` tells
-/// one build's sources from another's (a kind that caches handles per worker keys them by it).
+/// one build's sources from another's (a kind that caches handles per worker keys them by it);
+/// `report` gets what the user should read of a source's metadata.
 fn open_kind(
     entry: &MixtureDataset,
     build: u64,
+    report: &Report,
 ) -> Result<(Box<dyn EpisodeSource>, SourceManifest), BuildError> {
     match entry.manifest.source {
         SourceKind::Rlds => rlds::open(entry),
-        SourceKind::LeRobot => lerobot_dir::open(entry, build),
+        SourceKind::LeRobot => lerobot_dir::open(entry, build, report),
         SourceKind::Mcap => mcap::open(entry),
     }
 }
@@ -104,15 +107,17 @@ fn open_kind(
 /// reused for a later one.
 static BUILDS: AtomicU64 = AtomicU64::new(0);
 
-/// Every dataset of `mixture`, opened, its manifest fitted, with `shard`'s range of it.
+/// Every dataset of `mixture`, opened, its manifest fitted, with `shard`'s range of it; what a
+/// source's metadata says that the user should read goes to `report`.
 pub(crate) fn open_sources<'a>(
     mixture: &'a Mixture,
     shard: Shard,
+    report: &Report,
 ) -> Result<Vec<Source<'a>>, BuildError> {
     let build = BUILDS.fetch_add(1, Ordering::Relaxed);
     let mut sources = Vec::new();
     for entry in &mixture.datasets {
-        let (data, manifest) = open_kind(entry, build)?;
+        let (data, manifest) = open_kind(entry, build, report)?;
         let state_names = manifest
             .state_names
             .clone()
