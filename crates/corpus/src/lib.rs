@@ -6,7 +6,10 @@
 //! - [`manifest`]: `oxemix.json`, the corpus manifest: [`CorpusManifest`] with its reader (the
 //!   format stamp checked, every dataset's name and directory validated) and its writer.
 //! - [`norm`]: how actions are normalised (per dataset, per embodiment, corpus-wide).
-//! - [`latents`]: the stamp of a dataset's `latents/meta.json`.
+//! - [`provenance`]: a dataset's `meta/oxemix.json`, where its data came from and how it was
+//!   mapped.
+//! - [`latents`]: a dataset's `latents/` store: its typed `meta.json` (stamped), the pooling
+//!   it records, the index's columns.
 //!
 //! Each dataset of a corpus is a LeRobot v3.0 dataset (the `lerobot` crate reads and writes it);
 //! this crate owns only what oxemix adds around and inside it. docs/FORMAT.md describes the
@@ -19,6 +22,8 @@ pub mod latents;
 pub mod manifest;
 #[cfg(feature = "files")]
 pub mod norm;
+#[cfg(feature = "files")]
+pub mod provenance;
 pub mod space;
 
 #[cfg(feature = "files")]

@@ -33,6 +33,10 @@ pub const GRIPPER_SLOTS: [usize; 2] = [6, 13];
 /// `meta/oxemix_stats.json`.
 pub const VALID_ACTION: &str = "action@valid";
 
+/// The feature that says which of a frame's 14 action slots hold data (1) and which are
+/// padding (0).
+pub const MASK_KEY: &str = "mask.action";
+
 /// The string feature `oxemix verbalize` adds: the natural-language description of the chunk.
 pub const TEXT_KEY: &str = "annotation.action_text";
 

@@ -108,7 +108,9 @@ pub struct CorpusOptions {
     pub chunk_timing: ChunkTiming,
 }
 
+use corpus::latents::LatentsMeta;
 pub use corpus::norm::{each_valid_action, NormMode, Normalization, SlotStats};
+use corpus::provenance::{Provenance, PROVENANCE_PATH};
 use corpus::space::{GRIPPER_SLOTS, INT_KEY};
 pub use corpus::space::{PRIMARY_CAMERA, TEXT_KEY};
 
@@ -239,11 +241,6 @@ pub struct Corpus {
     pub normalization: Normalization,
 }
 
-fn read_json(path: &Path) -> Result<Value, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, e))?;
-    serde_json::from_str(&text).map_err(|e| err(path, format!("not JSON: {e}")))
-}
-
 /// Averages every `k` consecutive tokens of one frame's (tokens, width) latent, in token order:
 /// VLAFlow's AvgPool-k4 (`LatentCompressor`) for `k = 4`, as `oxemix latents --pool avg4` does.
 pub fn pool_tokens(z: &[f32], tokens: usize, width: usize, k: usize) -> Vec<f32> {
@@ -264,13 +261,12 @@ pub fn pool_tokens(z: &[f32], tokens: usize, width: usize, k: usize) -> Vec<f32>
     out
 }
 
-/// How a dataset's latents were made, from its `latents/meta.json` (`None` where it does not
-/// record the encoder's hash, the camera and the offset).
-fn latent_source(meta: &Value) -> Option<LatentSource> {
+/// How a dataset's latents were made, from its `latents/meta.json`.
+fn latent_source(meta: &LatentsMeta) -> Option<LatentSource> {
     Some(LatentSource {
-        weights_hash: meta["weights_hash"].as_str()?.to_string(),
-        camera: meta["view"].as_str()?.to_string(),
-        offset: meta["offset"].as_u64()?,
+        weights_hash: meta.weights_hash.clone(),
+        camera: meta.view.clone(),
+        offset: meta.offset,
     })
 }
 
@@ -278,24 +274,26 @@ fn latent_source(meta: &Value) -> Option<LatentSource> {
 /// it derives from consecutive poses (`action.from_poses`), where the source is a LeRobot
 /// dataset (VLAFlow's loader takes those steps itself; an RLDS source's, Bridge's, it reads as
 /// its port stores them), and that have statistics; each with its normalised zero.
-fn shifted_slots(path: &Path, norm: &SlotStats) -> Result<Vec<(usize, f32)>, String> {
-    let meta = read_json(path)?;
-    if meta["source"]["format"] != "lerobot" {
+fn shifted_slots(root: &Path, norm: &SlotStats) -> Result<Vec<(usize, f32)>, String> {
+    let meta = Provenance::read(root).map_err(|e| e.to_string())?;
+    let path = root.join(PROVENANCE_PATH);
+    if meta.source["format"] != "lerobot" {
         return Ok(Vec::new());
     }
-    let slots = meta["action"]["from_poses"].as_array().ok_or_else(|| {
+    let slots = meta.action.and_then(|a| a.from_poses).ok_or_else(|| {
         err(
-            path,
+            &path,
             "no action.from_poses (written before oxemix recorded it; rebuild the corpus for --chunk-timing vlaflow)",
         )
     })?;
     let mut out = Vec::new();
-    for s in slots {
-        let slot = s
-            .as_u64()
-            .map(|s| s as usize)
-            .filter(|s| *s < ACTION_DIM)
-            .ok_or_else(|| err(path, format!("action.from_poses: {s} is not a slot 0..13")))?;
+    for slot in slots {
+        if slot >= ACTION_DIM {
+            return Err(err(
+                &path,
+                format!("action.from_poses: {slot} is not a slot 0..13"),
+            ));
+        }
         if norm.has(slot) && !GRIPPER_SLOTS.contains(&slot) {
             out.push((slot, norm.normalize(slot, 0.0) as f32));
         }
@@ -403,24 +401,9 @@ impl Corpus {
                     missing.push(name.clone());
                     continue;
                 }
-                let meta = corpus::latents::read_meta(&lat.join("meta.json"))
-                    .map_err(|e| e.to_string())?;
-                let tokens = meta["tokens_per_frame"].as_u64().unwrap_or(0) as usize;
-                let width = meta["hidden"].as_u64().unwrap_or(0) as usize;
-                if tokens == 0 || width == 0 {
-                    return Err(err(&lat.join("meta.json"), "no tokens_per_frame/hidden"));
-                }
-                let pooled = match meta["pool"].as_str().unwrap_or("none") {
-                    "none" => 1,
-                    "avg4" => 4,
-                    "avg16" => 16,
-                    other => {
-                        return Err(err(
-                            &lat.join("meta.json"),
-                            format!("unknown pool '{other}'"),
-                        ))
-                    }
-                };
+                let meta = LatentsMeta::read(&lat.join("meta.json")).map_err(|e| e.to_string())?;
+                let (tokens, width) = (meta.tokens_per_frame as usize, meta.hidden as usize);
+                let pooled = meta.pool.k();
                 match &latent {
                     Some((t, w, p, first)) if (*t, *w, *p) != (tokens, width, pooled) => {
                         return Err(err(
@@ -523,7 +506,7 @@ impl Corpus {
         };
         let shifted = match o.chunk_timing {
             ChunkTiming::Stored => Vec::new(),
-            ChunkTiming::Vlaflow => shifted_slots(&root.join("meta/oxemix.json"), norm)?,
+            ChunkTiming::Vlaflow => shifted_slots(root, norm)?,
         };
         let held = held_out_episodes(o.seed, name, ds.num_episodes(), o.holdout);
         let mut episodes = Vec::new();

@@ -21,45 +21,17 @@ use std::time::Instant;
 use arrow_array::{ArrayRef, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use candle_core::{DType, Device, Tensor};
+use corpus::latents::LatentsMeta;
 use latents::preprocess::{preprocess, Pipeline};
 use latents::{avg_pool_tokens, Config, Encoder};
 use lerobot::LeRobotDataset;
 use serde::Serialize;
-use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
 use crate::corpus::{io_err, BuildError};
 use lerobot::writer::write_atomic;
 
-/// How tokens are pooled before they are stored.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Pool {
-    None,
-    Avg4,
-    Avg16,
-}
-
-impl Pool {
-    /// The names [`Pool::parse`] takes.
-    pub const NAMES: &'static [&'static str] = &["none", "avg4", "avg16"];
-
-    pub fn parse(s: &str) -> Result<Pool, String> {
-        match s {
-            "none" => Ok(Pool::None),
-            "avg4" => Ok(Pool::Avg4),
-            "avg16" => Ok(Pool::Avg16),
-            _ => Err(format!("'{s}': use none, avg4 or avg16")),
-        }
-    }
-    fn k(self) -> usize {
-        match self {
-            Pool::None => 1,
-            Pool::Avg4 => 4,
-            Pool::Avg16 => 16,
-        }
-    }
-}
+pub use corpus::latents::Pool;
 
 #[derive(Debug, Clone)]
 pub struct LatentsOptions {
@@ -119,25 +91,37 @@ pub fn parse_dtype(s: &str) -> Result<DType, String> {
     }
 }
 
-fn settings(o: &LatentsOptions, weights_hash: &str) -> Value {
-    json!({
-        "format": corpus::latents::LATENTS_FORMAT,
-        "model": "V-JEPA 2 encoder",
-        "config": o.config,
+fn settings(o: &LatentsOptions, weights_hash: &str) -> LatentsMeta {
+    LatentsMeta {
+        format: corpus::latents::LATENTS_FORMAT.into(),
+        model: "V-JEPA 2 encoder".into(),
+        config: serde_json::to_value(&o.config).unwrap_or_default(),
         // The file's name and its hash, not the user's directory layout.
-        "weights": o.weights.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        "weights_hash": weights_hash,
-        "view": format!("observation.images.{}", o.view),
-        "offset": o.offset,
-        "stride": o.stride,
-        "pool": o.pool,
-        "dtype": dtype_name(o.dtype),
-        "preprocess": match o.pipeline { Pipeline::Robot => "robot", Pipeline::Eval => "eval", Pipeline::Hf => "hf" },
-        "crop": o.config.crop_size,
-        "tokens_per_frame": (o.config.crop_size / o.config.patch_size).pow(2) / o.pool.k(),
-        "hidden": o.config.hidden_size,
-        "index": corpus::latents::INDEX_COLUMNS,
-    })
+        weights: o
+            .weights
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        weights_hash: weights_hash.into(),
+        view: format!("observation.images.{}", o.view),
+        offset: o.offset as u64,
+        stride: o.stride as u64,
+        pool: o.pool,
+        dtype: dtype_name(o.dtype).into(),
+        preprocess: match o.pipeline {
+            Pipeline::Robot => "robot",
+            Pipeline::Eval => "eval",
+            Pipeline::Hf => "hf",
+        }
+        .into(),
+        crop: o.config.crop_size as u64,
+        tokens_per_frame: ((o.config.crop_size / o.config.patch_size).pow(2) / o.pool.k()) as u64,
+        hidden: o.config.hidden_size as u64,
+        index: corpus::latents::INDEX_COLUMNS
+            .iter()
+            .map(|c| c.to_string())
+            .collect(),
+    }
 }
 
 /// Encodes queued frames and appends their rows to the open shard.
@@ -239,8 +223,8 @@ fn dataset_latents(
 ) -> Result<DatasetLatents, BuildError> {
     let done = root.join("latents");
     let want = settings(o, weights_hash);
-    if let Ok(text) = std::fs::read_to_string(done.join("meta.json")) {
-        if serde_json::from_str::<Value>(&text).ok().as_ref() == Some(&want) {
+    if let Ok(was) = LatentsMeta::read(&done.join("meta.json")) {
+        if was == want {
             let frames = lerobot::read_info(root)?.total_frames;
             return Ok(DatasetLatents {
                 name: name.into(),
@@ -383,12 +367,7 @@ fn dataset_latents(
         parquet::arrow::ArrowWriter::try_new(f, schema, None).map_err(|e| io_err(&ipath, e))?;
     pw.write(&batch).map_err(|e| io_err(&ipath, e))?;
     pw.close().map_err(|e| io_err(&ipath, e))?;
-    write_atomic(
-        &partial.join("meta.json"),
-        serde_json::to_string_pretty(&want)
-            .map_err(|e| io_err(&partial, e))?
-            .as_bytes(),
-    )?;
+    write_atomic(&partial.join("meta.json"), want.to_json().as_bytes())?;
     lerobot::files::sync_tree(&partial)?;
     lerobot::files::remove_dir_within(corpus, &done)?;
     lerobot::files::rename_durably(&partial, &done)?;

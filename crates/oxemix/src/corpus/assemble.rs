@@ -24,6 +24,8 @@ use super::{
 use crate::manifest::mapping::ACTION_NAMES;
 use crate::manifest::mixture::MixtureDataset;
 use crate::manifest::SourceManifest;
+use corpus::provenance::{ActionLayout, Provenance};
+use corpus::space::MASK_KEY;
 
 /// A finished part, read back.
 enum Part {
@@ -156,24 +158,34 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
 }
 
 /// The provenance a mapped dataset carries in `meta/oxemix.json` (the same on every shard).
-fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -> Value {
-    let source = source.data.provenance(entry, m);
+fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -> Provenance {
     let manifest_sha = std::fs::read(&entry.manifest_path)
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
         .unwrap_or_default();
-    json!({
-        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        "source": source,
-        "manifest": entry.manifest_path.display().to_string(),
-        "manifest_hash": manifest_sha,
-        "dataset": m.name,
-        "reproduces": m.reproduces,
-        "physical_units": m.physical_units,
-        "cameras": m.cameras.iter().map(|(r, k)| (format!("observation.images.{r}"), k.key.clone())).collect::<BTreeMap<_, _>>(),
-        "state": m.state.iter().map(|k| k.key.clone()).collect::<Vec<_>>(),
-        "action": {"names": ACTION_NAMES, "mask": "mask.action", "gripper_slots": GRIPPER_SLOTS,
-            "from_poses": m.slots_from_poses()},
-    })
+    Provenance {
+        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        source: source.data.provenance(entry, m),
+        manifest: entry.manifest_path.display().to_string(),
+        manifest_hash: Some(manifest_sha),
+        dataset: m.name.clone(),
+        reproduces: m.reproduces.clone(),
+        physical_units: m.physical_units,
+        cameras: m
+            .cameras
+            .iter()
+            .map(|(r, k)| (format!("observation.images.{r}"), k.key.clone()))
+            .collect(),
+        state: Some(m.state.iter().map(|k| k.key.clone()).collect()),
+        action: Some(ActionLayout {
+            names: ACTION_NAMES.iter().map(|n| n.to_string()).collect(),
+            mask: MASK_KEY.into(),
+            gripper_slots: GRIPPER_SLOTS.to_vec(),
+            from_poses: Some(m.slots_from_poses()),
+        }),
+        skipped: None,
+        video: None,
+        other: Default::default(),
+    }
 }
 
 fn assemble(
@@ -265,8 +277,8 @@ fn assemble(
     write_quarantine_file(&root, &quarantine)?;
     write_filtered_file(&root, &filtered_list)?;
     let mut prov = provenance(entry, m, source);
-    prov["video"] = json!(video);
-    writer.set_provenance(prov);
+    prov.video = Some(video);
+    writer.set_provenance(prov.to_value());
     // Copied cameras keep the source's declared encoder settings.
     if video.copied > 0 {
         for (role, k) in &m.cameras {

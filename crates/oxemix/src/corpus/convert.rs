@@ -320,17 +320,27 @@ pub fn convert_rlds(
         }
         .into());
     };
-    let provenance = serde_json::json!({
-        "tool": format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        "source": {"format": "rlds", "path": src.display().to_string(), "name": ds.info.name, "version": ds.info.version},
-        "manifest": manifest.display().to_string(),
-        "dataset": m.name,
-        "reproduces": m.reproduces,
-        "physical_units": m.physical_units,
-        "cameras": m.cameras.iter().map(|(r, k)| (format!("observation.images.{r}"), k.key.clone())).collect::<std::collections::BTreeMap<_, _>>(),
-        "skipped": skipped,
-    });
-    writer.set_provenance(provenance);
+    let provenance = corpus::provenance::Provenance {
+        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        source: serde_json::json!({"format": "rlds", "path": src.display().to_string(),
+            "name": ds.info.name, "version": ds.info.version}),
+        manifest: manifest.display().to_string(),
+        manifest_hash: None,
+        dataset: m.name.clone(),
+        reproduces: m.reproduces.clone(),
+        physical_units: m.physical_units,
+        cameras: m
+            .cameras
+            .iter()
+            .map(|(r, k)| (format!("observation.images.{r}"), k.key.clone()))
+            .collect(),
+        state: None,
+        action: None,
+        skipped: Some(serde_json::json!(skipped)),
+        video: None,
+        other: Default::default(),
+    };
+    writer.set_provenance(provenance.to_value());
     writer.finish()?;
     let seconds = start.elapsed().as_secs_f64();
     Ok(RldsConvertSummary {

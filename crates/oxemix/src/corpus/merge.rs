@@ -10,6 +10,7 @@ use std::time::Instant;
 use arrow_array::cast::AsArray;
 use arrow_array::{Array, ArrayRef};
 use arrow_schema::DataType;
+use corpus::provenance::{Provenance, PROVENANCE_PATH};
 use lerobot::format::is_default_feature;
 use lerobot::{nested_parquet_files, read_parquet, LeRobotDataset};
 use serde::Serialize;
@@ -253,7 +254,7 @@ fn merge_dataset(
     let mut filtered_list: Vec<Value> = Vec::new();
     let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
     let mut video = VideoCounts::default();
-    let mut provenance: Option<Value> = None;
+    let mut provenance: Option<Provenance> = None;
     // The first shard's writer settings and where they were read: the others share its file
     // settings. Camera settings are compared between shards of the same kind: those that copied
     // some source video declare the source's encoding (as a one-machine build that copies any
@@ -327,11 +328,8 @@ fn merge_dataset(
             }
             cameras_copied = copied;
         }
-        if provenance.is_none() {
-            let prov = src.join("meta/oxemix.json");
-            if let Ok(text) = std::fs::read_to_string(&prov) {
-                provenance = Some(serde_json::from_str(&text).map_err(|e| io_err(&prov, e))?);
-            }
+        if provenance.is_none() && src.join(PROVENANCE_PATH).is_file() {
+            provenance = Some(Provenance::read(&src)?);
         }
         let w = writer.as_mut().expect("created above");
         if w.spec() != &spec {
@@ -441,8 +439,8 @@ fn merge_dataset(
     write_filtered_file(&root, &filtered_list)?;
     // The first shard's provenance, with the whole dataset's video counts.
     if let Some(mut p) = provenance {
-        p["video"] = serde_json::json!(video);
-        w.set_provenance(p);
+        p.video = Some(video);
+        w.set_provenance(p.to_value());
     }
     w.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = w.finish()?;

@@ -283,11 +283,9 @@ pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
         Ok(t) => filtered_counts(&t),
         Err(_) => BTreeMap::new(),
     };
-    let prov = root.join("meta/oxemix.json");
-    let video = std::fs::read_to_string(&prov)
+    let video = corpus::provenance::Provenance::read(root)
         .ok()
-        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-        .and_then(|v| serde_json::from_value(v["video"].clone()).ok())
+        .and_then(|p| p.video)
         .unwrap_or_default();
     Ok(Assembled {
         episodes: info.total_episodes,
