@@ -49,6 +49,10 @@ pub struct Provenance {
     /// How many episodes kept their source's video and how many were encoded (a build).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub video: Option<VideoCounts>,
+    /// How `oxemix verbalize` described its actions (its options and the statistics it
+    /// normalised with); absent before it ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub verbalize: Option<Value>,
     /// Anything else, kept as read.
     #[serde(flatten)]
     pub other: serde_json::Map<String, Value>,
@@ -96,7 +100,8 @@ mod tests {
             "physical_units": true, "cameras": {"observation.images.primary": "image_0"},
             "state": ["state"], "action": {"names": ["x"], "mask": "mask.action",
             "gripper_slots": [6, 13], "from_poses": [0, 1, 2]},
-            "video": {"copied": 0, "encoded": 3}, "later": 1}"#;
+            "video": {"copied": 0, "encoded": 3}, "verbalize": {"options": {"stats": "dataset"}},
+            "later": 1}"#;
         std::fs::create_dir_all(dir.path().join("meta")).unwrap_or_else(|e| panic!("{e}"));
         std::fs::write(dir.path().join(PROVENANCE_PATH), text).unwrap_or_else(|e| panic!("{e}"));
         let p = Provenance::read(dir.path()).unwrap_or_else(|e| panic!("{e}"));

@@ -31,6 +31,7 @@ use crate::annotate::verbalize::{
     int_form, text_form, Chunk, Norm, Options, CHUNK, INT_KEY, TEXT_KEY,
 };
 use crate::corpus::{io_err, listed_datasets, BuildError, CorpusManifest, CORPUS_MANIFEST};
+use corpus::provenance::{Provenance, PROVENANCE_PATH};
 use lerobot::writer::{huggingface_features, write_atomic, LeRobotWriter};
 
 const WORK_DIR: &str = ".oxemix-verbalize";
@@ -284,13 +285,13 @@ fn verbalize_dataset(
     bar: &crate::corpus::progress::Stage,
 ) -> Result<DatasetVerbalized, BuildError> {
     finish_swap(corpus, root, work)?;
-    let prov_path = root.join("meta/oxemix.json");
-    let mut prov = read_json(&prov_path)?;
-    let text = prov["physical_units"].as_bool().unwrap_or(false);
+    let prov_path = root.join(PROVENANCE_PATH);
+    let mut prov = Provenance::read(root)?;
+    let text = prov.physical_units;
     let rec = record(opts, norms, text);
     let info_path = root.join("meta/info.json");
     let mut info = read_json(&info_path)?;
-    if prov.get("verbalize") == Some(&rec) {
+    if prov.verbalize.as_ref() == Some(&rec) {
         return Ok(DatasetVerbalized {
             name: name.to_string(),
             frames: info["total_frames"].as_u64().unwrap_or(0),
@@ -312,9 +313,9 @@ fn verbalize_dataset(
     for key in [TEXT_KEY, INT_KEY] {
         info["features"][key] = json!({"dtype": "string", "shape": [1], "names": null});
     }
-    prov["verbalize"] = rec;
+    prov.verbalize = Some(rec);
     write_atomic(
-        &new.join("meta/oxemix.json"),
+        &new.join(PROVENANCE_PATH),
         serde_json::to_string_pretty(&prov)
             .map_err(|e| io_err(&prov_path, e))?
             .as_bytes(),

@@ -274,13 +274,14 @@ fn check_verbalized_with(
     let want = serde_json::to_value(mode)?;
     let want = want.as_str().unwrap_or_default();
     for (name, _, _) in corpus.split_summary() {
-        let path = dir.join(&name).join("meta/oxemix.json");
-        let Ok(text) = std::fs::read_to_string(&path) else {
+        let root = dir.join(&name);
+        let path = root.join(corpus::provenance::PROVENANCE_PATH);
+        if !path.is_file() {
             continue;
-        };
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        if let Some(got) = v["verbalize"]["options"]["stats"].as_str() {
+        }
+        let v = corpus::provenance::Provenance::read(&root)?;
+        let record = v.verbalize.unwrap_or_default();
+        if let Some(got) = record["options"]["stats"].as_str() {
             if got != want {
                 anyhow::bail!(
                     "{}: {name}'s integer descriptions were normalised with --stats {got}, and this run normalises its actions with --normalization {want}: re-run `oxemix verbalize --corpus {} --stats {want}`, or train with --normalization {got}",

@@ -184,6 +184,7 @@ fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -
         }),
         skipped: None,
         video: None,
+        verbalize: None,
         other: Default::default(),
     }
 }

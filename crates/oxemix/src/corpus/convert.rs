@@ -338,6 +338,7 @@ pub fn convert_rlds(
         action: None,
         skipped: Some(serde_json::json!(skipped)),
         video: None,
+        verbalize: None,
         other: Default::default(),
     };
     writer.set_provenance(provenance.to_value());
