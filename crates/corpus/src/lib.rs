@@ -6,6 +6,8 @@
 //! - [`manifest`]: `oxemix.json`, the corpus manifest: [`CorpusManifest`] with its reader (the
 //!   format stamp checked, every dataset's name and directory validated) and its writer.
 //! - [`norm`]: how actions are normalised (per dataset, per embodiment, corpus-wide).
+//! - [`lists`]: each dataset's quarantine and filtered lists, typed, with the runs of
+//!   unreadable episodes joined across shard boundaries.
 //! - [`provenance`]: a dataset's `meta/oxemix.json`, where its data came from and how it was
 //!   mapped.
 //! - [`latents`]: a dataset's `latents/` store: its typed `meta.json` (stamped), the pooling
@@ -18,6 +20,8 @@
 
 #[cfg(feature = "files")]
 pub mod latents;
+#[cfg(feature = "files")]
+pub mod lists;
 #[cfg(feature = "files")]
 pub mod manifest;
 #[cfg(feature = "files")]

@@ -11,7 +11,7 @@ use lerobot::stats::{ChannelCounts, NumericAccumulator};
 use lerobot::writer::{CameraStats, EncodedCamera, LeRobotWriter, WriterOptions};
 use lerobot::{Column, Dtype, Episode, Values};
 use rayon::prelude::*;
-use serde_json::{json, Value};
+use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use super::prepare::{finished_ranges, part_dir, range_dir};
@@ -24,6 +24,7 @@ use super::{
 use crate::manifest::mapping::ACTION_NAMES;
 use crate::manifest::mixture::MixtureDataset;
 use crate::manifest::SourceManifest;
+use corpus::lists::ListedEpisode;
 use corpus::provenance::{ActionLayout, Provenance};
 use corpus::space::MASK_KEY;
 
@@ -35,9 +36,9 @@ enum Part {
         /// Every camera's packets are copied from the source, none encoded.
         copied: bool,
     },
-    Quarantined(Value),
-    /// Left out by a filter: (its line for the filtered list, the reason).
-    Filtered(Value, String),
+    Quarantined(ListedEpisode),
+    /// Left out by a filter: its line for the filtered list.
+    Filtered(ListedEpisode),
 }
 
 fn read_part(dir: &Path) -> Result<Part, BuildError> {
@@ -45,20 +46,21 @@ fn read_part(dir: &Path) -> Result<Part, BuildError> {
     let text = std::fs::read_to_string(&pj).map_err(|e| io_err(&pj, e))?;
     let v: Value = serde_json::from_str(&text).map_err(|e| io_err(&pj, e))?;
     let bad = |what: &str| io_err(&pj, format!("{what} is malformed"));
-    if v["status"] == "filtered" {
-        let reason = v["reason"]
-            .as_str()
-            .ok_or_else(|| bad("reason"))?
-            .to_string();
-        let line = json!({"episode": v["episode"], "origin": v["origin"], "reason": reason});
-        return Ok(Part::Filtered(line, reason));
-    }
-    if v["status"] == "quarantined" {
-        let mut q = json!({"episode": v["episode"], "origin": v["origin"], "reason": v["reason"]});
-        if let Some(t) = v.get("through") {
-            q["through"] = t.clone();
-        }
-        return Ok(Part::Quarantined(q));
+    if v["status"] == "filtered" || v["status"] == "quarantined" {
+        let listed = ListedEpisode {
+            episode: v["episode"].as_u64().ok_or_else(|| bad("episode"))?,
+            origin: v["origin"].as_str().unwrap_or_default().to_string(),
+            reason: v["reason"]
+                .as_str()
+                .ok_or_else(|| bad("reason"))?
+                .to_string(),
+            through: v["through"].as_u64(),
+        };
+        return Ok(if v["status"] == "filtered" {
+            Part::Filtered(listed)
+        } else {
+            Part::Quarantined(listed)
+        });
     }
     let data = dir.join("data.bin");
     let bin = std::fs::read(&data).map_err(|e| io_err(&data, e))?;
@@ -223,8 +225,8 @@ fn assemble(
                 quarantined += next - this;
                 quarantine.push(q);
             }
-            Part::Filtered(line, reason) => {
-                *filtered.entry(reason).or_default() += 1;
+            Part::Filtered(line) => {
+                *filtered.entry(line.reason.clone()).or_default() += 1;
                 filtered_list.push(line);
             }
             Part::Ok {
@@ -237,8 +239,14 @@ fn assemble(
                 if let Some(w) = &writer {
                     if let Err(err) = w.conform(&episode, &cameras) {
                         quarantined += 1;
-                        quarantine.push(json!({"episode": this, "status": "quarantined",
-                            "origin": episode.origin, "reason": format!("{err} (the dataset's features are those of its first episode)")}));
+                        quarantine.push(ListedEpisode {
+                            episode: this,
+                            origin: episode.origin.clone(),
+                            reason: format!(
+                                "{err} (the dataset's features are those of its first episode)"
+                            ),
+                            through: None,
+                        });
                         continue;
                     }
                 }

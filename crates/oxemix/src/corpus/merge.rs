@@ -19,8 +19,7 @@ use serde_json::{json, Value};
 use crate::corpus::{
     add_valid_actions, corpus_manifest, dataset_summaries, io_err, write_filtered_file,
     write_quarantine_file, Assembled, BuildError, CorpusHead, CorpusManifest, DatasetRow,
-    DatasetSummary, GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, FILTERED_PATH,
-    QUARANTINE_PATH, VALID_ACTION,
+    DatasetSummary, GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, VALID_ACTION,
 };
 use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator, QUANTILES};
 use lerobot::writer::{
@@ -249,9 +248,9 @@ fn merge_dataset(
 ) -> Result<Assembled, BuildError> {
     let root = out.join(name);
     let mut writer: Option<LeRobotWriter> = None;
-    let mut quarantine: Vec<Value> = Vec::new();
+    let mut quarantine: Vec<corpus::lists::ListedEpisode> = Vec::new();
     let mut quarantined = 0u64;
-    let mut filtered_list: Vec<Value> = Vec::new();
+    let mut filtered_list: Vec<corpus::lists::ListedEpisode> = Vec::new();
     let mut filtered: BTreeMap<String, u64> = BTreeMap::new();
     let mut video = VideoCounts::default();
     let mut provenance: Option<Provenance> = None;
@@ -412,18 +411,8 @@ fn merge_dataset(
             add_valid_actions(&mut valid, &ep);
             w.append_episode(&ep, &encoded)?;
         }
-        let qpath = src.join(QUARANTINE_PATH);
-        if let Ok(text) = std::fs::read_to_string(&qpath) {
-            for line in text.lines().filter(|l| !l.trim().is_empty()) {
-                quarantine.push(serde_json::from_str(line).map_err(|e| io_err(&qpath, e))?);
-            }
-        }
-        let fpath = src.join(FILTERED_PATH);
-        if let Ok(text) = std::fs::read_to_string(&fpath) {
-            for line in text.lines().filter(|l| !l.trim().is_empty()) {
-                filtered_list.push(serde_json::from_str(line).map_err(|e| io_err(&fpath, e))?);
-            }
-        }
+        quarantine.extend(corpus::lists::read_quarantine(&src)?);
+        filtered_list.extend(corpus::lists::read_filtered(&src)?);
     }
     let Some(mut w) = writer else {
         return Ok(Assembled {

@@ -21,10 +21,11 @@ use lerobot::stats::{DatasetAccumulators, Moments, NumericAccumulator};
 use lerobot::writer::{write_atomic, DatasetSpec, EncodedCamera, WriteError};
 use lerobot::Episode;
 use serde::Serialize;
-use serde_json::{json, Value};
+use serde_json::json;
 use video::FrameRate;
 
 use crate::manifest::mixture::{sampling_probabilities, MixtureDataset};
+use corpus::lists::{self, ListedEpisode};
 use corpus::manifest::{ActionStats, CorpusStats, DatasetEntry, Sampling, Totals};
 use corpus::space::ACTION_NAMES;
 pub use corpus::{CorpusManifest, ListedDataset};
@@ -273,16 +274,8 @@ pub(crate) struct Assembled {
 pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
     let info = lerobot::read_info(root)?;
     let acc = DatasetAccumulators::load(root).map_err(|e| io_err(root, e))?;
-    let qpath = root.join(QUARANTINE_PATH);
-    let quarantined = match std::fs::read_to_string(&qpath) {
-        Ok(t) => quarantined_episodes(&t),
-        Err(_) => 0,
-    };
-    let fpath = root.join(FILTERED_PATH);
-    let filtered = match std::fs::read_to_string(&fpath) {
-        Ok(t) => filtered_counts(&t),
-        Err(_) => BTreeMap::new(),
-    };
+    let quarantined = lists::quarantined_episodes(&lists::read_quarantine(root)?);
+    let filtered = lists::filtered_counts(&lists::read_filtered(root)?);
     let video = corpus::provenance::Provenance::read(root)
         .ok()
         .and_then(|p| p.video)
@@ -297,79 +290,24 @@ pub(crate) fn read_assembled(root: &Path) -> Result<Assembled, BuildError> {
     })
 }
 
-/// How many episodes a filtered list holds, per reason.
-pub(crate) fn filtered_counts(text: &str) -> BTreeMap<String, u64> {
-    let mut out = BTreeMap::new();
-    for l in text.lines().filter(|l| !l.trim().is_empty()) {
-        let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
-        let reason = v["reason"].as_str().unwrap_or("unknown").to_string();
-        *out.entry(reason).or_default() += 1;
-    }
-    out
-}
-
 /// Writes a dataset's filtered list (nothing when no episode was filtered).
-pub(crate) fn write_filtered_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
-    if lines.is_empty() {
-        return Ok(());
+pub(crate) fn write_filtered_file(root: &Path, lines: &[ListedEpisode]) -> Result<(), BuildError> {
+    if !lines.is_empty() {
+        write_atomic(&root.join(FILTERED_PATH), lists::to_text(lines).as_bytes())?;
     }
-    let mut text = String::new();
-    for l in lines {
-        text.push_str(&l.to_string());
-        text.push('\n');
-    }
-    write_atomic(&root.join(FILTERED_PATH), text.as_bytes())?;
     Ok(())
 }
 
-/// How many episodes a quarantine list covers: one per line, or `through - episode` for a line
-/// that stands for a run of unreadable episodes.
-pub(crate) fn quarantined_episodes(text: &str) -> u64 {
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            let v: Value = serde_json::from_str(l).unwrap_or(Value::Null);
-            match (v["episode"].as_u64(), v["through"].as_u64()) {
-                (Some(a), Some(b)) if b > a => b - a,
-                _ => 1,
-            }
-        })
-        .sum()
-}
-
-/// Joins two adjacent lines that stand for one run of unreadable episodes of one file (a run a
-/// shard boundary cut in two), so merged shards list what one build lists.
-pub(crate) fn coalesce_runs(lines: Vec<Value>) -> Vec<Value> {
-    let mut out: Vec<Value> = Vec::with_capacity(lines.len());
-    let end = |v: &Value| {
-        v["through"]
-            .as_u64()
-            .or(v["episode"].as_u64().map(|e| e + 1))
-    };
-    for l in lines {
-        if let Some(prev) = out.last_mut() {
-            let run = |v: &Value| v.get("through").is_some();
-            let same = prev["origin"] == l["origin"] && run(prev) && run(&l);
-            if same && prev["reason"] == l["reason"] && end(prev) == l["episode"].as_u64() {
-                prev["through"] = l["through"].clone();
-                continue;
-            }
-        }
-        out.push(l);
+/// Writes a dataset's quarantine list (nothing when no episode was quarantined), its runs of
+/// unreadable episodes joined where a shard boundary cut them.
+pub(crate) fn write_quarantine_file(
+    root: &Path,
+    lines: &[ListedEpisode],
+) -> Result<(), BuildError> {
+    if !lines.is_empty() {
+        let text = lists::to_text(&lists::coalesce_runs(lines.to_vec()));
+        write_atomic(&root.join(QUARANTINE_PATH), text.as_bytes())?;
     }
-    out
-}
-
-pub(crate) fn write_quarantine_file(root: &Path, lines: &[Value]) -> Result<(), BuildError> {
-    if lines.is_empty() {
-        return Ok(());
-    }
-    let mut text = String::new();
-    for l in &coalesce_runs(lines.to_vec()) {
-        text.push_str(&l.to_string());
-        text.push('\n');
-    }
-    write_atomic(&root.join(QUARANTINE_PATH), text.as_bytes())?;
     Ok(())
 }
 

@@ -8,9 +8,10 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use serde::Serialize;
-use serde_json::Value;
 
-use crate::corpus::{io_err, BuildError, CorpusManifest, CORPUS_MANIFEST, QUARANTINE_PATH};
+use corpus::lists::Shown;
+
+use crate::corpus::{io_err, BuildError, CorpusManifest, CORPUS_MANIFEST};
 use corpus::DatasetEntry;
 
 pub mod charts;
@@ -36,7 +37,7 @@ pub struct Report {
     /// Per group: (episodes, hours), in order of first appearance.
     pub groups: Vec<(String, u64, f64)>,
     /// Per dataset with quarantined episodes: up to five (episode, origin, reason) examples.
-    pub quarantine: BTreeMap<String, Vec<Value>>,
+    pub quarantine: BTreeMap<String, Vec<Shown>>,
 }
 
 /// The largest count (episodes, frames, quarantined) and the most hours a dataset of
@@ -102,17 +103,9 @@ pub fn report(corpus: &Path) -> Result<Report, BuildError> {
             None => groups.push((group, row.episodes, row.hours)),
         }
         if let Some(dir) = &listed.root {
-            let q = dir.join(QUARANTINE_PATH);
-            if let Ok(text) = std::fs::read_to_string(&q) {
-                let examples: Vec<Value> = text
-                    .lines()
-                    .filter(|l| !l.trim().is_empty())
-                    .take(5)
-                    .map(|l| serde_json::from_str(l).map_err(|e| io_err(&q, e)))
-                    .collect::<Result<_, _>>()?;
-                if !examples.is_empty() {
-                    quarantine.insert(name, examples);
-                }
+            let examples = corpus::lists::show_quarantine(dir, 5)?;
+            if !examples.is_empty() {
+                quarantine.insert(name, examples);
             }
         }
         datasets.push(row);
@@ -132,17 +125,20 @@ impl Report {
         let mut lines = Vec::new();
         for (name, examples) in &self.quarantine {
             for e in examples {
-                let which = match (e["episode"].as_u64(), e["through"].as_u64()) {
-                    (Some(a), Some(b)) if b > a.saturating_add(1) => {
-                        format!("episodes {a} to {}", b - 1)
+                let e = match e {
+                    Shown::Listed(e) => e,
+                    Shown::AsWritten(text) => {
+                        lines.push(format!("{name}: {text}"));
+                        continue;
                     }
-                    _ => format!("episode {}", e["episode"]),
                 };
-                lines.push(format!(
-                    "{name} {which}: {}: {}",
-                    e["origin"].as_str().unwrap_or_default(),
-                    e["reason"].as_str().unwrap_or_default()
-                ));
+                let which = match e.through {
+                    Some(b) if b > e.episode.saturating_add(1) => {
+                        format!("episodes {} to {}", e.episode, b - 1)
+                    }
+                    _ => format!("episode {}", e.episode),
+                };
+                lines.push(format!("{name} {which}: {}: {}", e.origin, e.reason));
             }
         }
         lines
