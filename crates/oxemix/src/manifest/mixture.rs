@@ -100,8 +100,8 @@ struct DatasetEntry {
     #[serde(default)]
     split: Option<String>,
     /// The group `oxemix report` counts it under and mixtures select by: DROID, OXE, OXE-AugE,
-    /// RoboCOIN or any name; by default DROID for a DROID manifest (`droid.toml`, `droid_*.toml`)
-    /// and OXE otherwise.
+    /// RoboCOIN or any name; by default the source manifest's own (`[dataset] group`, so DROID's
+    /// manifests say DROID), else OXE.
     #[serde(default)]
     group: Option<String>,
     /// The embodiment tag, which datasets share normalisation statistics by (VLAFlow's
@@ -511,6 +511,10 @@ impl MixtureFile {
                     format!("entry '{id}' appears twice; give one an `id` (or `name`) of its own"),
                 ));
             }
+            let group = e.group.clone().or_else(|| {
+                let base = path.parent().unwrap_or(Path::new("."));
+                manifest_group(base, e.manifest.get_ref(), robots.as_deref().unwrap_or(&[]))
+            });
             entries.push(Entry {
                 id,
                 line: line_of(text, at),
@@ -524,7 +528,7 @@ impl MixtureFile {
                     .map_or(1.0, |w| w.0),
                 name: e.name.as_ref().map(|n| n.get_ref().clone()),
                 split: e.split.clone().unwrap_or_else(|| "train".into()),
-                group: e.group.clone(),
+                group,
                 embodiment: e.embodiment.clone(),
                 stats: match &e.stats {
                     None => None,
@@ -783,18 +787,31 @@ impl MixtureFile {
     }
 }
 
+/// The group of entries that name none and whose manifest names none.
+const DEFAULT_GROUP: &str = "OXE";
+
 fn entry_group(e: &Entry) -> String {
-    e.group.clone().unwrap_or_else(|| {
-        let stem = Path::new(&e.manifest)
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned());
-        if stem.is_some_and(|s| s == "droid" || s.starts_with("droid_")) {
-            "DROID"
-        } else {
-            "OXE"
-        }
-        .to_string()
-    })
+    e.group.clone().unwrap_or_else(|| DEFAULT_GROUP.into())
+}
+
+/// The group the source manifest of `manifest` (relative to `base`; with `{robot}`, its first
+/// robot's) declares, if it can be read and does. A manifest that cannot be read says so when
+/// the entry's manifests are loaded, with its own error.
+fn manifest_group(base: &Path, manifest: &str, robots: &[String]) -> Option<String> {
+    #[derive(serde::Deserialize)]
+    struct File {
+        dataset: Dataset,
+    }
+    #[derive(serde::Deserialize)]
+    struct Dataset {
+        group: Option<String>,
+    }
+    let rel = match robots.first() {
+        Some(r) => manifest.replace("{robot}", r),
+        None => manifest.to_string(),
+    };
+    let text = std::fs::read_to_string(lexical(&base.join(rel))).ok()?;
+    toml::from_str::<File>(&text).ok()?.dataset.group
 }
 
 impl Selection {
@@ -1214,6 +1231,39 @@ mod tests {
             err.contains("bad.toml:8:") && err.contains("unknown statistics 'median'"),
             "{err}"
         );
+    }
+
+    /// The group is data: an entry's `group`, else its source manifest's (`[dataset] group`,
+    /// as DROID's manifests say DROID), else OXE; the manifest file's name says nothing.
+    #[test]
+    fn an_entrys_group_is_its_own_else_its_manifests() {
+        let dir = tempfile::tempdir().unwrap();
+        let manifests = Path::new(
+            &std::env::var("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../../manifests");
+        // A renamed copy of DROID's manifest is still DROID.
+        let renamed = dir.path().join("franka_lab.toml");
+        std::fs::copy(manifests.join("droid.toml"), &renamed).unwrap();
+        let text = |manifest: &Path, entry: &str| {
+            format!(
+                "[mixture]\nname = \"t\"\n\n[[dataset]]\nmanifest = \"{}\"\ndata = \"/d\"\n{entry}\n",
+                manifest.display()
+            )
+        };
+        for (manifest, entry, want) in [
+            (manifests.join("droid.toml"), "", "DROID"),
+            (renamed.clone(), "", "DROID"),
+            (manifests.join("bridge_orig.toml"), "", "OXE"),
+            (manifests.join("droid.toml"), "group = \"mine\"", "mine"),
+        ] {
+            let p = write(dir.path(), "g.toml", &text(&manifest, entry));
+            let got = Mixture::load(&p, None, None).unwrap().datasets[0]
+                .group
+                .clone();
+            assert_eq!(got, want, "{} {entry}", manifest.display());
+        }
     }
 
     #[test]

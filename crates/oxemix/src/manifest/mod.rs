@@ -81,6 +81,9 @@ pub struct DatasetSection {
     /// Frames per second: a whole number, or a decimal such as 3.75 (kept as an exact fraction).
     pub fps: Spanned<f64>,
     pub robot_type: Option<String>,
+    /// The group a mixture entry of this dataset is in unless it says otherwise (`DROID`,
+    /// `OXE`, `OXE-AugE`, `RoboCOIN`, ...); `OXE` by default.
+    pub group: Option<String>,
     /// `physical` (metres/radians per step), `joint` or `unitless`: only physical actions get
     /// the natural-language description.
     pub units: Spanned<String>,
