@@ -32,4 +32,5 @@
 pub mod annotate;
 pub mod bench;
 pub mod corpus;
-pub mod manifest;
+/// The source manifests, mixtures, filters and the mapper: the `manifest` crate.
+pub use manifest;

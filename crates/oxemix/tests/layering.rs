@@ -197,7 +197,7 @@ fn the_corpus_contract_has_one_owner() {
     );
 }
 
-/// A source kind is named in two places: its facts (`manifest/kind.rs`) and the registry line
+/// A source kind is named in two places: its facts (`crates/manifest/src/kind.rs`) and the registry line
 /// that opens it (`corpus/sources/mod.rs`); everything else works through `EpisodeSource` and
 /// `SourceKind`'s methods, so a new kind is one module and those two lines.
 #[test]
@@ -386,7 +386,6 @@ fn no_module_imports_another_in_a_circle() {
 /// The stage folders of `crates/oxemix/src` and the `crate::` modules each may use.
 fn allowed_imports() -> BTreeMap<&'static str, Vec<&'static str>> {
     BTreeMap::from([
-        ("manifest", vec!["manifest"]),
         ("corpus", vec!["manifest", "corpus"]),
         ("annotate", vec!["manifest", "corpus", "annotate"]),
     ])
@@ -441,7 +440,7 @@ fn stage_folders_import_the_manifests_and_the_corpus_model_but_no_other_stage() 
 #[test]
 fn every_stage_folder_opens_with_what_it_does() {
     let src = common::repo().join("crates/oxemix/src");
-    for stage in ["manifest", "corpus", "annotate", "cli", "bench"] {
+    for stage in ["corpus", "annotate", "cli", "bench"] {
         let text = std::fs::read_to_string(src.join(stage).join("mod.rs")).unwrap();
         assert!(
             text.starts_with("//! "),

@@ -45,8 +45,8 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use toml::Spanned;
 
-use crate::manifest::filter::{EpisodeFilters, FILTER_NAMES};
-use crate::manifest::{line_of, ManifestError, RotationDifference, SourceManifest};
+use crate::filter::{EpisodeFilters, FILTER_NAMES};
+use crate::{line_of, ManifestError, RotationDifference, SourceManifest};
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -87,10 +87,7 @@ fn names_of(f: &Feature) -> Option<Vec<String>> {
 /// feature whose `names` list has its width (RoboCOIN's `observation.state` is 16 to 118 wide
 /// depending on the robot, and not always the same for one robot's datasets, so its manifests
 /// list none).
-pub fn state_names(
-    features: &[Feature],
-    manifest: &crate::manifest::SourceManifest,
-) -> Option<Vec<String>> {
+pub fn state_names(features: &[Feature], manifest: &crate::SourceManifest) -> Option<Vec<String>> {
     let [k] = manifest.state.as_slice() else {
         return None;
     };

@@ -18,7 +18,7 @@ pub fn inspect(path: &Path) -> anyhow::Result<Value> {
         inspect_tfds(path)
     } else if path.join("meta/info.json").is_file() {
         inspect_lerobot(path)
-    } else if let Ok(recordings) = crate::manifest::mcap_source::episode_files(path) {
+    } else if let Ok(recordings) = crate::mcap_source::episode_files(path) {
         // A directory of recordings (an MCAP source): each listed like a file.
         let mut listed = Vec::new();
         for r in &recordings {

@@ -33,7 +33,7 @@ use ingest::rlds::tfds::{Leaf, TensorEncoding, TfDtype, TfdsFeature};
 use ingest::rlds::{decode_image, image_dimensions, RldsEpisode, TfData, TfTensor};
 use lerobot::ImageStream;
 
-use crate::manifest::SourceManifest;
+use crate::SourceManifest;
 
 /// Frames a topic may fall behind before the episode is refused.
 pub const GAP_FRAMES: f64 = 3.0;

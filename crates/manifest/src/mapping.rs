@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use ingest::rlds::{decode_image, RldsEpisode, TfData};
 use lerobot::{Column, Episode, ImageStream, Values};
 
-use crate::manifest::{Arm, KeyRef, Slots, SourceManifest};
+use crate::{Arm, KeyRef, Slots, SourceManifest};
 
 /// The names of the 14 action slots, as written into `info.json`.
 pub use corpus::space::ACTION_NAMES;

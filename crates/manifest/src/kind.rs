@@ -1,7 +1,7 @@
 //! The kinds of source a manifest can read, and what the manifests know of each before opening
 //! one: its name in `source = "..."`, what a directory of it holds, whether one file can be a
 //! dataset, whether its frame rate is in its own metadata, whether it marks episodes within a
-//! recording. How a kind is read is `crate::corpus`'s (one module per kind behind its
+//! recording. How a kind is read is the `oxemix` crate's `corpus::sources` (one module per kind behind its
 //! `EpisodeSource` trait).
 //!
 //! Architecture invariant: these facts are stated here once, in exhaustive matches, so a new

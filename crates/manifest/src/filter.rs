@@ -11,7 +11,7 @@ use ingest::rlds::{RldsEpisode, TfData};
 use lerobot::Episode;
 use serde::{Deserialize, Serialize};
 
-use crate::manifest::KeyRef;
+use crate::KeyRef;
 
 /// Where a dataset records an episode's success.
 #[derive(Debug, Clone, PartialEq)]
