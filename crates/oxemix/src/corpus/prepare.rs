@@ -152,6 +152,65 @@ fn write_quarantined(
     Ok(())
 }
 
+/// What became of an episode: its frames, kept (0 for one a filter left out), or why it is
+/// quarantined (its origin and the reason).
+type Outcome = Result<u64, (String, String)>;
+
+/// Episode `e` of `src` as it was read, into its part `dir`: left out by a filter (recorded as
+/// such), or checked and its cameras encoded (or their packets pointed at, where `videos` says
+/// where they are and the build does not re-encode) and its part written; or why it cannot be
+/// kept. A failure of the machine's is `Err`, with nothing of the part left.
+fn keep_episode(
+    src: &Source<'_>,
+    opts: &BuildOptions,
+    dir: &Path,
+    e: u64,
+    mapped: Result<Mapped, String>,
+    origin: String,
+    videos: Option<SourceVideos>,
+) -> Result<Outcome, BuildError> {
+    let out = &opts.out;
+    let (ep, success) = match mapped {
+        Err(reason) => return Ok(Err((origin, reason))),
+        Ok(m) => m,
+    };
+    if let Some(reason) = verdict(&src.filters, success, &ep) {
+        write_filtered(out, dir, e, &origin, reason)?;
+        return Ok(Ok(0));
+    }
+    if let Err(err) = ep.check() {
+        return Ok(Err((origin, err.reason)));
+    }
+    let fps = src.manifest.fps;
+    let encoder = &opts.writer.encoder;
+    let prepared = match videos {
+        Some(videos) if !opts.reencode => copy_or_encode_cameras(&ep, dir, fps, encoder, &videos),
+        _ => encode_cameras(&ep, dir, fps, encoder).map(|cams| {
+            cams.into_iter()
+                .map(|camera| PreparedCamera {
+                    camera,
+                    reencoded: Some("encoded".into()),
+                })
+                .collect()
+        }),
+    };
+    match prepared {
+        // A full disk or no memory is not the episode's fault: stop, keep nothing.
+        Err(error) if error.is_resource() => {
+            let _ = lerobot::files::remove_dir_within(out, dir);
+            Err(BuildError::Resource {
+                context: format!("{origin}: "),
+                error: Box::new(BuildError::Write(error)),
+            })
+        }
+        Err(err) => Ok(Err((origin, err.to_string()))),
+        Ok(cameras) => {
+            write_part(dir, e, &ep, &cameras)?;
+            Ok(Ok(ep.length as u64))
+        }
+    }
+}
+
 /// Prepares every episode of `sources` not prepared yet, in parallel; returns the frames and the
 /// episodes this run prepared.
 pub(super) fn prepare_all(
@@ -223,60 +282,13 @@ pub(super) fn prepare_all(
         };
         lerobot::files::remove_dir_within(out, &dir)?;
         lerobot::files::create_dir_durably(&dir)?;
-        type Outcome = Result<u64, (String, String)>;
-        let finish = |mapped: Result<Mapped, String>,
-                      origin: String,
-                      videos: Option<SourceVideos>|
-         -> Result<Outcome, BuildError> {
-            let (ep, success) = match mapped {
-                Err(reason) => return Ok(Err((origin, reason))),
-                Ok(m) => m,
-            };
-            if let Some(reason) = verdict(&src.filters, success, &ep) {
-                write_filtered(out, &dir, e, &origin, reason)?;
-                return Ok(Ok(0));
-            }
-            if let Err(err) = ep.check() {
-                return Ok(Err((origin, err.reason)));
-            }
-            let fps = src.manifest.fps;
-            let encoder = &opts.writer.encoder;
-            let prepared = match videos {
-                Some(videos) if !opts.reencode => {
-                    copy_or_encode_cameras(&ep, &dir, fps, encoder, &videos)
-                }
-                _ => encode_cameras(&ep, &dir, fps, encoder).map(|cams| {
-                    cams.into_iter()
-                        .map(|camera| PreparedCamera {
-                            camera,
-                            reencoded: Some("encoded".into()),
-                        })
-                        .collect()
-                }),
-            };
-            match prepared {
-                // A full disk or no memory is not the episode's fault: stop, keep nothing.
-                Err(error) if error.is_resource() => {
-                    let _ = lerobot::files::remove_dir_within(out, &dir);
-                    Err(BuildError::Resource {
-                        context: format!("{origin}: "),
-                        error: Box::new(BuildError::Write(error)),
-                    })
-                }
-                Err(err) => Ok(Err((origin, err.to_string()))),
-                Ok(cameras) => {
-                    write_part(&dir, e, &ep, &cameras)?;
-                    Ok(Ok(ep.length as u64))
-                }
-            }
-        };
         let outcome: Outcome = match item {
             Work::Unreadable { origin, reason, .. } => Err((origin, reason)),
             // Returned above, before its part was begun.
             Work::MachineFailed { error, .. } => return Err(error),
             Work::Read { record, .. } => {
                 let read = src.data.read(src, s, e, record)?;
-                finish(read.mapped, read.origin, read.videos)?
+                keep_episode(src, opts, &dir, e, read.mapped, read.origin, read.videos)?
             }
         };
         let frames = match outcome {
