@@ -7,10 +7,12 @@
 //! - [`mixture`]: mixture manifests (which datasets, where, with which weights);
 //! - [`mapping`]: the one generic mapper, a manifest applied to a source's episode;
 //! - [`lerobot_source`], [`mcap_source`]: the adapters that give LeRobot and MCAP sources the
-//!   mapper's form (RLDS needs none); [`inspect`]: what a source holds, for a manifest's author.
+//!   mapper's form (RLDS needs none); [`inspect`]: what a source holds, for a manifest's author;
+//! - [`filter`]: the episode filters; [`SourceKind`]: the kinds of source and what a manifest
+//!   knows of each.
 //!
-//! Reads source files only, through `ingest` and `lerobot`; writes nothing; imports no other
-//! stage of this crate.
+//! Reads source files only, through `ingest` and `lerobot`; writes nothing. The `oxemix`
+//! crate's stages use it (re-exported as `oxemix::manifest`); it uses none of them.
 
 pub mod filter;
 pub mod inspect;
