@@ -8,6 +8,7 @@
 //! - [`mapping`]: the one generic mapper, a manifest applied to a source's episode;
 //! - [`lerobot_source`], [`mcap_source`]: the adapters that give LeRobot and MCAP sources the
 //!   mapper's form (RLDS needs none); [`inspect`]: what a source holds, for a manifest's author;
+//! - [`init`]: a manifest to start from, written from what a source holds;
 //! - [`filter`]: the episode filters; [`SourceKind`]: the kinds of source and what a manifest
 //!   knows of each.
 //!
@@ -15,6 +16,7 @@
 //! crate's stages use it (re-exported as `oxemix::manifest`); it uses none of them.
 
 pub mod filter;
+pub mod init;
 pub mod inspect;
 mod kind;
 pub mod lerobot_source;

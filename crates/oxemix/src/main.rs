@@ -57,7 +57,8 @@ fn init_logging(verbose: u8, quiet: bool) {
                 _ => "debug",
             };
             let ours = [
-                "oxemix", "store", "ingest", "lerobot", "video", "latents", "train",
+                "oxemix", "manifest", "corpus", "store", "ingest", "lerobot", "video", "latents",
+                "train",
             ];
             let directives: Vec<String> = std::iter::once(others.to_string())
                 .chain(ours.iter().map(|c| format!("{c}={level}")))
@@ -84,6 +85,9 @@ enum Command {
     /// episode; a LeRobot dataset's features; an MCAP recording's (a .mcap file or a rosbag2
     /// directory) topics, or a directory of recordings.
     Inspect(cli::inspect::InspectArgs),
+    /// Write a source manifest for a dataset from what it holds (keys, shapes, names, frame
+    /// rate, cameras), the action's mapping guessed and marked CHECK.
+    Init(cli::init::InitArgs),
     /// Build a corpus from a mixture manifest: every source read, mapped into the 14-D action
     /// space and written as one LeRobot v3.0 dataset per source, plus the corpus manifest
     /// oxemix.json with the sampling probabilities and corpus-wide statistics.
@@ -192,6 +196,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Validate(args) => cli::validate::run(args),
         Command::Convert(args) => cli::convert::run(args),
         Command::Inspect(args) => cli::inspect::run(args),
+        Command::Init(args) => cli::init::run(args),
         Command::Build(args) => cli::build::run(args),
         Command::Merge(args) => cli::merge::run(args),
         Command::Fetch(args) => cli::fetch::run(args),

@@ -462,3 +462,86 @@ fn global_options_are_apart_in_each_help() {
         }
     }
 }
+
+/// `oxemix init` on each kind of source (RLDS, LeRobot v2.1 and v3.0, MCAP) writes a manifest
+/// that builds as written, every episode kept; with its slots filled as the shipped manifests
+/// fill them (Bridge's, the MCAP example's), it builds too. It never replaces a file.
+#[test]
+fn init_writes_a_manifest_that_builds_for_every_kind_of_source() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixtures = common::repo().join("tests/fixtures");
+    let shipped_arm = |manifest: &str| {
+        let text =
+            std::fs::read_to_string(common::repo().join("manifests").join(manifest)).unwrap();
+        let at = text.find("[arm.right]").unwrap();
+        text[at..].to_string()
+    };
+    let build = |name: &str, manifest: &std::path::Path, data: &std::path::Path| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        let mixture = common::one_dataset_mixture(&d, manifest.to_str().unwrap(), data);
+        let out = d.join("corpus");
+        let (stdout, _) = run(
+            &[
+                "build",
+                "--manifest",
+                mixture.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--json",
+            ],
+            &[],
+        );
+        let s: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert!(
+            s["episodes"].as_u64().unwrap() > 0 && s["quarantined"] == 0,
+            "{name}: {s}"
+        );
+    };
+    for (name, data, shipped) in [
+        (
+            "rlds",
+            fixtures.join("rlds/bridge_like"),
+            Some("bridge_orig.toml"),
+        ),
+        ("lerobot_v21", fixtures.join("lerobot_v21"), None),
+        ("lerobot_v30", fixtures.join("lerobot_v30"), None),
+        ("mcap", fixtures.join("mcap"), Some("mcap_example.toml")),
+    ] {
+        let manifest = dir.path().join(format!("{name}.toml"));
+        let (_, err) = run(
+            &[
+                "init",
+                data.to_str().unwrap(),
+                "--out",
+                manifest.to_str().unwrap(),
+            ],
+            &[],
+        );
+        assert!(err.contains("CHECK"), "{err}");
+        let text = std::fs::read_to_string(&manifest).unwrap();
+        assert!(
+            text.contains("[arm.right]") && text.contains("# CHECK"),
+            "{text}"
+        );
+        build(name, &manifest, &data);
+        if let Some(shipped) = shipped {
+            let at = text.find("[arm.right]").unwrap();
+            let filled = dir.path().join(format!("{name}_filled.toml"));
+            std::fs::write(&filled, format!("{}{}", &text[..at], shipped_arm(shipped))).unwrap();
+            build(&format!("{name}_filled"), &filled, &data);
+        }
+        // An existing file is left as it is.
+        let again = oxemix()
+            .args([
+                "init",
+                data.to_str().unwrap(),
+                "--out",
+                manifest.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(!again.status.success());
+        assert_eq!(std::fs::read_to_string(&manifest).unwrap(), text);
+    }
+}

@@ -5,6 +5,7 @@ pub(crate) mod bench;
 pub(crate) mod build;
 pub(crate) mod convert;
 pub(crate) mod fetch;
+pub(crate) mod init;
 pub(crate) mod inspect;
 pub(crate) mod latents;
 pub(crate) mod merge;
