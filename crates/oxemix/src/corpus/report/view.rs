@@ -20,7 +20,9 @@ const COLUMNS: usize = 7;
 const PANEL: (u32, u32) = (112, 96);
 /// The camera is scaled (by a whole factor up, or down to fit) into this box.
 const CAMERA_BOX: (u32, u32) = (COLUMNS as u32 * PANEL.0, 360);
-const TEXT_HEIGHT: u32 = 66;
+/// The height of one header line, and the space below the header.
+const LINE_HEIGHT: u32 = 20;
+const TEXT_MARGIN: u32 = 6;
 /// Camera frames decoded at a time.
 const DECODE_AT_ONCE: usize = 64;
 const GREY: RGBColor = RGBColor(0xaa, 0xaa, 0xaa);
@@ -188,7 +190,27 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
     );
     let rows = slots.len().div_ceil(COLUMNS).max(1) as u32;
     let width = CAMERA_BOX.0;
-    let height = ih + TEXT_HEIGHT + rows * PANEL.1;
+    // Each frame's header: the episode line, then its task and its description wrapped to the
+    // frame's width, none of it cut; the video is as tall as the longest header needs.
+    let per_line = chars_per_line(width);
+    let header = |f: usize| -> Vec<String> {
+        let mut lines = vec![format!(
+            "episode {} · frame {} of {n} · {:.2} s · {camera}",
+            o.episode,
+            f + 1,
+            ds.fps().time_of(f as u64)
+        )];
+        lines.extend(wrap(&format!("task: {}", ep.task(f)), per_line));
+        let described = match descriptions.and_then(|d| d.get(f)).map(String::as_str) {
+            Some(d) if !d.is_empty() => format!("described: {d}"),
+            _ => "described: (no action description; run oxemix verbalize)".to_string(),
+        };
+        lines.extend(wrap(&described, per_line));
+        lines
+    };
+    let text_lines = (0..n).map(|f| header(f).len()).max().unwrap_or(3) as u32;
+    let text_height = LINE_HEIGHT * text_lines + TEXT_MARGIN;
+    let height = ih + text_height + rows * PANEL.1;
     let height = height + height % 2;
     let fps = ds.fps();
 
@@ -251,21 +273,16 @@ pub fn view(o: &ViewOptions) -> Result<ViewSummary, BuildError> {
                     ));
                 }
             }
-            let header = [
-                format!(
-                    "episode {} · frame {} of {n} · {:.2} s · {camera}",
-                    o.episode,
-                    f + 1,
-                    fps.time_of(f as u64)
-                ),
-                format!("task: {}", ep.task(f)),
-                match descriptions.and_then(|d| d.get(f)).map(String::as_str) {
-                    Some(d) if !d.is_empty() => format!("described: {d}"),
-                    _ => "described: (no action description; run oxemix verbalize)".to_string(),
-                },
-            ];
-            draw_frame(&mut rgb, (width, height), ih, &header, &slots, f)
-                .map_err(|e| io_err(&o.out, e))?;
+            let header = header(f);
+            draw_frame(
+                &mut rgb,
+                (width, height),
+                (ih, text_height),
+                &header,
+                &slots,
+                f,
+            )
+            .map_err(|e| io_err(&o.out, e))?;
             blit(
                 &mut rgb,
                 width,
@@ -344,12 +361,56 @@ fn slots(ds: &lerobot::LeRobotDataset, ep: &lerobot::Episode) -> Vec<Slot> {
         .collect()
 }
 
+/// How many characters of the header's 13 px text fit a frame `width` pixels wide (DejaVu Sans
+/// averages under 7 px a character at that size; 8 px margins).
+fn chars_per_line(width: u32) -> usize {
+    (width.saturating_sub(16) / 7).max(20) as usize
+}
+
+/// `text` in lines of at most `per_line` characters, broken between words (a word longer than
+/// a line is broken inside it); the lines after the first are indented.
+fn wrap(text: &str, per_line: usize) -> Vec<String> {
+    const INDENT: &str = "  ";
+    let per_line = per_line.max(INDENT.len() + 1);
+    let mut lines: Vec<String> = Vec::new();
+    let mut line = String::new();
+    for word in text.split_whitespace() {
+        let mut rest: Vec<char> = word.chars().collect();
+        while !rest.is_empty() {
+            let fresh = line.trim().is_empty();
+            let used = line.chars().count();
+            let sep = usize::from(!fresh);
+            let room = per_line.saturating_sub(used + sep);
+            if rest.len() <= room {
+                if !fresh {
+                    line.push(' ');
+                }
+                line.extend(rest.drain(..));
+            } else if !fresh && (rest.len() <= per_line - INDENT.len() || room == 0) {
+                // The word fits a line of its own: it starts the next.
+                lines.push(std::mem::replace(&mut line, INDENT.into()));
+            } else {
+                // Longer than a line: as much as fits here, the rest on the next.
+                if !fresh {
+                    line.push(' ');
+                }
+                line.extend(rest.drain(..room.min(rest.len())));
+                lines.push(std::mem::replace(&mut line, INDENT.into()));
+            }
+        }
+    }
+    if !line.trim().is_empty() || lines.is_empty() {
+        lines.push(line);
+    }
+    lines
+}
+
 /// Draws everything but the camera into `rgb`: the header lines and the slot charts.
 fn draw_frame(
     rgb: &mut [u8],
     size: (u32, u32),
-    camera_height: u32,
-    header: &[String; 3],
+    (camera_height, text_height): (u32, u32),
+    header: &[String],
     slots: &[Slot],
     f: usize,
 ) -> Result<(), String> {
@@ -357,16 +418,14 @@ fn draw_frame(
     let failed = |e: DrawingAreaErrorKind<_>| format!("drawing failed: {e}");
     area.fill(&WHITE).map_err(failed)?;
     let (_, rest) = area.split_vertically(camera_height);
-    let (text, charts) = rest.split_vertically(TEXT_HEIGHT);
+    let (text, charts) = rest.split_vertically(text_height);
     for (i, line) in header.iter().enumerate() {
-        // Long descriptions are cut to what fits the frame's width.
-        let line: String = if line.chars().count() > 118 {
-            line.chars().take(117).chain(std::iter::once('…')).collect()
-        } else {
-            line.clone()
-        };
-        text.draw_text(&line, &text_style(13), (8, 4 + 20 * i as i32))
-            .map_err(failed)?;
+        text.draw_text(
+            line,
+            &text_style(13),
+            (8, 4 + (LINE_HEIGHT as i32) * i as i32),
+        )
+        .map_err(failed)?;
     }
     let rows = slots.len().div_ceil(COLUMNS).max(1);
     let n = slots.first().map_or(1, |s| s.values.len()).max(2);
@@ -503,6 +562,30 @@ mod tests {
         assert!(r[1].windows(2).all(|w| w[0].0 <= w[1].0), "frame order");
         assert!(r[1].contains(&(3217.0, 40.0)), "the spike survives");
         assert!(runs(&values, &vec![false; n]).is_empty());
+    }
+
+    /// A header line longer than the frame is wrapped between words, every character kept and
+    /// no line wider than the frame; a word longer than a line is broken inside it.
+    #[test]
+    fn a_long_description_wraps_to_the_frames_width_and_loses_nothing() {
+        let text = "described: move forward 12 cm, left 3 cm and down 20 cm, tilt down 15 degrees, open the gripper, then a_word_far_longer_than_any_line_could_hold_at_all";
+        for per_line in [20, 37, 60, 500] {
+            let lines = wrap(text, per_line);
+            assert!(
+                lines.iter().all(|l| l.chars().count() <= per_line),
+                "{per_line}: {lines:?}"
+            );
+            let joined: String = lines.iter().map(|l| l.trim()).collect::<Vec<_>>().join(" ");
+            let squeeze = |s: &str| s.chars().filter(|c| !c.is_whitespace()).collect::<String>();
+            assert_eq!(squeeze(&joined), squeeze(text), "{per_line}: {lines:?}");
+            assert_eq!(
+                lines.len() == 1,
+                per_line >= text.len(),
+                "{per_line}: {lines:?}"
+            );
+        }
+        assert_eq!(wrap("task: pick", 40), ["task: pick"]);
+        assert!(chars_per_line(CAMERA_BOX.0) >= 100);
     }
 
     /// A title wider than its chart loses characters from the middle of the name until it fits;
