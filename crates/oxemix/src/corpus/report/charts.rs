@@ -246,7 +246,11 @@ pub fn write_all(
 }
 
 pub(super) fn text_style(size: u32) -> TextStyle<'static> {
-    TextStyle::from((FAMILY, size).into_font())
+    // plotters' ab_glyph rasteriser places each glyph at `size / 2 + top` truncated toward zero:
+    // at an odd size that lifts a glyph above the baseline (a decimal point) one pixel against a
+    // glyph reaching above it (a digit), and "1.6" reads "1·6". At an even size every glyph
+    // keeps the baseline.
+    TextStyle::from((FAMILY, size + size % 2).into_font())
 }
 
 /// One bar of a bar chart: label, value, colour, the text beside the bar.
@@ -632,5 +636,42 @@ impl Picture for Actions<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bottom row of each glyph of `text` drawn at `size` (columns of dark pixels between
+    /// blank ones).
+    fn glyph_bottoms(text: &str, size: u32) -> Vec<u32> {
+        let (w, h) = (120u32, 40u32);
+        let mut rgb = vec![255u8; (w * h * 3) as usize];
+        {
+            let area = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+            area.draw_text(text, &text_style(size), (4, 4))
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+        let dark = |x: u32, y: u32| rgb[((y * w + x) * 3) as usize] < 128;
+        let mut bottoms = Vec::new();
+        let mut current: Option<u32> = None;
+        for x in 0..w {
+            match (0..h).rev().find(|&y| dark(x, y)) {
+                Some(y) => current = Some(current.map_or(y, |c| c.max(y))),
+                None => bottoms.extend(current.take()),
+            }
+        }
+        bottoms
+    }
+
+    #[test]
+    fn a_decimal_point_sits_on_the_baseline_at_every_size_the_pictures_use() {
+        font().unwrap_or_else(|e| panic!("{e}"));
+        for size in [12, 13, 15] {
+            let b = glyph_bottoms("1.1", size);
+            assert_eq!(b.len(), 3, "{size}: {b:?}");
+            assert_eq!(b[1], b[0], "{size}: the point is off the baseline: {b:?}");
+        }
     }
 }
