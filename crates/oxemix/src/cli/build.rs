@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::Args;
 
 use super::{parse_global_quantiles, pool, print_datasets, Encoding};
@@ -32,6 +33,11 @@ pub(crate) struct BuildArgs {
     /// With --plan: read every RLDS record for exact frames (RLDS metadata counts only episodes).
     #[arg(long, requires = "plan")]
     count: bool,
+    /// With --plan: prepare each dataset's first episodes (every camera encoded with the
+    /// --codec settings) in a scratch directory made inside SCRATCH_DIR and removed after, and
+    /// estimate each dataset's output bytes and CPU-hours on this machine from them.
+    #[arg(long, requires = "plan", value_name = "SCRATCH_DIR")]
+    estimate: Option<PathBuf>,
     /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long)]
     jobs: Option<usize>,
@@ -94,6 +100,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
         out,
         plan,
         count,
+        estimate,
         jobs,
         shard,
         resume,
@@ -110,7 +117,7 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
     let report = progress.report(json)?;
     let shard = shard.unwrap_or(oxemix::corpus::Shard::WHOLE);
     if plan {
-        let plan = pool(jobs)?.install(|| {
+        let mut plan = pool(jobs)?.install(|| {
             oxemix::corpus::plan::plan(
                 &manifest,
                 mixture.as_deref(),
@@ -121,6 +128,20 @@ pub(crate) fn run(args: BuildArgs) -> anyhow::Result<ExitCode> {
                 &report,
             )
         })?;
+        if let Some(scratch) = &estimate {
+            std::fs::create_dir_all(scratch).with_context(|| scratch.display().to_string())?;
+            // One episode at a time: the CPU time measured is the process's.
+            pool(Some(1))?.install(|| {
+                oxemix::corpus::plan::estimate(
+                    &mut plan,
+                    &manifest,
+                    mixture.as_deref(),
+                    data_root.as_deref(),
+                    &encoding.options(),
+                    scratch,
+                )
+            })?;
+        }
         if json {
             println!("{}", serde_json::to_string_pretty(&plan)?);
         } else {

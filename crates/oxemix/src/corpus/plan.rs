@@ -52,6 +52,25 @@ pub struct PlannedDataset {
     pub weight: f64,
     /// p_i ~ (w_i n_i)^alpha, where every dataset's frames are known.
     pub probability: Option<f64>,
+    /// What building it would cost on this machine (`--estimate`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimate: Option<Estimate>,
+}
+
+/// What building a dataset (or all) would take, from its first episodes prepared here.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Estimate {
+    /// The frames the estimate is for: the plan's where known, else the episodes times the
+    /// calibrated episodes' mean length.
+    pub frames: u64,
+    /// Whether `frames` was itself estimated (an RLDS or MCAP source without `--count`).
+    pub frames_estimated: bool,
+    /// The dataset's bytes as written (video, data, metadata), estimated.
+    pub bytes: u64,
+    /// CPU-hours to prepare it (every thread, the encoder's included), estimated.
+    pub cpu_hours: f64,
+    /// The frames the rates were measured on.
+    pub calibrated_frames: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -85,6 +104,9 @@ pub struct Plan {
     /// Episodes left out by the filters, per reason, over the counted datasets.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub filtered: BTreeMap<String, u64>,
+    /// The sum of the datasets' estimates (`--estimate`), where every dataset has one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimate: Option<Estimate>,
 }
 
 /// Resolves and checks mixture `select` of `manifest` and lists what a build of `shard` would
@@ -127,6 +149,7 @@ pub fn plan(
             hours: frames.map(|f| f as f64 / fps / 3600.0),
             weight: e.weight,
             probability: None,
+            estimate: None,
         });
     }
     let all_known: Option<Vec<u64>> = datasets.iter().map(|d| d.frames).collect();
@@ -184,7 +207,89 @@ pub fn plan(
         hours: datasets.iter().map(|d| d.hours).sum(),
         datasets,
         groups,
+        estimate: None,
     })
+}
+
+/// How many episodes of each dataset `estimate` prepares to measure the rates.
+pub const CALIBRATION_EPISODES: usize = 2;
+
+/// Fills `plan` (made by [`plan`] from the same `manifest`, `select`, `data_root` and `shard`)
+/// with what building each dataset would take on this machine: its first
+/// [`CALIBRATION_EPISODES`] episodes are read, mapped, encoded with `writer` (every camera
+/// encoded, as for a source whose video cannot be copied) and written as a LeRobot dataset in a
+/// scratch directory under `scratch` (removed after), one at a time; their CPU time per frame
+/// is scaled to the dataset's frames, and its bytes follow the line through the datasets of
+/// the first episode and of all of them (a fixed part and a part per frame). Where a dataset's frames are not known (RLDS without `--count`, MCAP),
+/// its episodes times the calibrated episodes' mean length stand in for them.
+pub fn estimate(
+    plan: &mut Plan,
+    manifest: &Path,
+    select: Option<&str>,
+    data_root: Option<&Path>,
+    writer: &lerobot::writer::WriterOptions,
+    scratch: &Path,
+) -> Result<(), BuildError> {
+    let mixture = Mixture::load(manifest, select, data_root)?;
+    let sources = open_sources(&mixture, plan.shard, &super::progress::Report::none())?;
+    let work = scratch.join(format!(".oxemix-estimate-{}", std::process::id()));
+    lerobot::files::create_dir_durably(&work)?;
+    let measured: Result<Vec<Option<super::prepare::Calibration>>, BuildError> = sources
+        .iter()
+        .enumerate()
+        .map(|(s, src)| super::prepare::calibrate(src, s, writer, &work, CALIBRATION_EPISODES))
+        .collect();
+    let _ = lerobot::files::remove_dir_within(scratch, &work);
+    for (d, c) in plan.datasets.iter_mut().zip(measured?) {
+        let Some(c) = c else { continue };
+        let (frames, frames_estimated) = match d.frames {
+            Some(f) => (f, false),
+            None => {
+                let mean =
+                    c.frames as f64 / CALIBRATION_EPISODES.min(d.episodes as usize).max(1) as f64;
+                ((mean * d.episodes as f64).round() as u64, true)
+            }
+        };
+        d.estimate = Some(Estimate {
+            frames,
+            frames_estimated,
+            bytes: c.bytes_for(frames),
+            cpu_hours: c.cpu_s / c.frames.max(1) as f64 * frames as f64 / 3600.0,
+            calibrated_frames: c.frames,
+        });
+    }
+    let all: Option<Vec<Estimate>> = plan.datasets.iter().map(|d| d.estimate).collect();
+    plan.estimate = all.map(|all| Estimate {
+        frames: all.iter().map(|e| e.frames).sum(),
+        frames_estimated: all.iter().any(|e| e.frames_estimated),
+        bytes: all.iter().map(|e| e.bytes).sum(),
+        cpu_hours: all.iter().map(|e| e.cpu_hours).sum(),
+        calibrated_frames: all.iter().map(|e| e.calibrated_frames).sum(),
+    });
+    Ok(())
+}
+
+/// `12.5 CPU-h`, `3.2 CPU-min`, `0.4 CPU-s`.
+fn cpu_text(hours: f64) -> String {
+    if hours >= 1.0 {
+        format!("{hours:.1} CPU-h")
+    } else if hours * 60.0 >= 1.0 {
+        format!("{:.1} CPU-min", hours * 60.0)
+    } else {
+        format!("{:.1} CPU-s", hours * 3600.0)
+    }
+}
+
+/// `1.2 GB`, `340 MB`, `12 kB`.
+fn size_text(bytes: u64) -> String {
+    let b = bytes as f64;
+    match b {
+        b if b >= 1e12 => format!("{:.1} TB", b / 1e12),
+        b if b >= 1e9 => format!("{:.1} GB", b / 1e9),
+        b if b >= 1e6 => format!("{:.1} MB", b / 1e6),
+        b if b >= 1e3 => format!("{:.0} kB", b / 1e3),
+        b => format!("{b:.0} B"),
+    }
 }
 
 /// "2 unsuccessful, 1 no_instruction".
@@ -275,6 +380,39 @@ pub fn render(plan: &Plan) -> String {
             s,
             "?: an MCAP recording's frames are known once its clock topic is replayed, which the build does"
         );
+    }
+    if plan.datasets.iter().any(|d| d.estimate.is_some()) {
+        let _ = writeln!(
+            s,
+            "\nestimate on this machine (from each dataset's first {CALIBRATION_EPISODES} episodes built here, every camera encoded):"
+        );
+        let line = |name: &str, e: &Estimate| {
+            format!(
+                "  {:<52} {:>11} frames{} {:>10} {:>14}",
+                name,
+                e.frames,
+                if e.frames_estimated { "~" } else { " " },
+                size_text(e.bytes),
+                cpu_text(e.cpu_hours)
+            )
+        };
+        for d in &plan.datasets {
+            match &d.estimate {
+                Some(e) => {
+                    let _ = writeln!(s, "{}", line(&d.name, e));
+                }
+                None => {
+                    let _ = writeln!(s, "  {:<52} (no episode could be prepared)", d.name);
+                }
+            }
+        }
+        if let Some(e) = &plan.estimate {
+            let _ = writeln!(s, "{}", line("total", e));
+            let _ = writeln!(
+                s,
+                "  (~: frames estimated from the mean episode length; CPU time is of all threads: on N cores the wall time is about a Nth of it)"
+            );
+        }
     }
     s
 }

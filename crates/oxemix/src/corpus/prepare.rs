@@ -162,14 +162,13 @@ type Outcome = Result<u64, (String, String)>;
 /// kept. A failure of the machine's is `Err`, with nothing of the part left.
 fn keep_episode(
     src: &Source<'_>,
-    opts: &BuildOptions,
+    (out, writer, reencode): (&Path, &lerobot::writer::WriterOptions, bool),
     dir: &Path,
     e: u64,
     mapped: Result<Mapped, String>,
     origin: String,
     videos: Option<SourceVideos>,
 ) -> Result<Outcome, BuildError> {
-    let out = &opts.out;
     let (ep, success) = match mapped {
         Err(reason) => return Ok(Err((origin, reason))),
         Ok(m) => m,
@@ -182,9 +181,9 @@ fn keep_episode(
         return Ok(Err((origin, err.reason)));
     }
     let fps = src.manifest.fps;
-    let encoder = &opts.writer.encoder;
+    let encoder = &writer.encoder;
     let prepared = match videos {
-        Some(videos) if !opts.reencode => copy_or_encode_cameras(&ep, dir, fps, encoder, &videos),
+        Some(videos) if !reencode => copy_or_encode_cameras(&ep, dir, fps, encoder, &videos),
         _ => encode_cameras(&ep, dir, fps, encoder).map(|cams| {
             cams.into_iter()
                 .map(|camera| PreparedCamera {
@@ -209,6 +208,144 @@ fn keep_episode(
             Ok(Ok(ep.length as u64))
         }
     }
+}
+
+/// What building the first episodes of one source cost on this machine (`build --plan
+/// --estimate`): the episodes and frames built, the CPU seconds reading, mapping, encoding
+/// and writing them took (every thread of the process, the encoder's included), and the bytes
+/// of the LeRobot dataset they made, with the first episode alone and with all of them.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Calibration {
+    pub episodes: u64,
+    pub frames: u64,
+    /// The first episode's frames.
+    pub first_frames: u64,
+    pub cpu_s: f64,
+    /// The bytes of a dataset of the first episode, and of one of all of them.
+    pub first_bytes: u64,
+    pub bytes: u64,
+}
+
+impl Calibration {
+    /// The bytes of a dataset of `frames` frames, by the line through the two datasets built:
+    /// a fixed part (metadata, statistics) and a part per frame (video, data, the episode's
+    /// row of metadata spread over its frames).
+    pub fn bytes_for(&self, frames: u64) -> u64 {
+        let later = self.frames.saturating_sub(self.first_frames);
+        let per_frame = if later > 0 {
+            self.bytes.saturating_sub(self.first_bytes) as f64 / later as f64
+        } else {
+            self.bytes as f64 / self.frames.max(1) as f64
+        };
+        let fixed = (self.first_bytes as f64 - per_frame * self.first_frames as f64).max(0.0);
+        (fixed + per_frame * frames as f64).round() as u64
+    }
+}
+
+/// The CPU time of this process so far, user and system, in seconds.
+fn process_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut r: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut r) } != 0 {
+        return 0.0;
+    }
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 / 1e6;
+    t(r.ru_utime) + t(r.ru_stime)
+}
+
+/// Builds up to `episodes` of source `s`'s first episodes in its range into a LeRobot dataset
+/// under `scratch` as the build would with `writer` (every camera encoded, as for a source
+/// whose video cannot be copied), timing it, and the first of them alone into another (not
+/// timed), and measures both. Episodes quarantined or left out by a filter are skipped; `None`
+/// if none could be kept. Call it with nothing else running in the process: the CPU time is
+/// the whole process's.
+pub(super) fn calibrate(
+    src: &Source<'_>,
+    s: usize,
+    writer: &lerobot::writer::WriterOptions,
+    scratch: &Path,
+    episodes: usize,
+) -> Result<Option<Calibration>, BuildError> {
+    let mut c = Calibration::default();
+    let mut kept: Vec<Episode> = Vec::new();
+    let none = |_: u64| false;
+    let (all, first) = (scratch.join("all"), scratch.join("first"));
+    let mut out: Option<lerobot::writer::LeRobotWriter> = None;
+    // A few more tries than episodes wanted, for the ones quarantined or filtered.
+    for item in src.data.work(s, src, &none).take(episodes * 3) {
+        if kept.len() >= episodes {
+            break;
+        }
+        let Work::Read {
+            episode, record, ..
+        } = item
+        else {
+            continue;
+        };
+        let cpu = process_cpu_s();
+        let read = src.data.read(src, s, episode, record)?;
+        let Ok((ep, success)) = read.mapped else {
+            continue;
+        };
+        if verdict(&src.filters, success, &ep).is_some() || ep.check().is_err() {
+            continue;
+        }
+        let w = match &mut out {
+            Some(w) => w,
+            None => out.insert(lerobot::writer::LeRobotWriter::create(
+                &all,
+                lerobot::writer::DatasetSpec::from_episode(
+                    &ep,
+                    src.manifest.fps,
+                    src.manifest.robot_type.clone(),
+                ),
+                writer.clone(),
+            )?),
+        };
+        if w.write_episode(&ep).is_err() {
+            // Shaped unlike the first: the build quarantines it too.
+            continue;
+        }
+        c.cpu_s += process_cpu_s() - cpu;
+        c.frames += ep.length as u64;
+        c.episodes += 1;
+        kept.push(ep);
+    }
+    let Some(w) = out else {
+        return Ok(None);
+    };
+    w.finish()?;
+    c.bytes = tree_bytes(&all);
+    c.first_frames = kept[0].length as u64;
+    let mut w = lerobot::writer::LeRobotWriter::create(
+        &first,
+        lerobot::writer::DatasetSpec::from_episode(
+            &kept[0],
+            src.manifest.fps,
+            src.manifest.robot_type.clone(),
+        ),
+        writer.clone(),
+    )?;
+    w.write_episode(&kept[0])?;
+    w.finish()?;
+    c.first_bytes = tree_bytes(&first);
+    lerobot::files::remove_dir_within(scratch, &all)?;
+    lerobot::files::remove_dir_within(scratch, &first)?;
+    Ok(Some(c))
+}
+
+/// The bytes of the files below `dir`.
+fn tree_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .map(|e| match e.file_type() {
+            Ok(t) if t.is_dir() => tree_bytes(&e.path()),
+            Ok(_) => e.metadata().map(|m| m.len()).unwrap_or(0),
+            Err(_) => 0,
+        })
+        .sum()
 }
 
 /// Prepares every episode of `sources` not prepared yet, in parallel; returns the frames and the
@@ -288,7 +425,15 @@ pub(super) fn prepare_all(
             Work::MachineFailed { error, .. } => return Err(error),
             Work::Read { record, .. } => {
                 let read = src.data.read(src, s, e, record)?;
-                keep_episode(src, opts, &dir, e, read.mapped, read.origin, read.videos)?
+                keep_episode(
+                    src,
+                    (out, &opts.writer, opts.reencode),
+                    &dir,
+                    e,
+                    read.mapped,
+                    read.origin,
+                    read.videos,
+                )?
             }
         };
         let frames = match outcome {
