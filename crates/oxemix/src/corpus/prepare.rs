@@ -314,6 +314,12 @@ pub(super) fn calibrate(
     let Some(w) = out else {
         return Ok(None);
     };
+    if kept.is_empty() {
+        // The writer was made for an episode it then could not write.
+        drop(w);
+        lerobot::files::remove_dir_within(scratch, &all)?;
+        return Ok(None);
+    }
     w.finish()?;
     c.bytes = tree_bytes(&all);
     c.first_frames = kept[0].length as u64;
