@@ -545,3 +545,140 @@ fn init_writes_a_manifest_that_builds_for_every_kind_of_source() {
         assert_eq!(std::fs::read_to_string(&manifest).unwrap(), text);
     }
 }
+
+/// Every long command's `--progress json` lines follow the one schema of docs/PROGRESS.md
+/// (`oxemix-progress/1`): each object has its event's keys with their types, and each stage
+/// ends with a `finish` object whose count is complete.
+#[test]
+fn every_long_command_prints_progress_in_the_one_json_schema() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let json = ["--progress", "json", "--progress-interval", "0.001"];
+    let with = |args: &[&str]| -> Vec<String> {
+        args.iter()
+            .chain(json.iter())
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let sample = common::repo().join("manifests/sample.toml");
+    let fixtures = common::repo().join("tests/fixtures");
+    let latents = fixtures.join("latents/two_tubelets/model.safetensors");
+    let (corpus, run_dir, converted) = (p("corpus"), p("run"), p("converted"));
+    let commands: Vec<(&str, Vec<String>)> = vec![
+        (
+            "build",
+            with(&[
+                "build",
+                "--manifest",
+                sample.to_str().unwrap(),
+                "--out",
+                &corpus,
+            ]),
+        ),
+        ("verbalize", with(&["verbalize", "--corpus", &corpus])),
+        (
+            "latents",
+            with(&[
+                "latents",
+                "--corpus",
+                &corpus,
+                "--weights",
+                latents.to_str().unwrap(),
+                "--offset",
+                "2",
+                "--dtype",
+                "f32",
+            ]),
+        ),
+        (
+            "train",
+            with(&[
+                "train",
+                "--corpus",
+                &corpus,
+                "--paradigm",
+                "pi",
+                "--out",
+                &run_dir,
+                "--steps",
+                "2",
+                "--batch",
+                "2",
+                "--dim",
+                "32",
+                "--context-dim",
+                "16",
+                "--depth",
+                "1",
+                "--heads",
+                "2",
+                "--eval-every",
+                "2",
+                "--save-every",
+                "2",
+            ]),
+        ),
+        (
+            "convert",
+            with(&[
+                "convert",
+                fixtures.join("lerobot_v21").to_str().unwrap(),
+                "--out",
+                &converted,
+            ]),
+        ),
+    ];
+    for (command, args) in commands {
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (_, err) = run(&refs, &[]);
+        let objects: Vec<serde_json::Value> = err
+            .lines()
+            .filter(|l| l.starts_with('{'))
+            .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{command}: {e}: {l}")))
+            .collect();
+        assert!(
+            !objects.is_empty(),
+            "{command}: no progress objects:\n{err}"
+        );
+        let mut finished = 0;
+        for o in &objects {
+            assert_eq!(o["schema"], "oxemix-progress/1", "{command}: {o}");
+            match o["event"].as_str() {
+                Some("progress" | "finish") => {
+                    assert_eq!(o["command"], command, "{o}");
+                    for key in ["stage", "unit"] {
+                        assert!(o[key].is_string(), "{command}: {key} in {o}");
+                    }
+                    for key in ["done", "total", "frames", "quarantined", "elapsed_s"] {
+                        assert!(o[key].is_u64(), "{command}: {key} in {o}");
+                    }
+                    for key in ["per_second", "frames_per_second"] {
+                        assert!(o[key].is_number(), "{command}: {key} in {o}");
+                    }
+                    assert!(
+                        o["eta_s"].is_u64() || o["eta_s"].is_null(),
+                        "{command}: {o}"
+                    );
+                    if o["event"] == "finish" {
+                        finished += 1;
+                        assert_eq!(
+                            o["done"], o["total"],
+                            "{command}: an unfinished finish: {o}"
+                        );
+                    }
+                }
+                Some("quarantined") => {
+                    assert!(o["origin"].is_string() && o["reason"].is_string(), "{o}")
+                }
+                Some("notice") => assert!(o["text"].is_string(), "{o}"),
+                other => panic!("{command}: event {other:?} in {o}"),
+            }
+        }
+        // A build has two stages; every other command one.
+        assert_eq!(
+            finished,
+            if command == "build" { 2 } else { 1 },
+            "{command}:\n{err}"
+        );
+    }
+}
