@@ -15,23 +15,8 @@ use video::Mp4Writer;
 use lerobot::writer::{DatasetSpec, LeRobotWriter, WriterOptions};
 use synthetic::SyntheticSpec;
 
-/// Process CPU time (user + system) in seconds, from /proc/self/stat; 0 where unavailable.
-pub fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(0.0)
-    };
-    // Linux reports in USER_HZ, which is 100 on every mainstream configuration.
-    (ticks(11) + ticks(12)) / 100.0
-}
+/// Process CPU time (user + system, every thread) in seconds.
+pub use crate::corpus::cpu_seconds;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Phase {

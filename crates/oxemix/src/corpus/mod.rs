@@ -73,6 +73,18 @@ pub struct BuildOptions {
     pub report: progress::Report,
 }
 
+/// The CPU time this process has used so far, user and system, every thread, in seconds (0
+/// where the OS does not say): what the benchmarks and `build --plan --estimate` measure with.
+pub fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut r: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut r) } != 0 {
+        return 0.0;
+    }
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 / 1e6;
+    t(r.ru_utime) + t(r.ru_stime)
+}
+
 /// The work directory of a corpus: build's parts and plan, and the writers' lock file.
 pub(crate) const WORK_DIR: &str = ".oxemix";
 

@@ -21,7 +21,7 @@ use serde_json::{json, Value};
 
 use super::progress::{Part, Report, Start};
 use super::sources::{Mapped, Source, SourceVideos, Work};
-use super::{files_io, BuildError, BuildOptions};
+use super::{cpu_seconds, files_io, BuildError, BuildOptions};
 use crate::manifest::filter::{verdict, FilterReason};
 
 pub(super) fn part_dir(parts: &Path, dataset: &str, episode: u64) -> PathBuf {
@@ -242,17 +242,6 @@ impl Calibration {
     }
 }
 
-/// The CPU time of this process so far, user and system, in seconds.
-fn process_cpu_s() -> f64 {
-    // SAFETY: getrusage only writes the struct it is given.
-    let mut r: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut r) } != 0 {
-        return 0.0;
-    }
-    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 / 1e6;
-    t(r.ru_utime) + t(r.ru_stime)
-}
-
 /// Builds up to `episodes` of source `s`'s first episodes in its range into a LeRobot dataset
 /// under `scratch` as the build would with `writer` (every camera encoded, as for a source
 /// whose video cannot be copied), timing it, and the first of them alone into another (not
@@ -282,7 +271,7 @@ pub(super) fn calibrate(
         else {
             continue;
         };
-        let cpu = process_cpu_s();
+        let cpu = cpu_seconds();
         let read = src.data.read(src, s, episode, record)?;
         let Ok((ep, success)) = read.mapped else {
             continue;
@@ -306,7 +295,7 @@ pub(super) fn calibrate(
             // Shaped unlike the first: the build quarantines it too.
             continue;
         }
-        c.cpu_s += process_cpu_s() - cpu;
+        c.cpu_s += cpu_seconds() - cpu;
         c.frames += ep.length as u64;
         c.episodes += 1;
         kept.push(ep);
