@@ -10,8 +10,8 @@ use lerobot::LeRobotDataset;
 use serde_json::{json, Value};
 
 use super::{
-    each_episode, in_dataset, map_with_success, Counted, EpisodeSource, Mapped, Read, Record,
-    Source, SourceVideos, Work,
+    in_dataset, map_with_success, Counted, EpisodeSource, Mapped, Read, Record, Source,
+    SourceVideos,
 };
 use crate::corpus::progress::Report;
 use crate::corpus::BuildError;
@@ -90,15 +90,6 @@ impl EpisodeSource for LeRobotDir {
 
     fn episodes(&self) -> u64 {
         self.lengths.len() as u64
-    }
-
-    fn work<'a>(
-        &'a self,
-        s: usize,
-        src: &'a Source<'a>,
-        done: &'a (dyn Fn(u64) -> bool + Sync),
-    ) -> Box<dyn Iterator<Item = Work> + Send + 'a> {
-        each_episode(s, src, done)
     }
 
     fn read(

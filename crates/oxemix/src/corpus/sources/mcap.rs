@@ -6,9 +6,7 @@ use std::collections::BTreeMap;
 
 use serde_json::{json, Value};
 
-use super::{
-    each_episode, in_dataset, map_with_success, Counted, EpisodeSource, Read, Record, Source, Work,
-};
+use super::{in_dataset, map_with_success, Counted, EpisodeSource, Read, Record, Source};
 use crate::corpus::BuildError;
 use crate::manifest::mcap_source::{self, McapEpisode};
 use crate::manifest::mixture::MixtureDataset;
@@ -42,15 +40,6 @@ impl EpisodeSource for Mcap {
 
     fn episodes(&self) -> u64 {
         self.files.len() as u64
-    }
-
-    fn work<'a>(
-        &'a self,
-        s: usize,
-        src: &'a Source<'a>,
-        done: &'a (dyn Fn(u64) -> bool + Sync),
-    ) -> Box<dyn Iterator<Item = Work> + Send + 'a> {
-        each_episode(s, src, done)
     }
 
     fn read(

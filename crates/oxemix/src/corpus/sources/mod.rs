@@ -49,14 +49,25 @@ pub(crate) trait EpisodeSource: Send + Sync {
     fn episodes(&self) -> u64;
 
     /// The episodes of `src.range` that `done` does not hold yet, as work, in the order this
-    /// source reads them best. A source that reads ahead (RLDS streams a shard file's records)
+    /// source reads them best: by default each on its own, in index order, read by
+    /// [`EpisodeSource::read`]. A source that reads ahead (RLDS streams a shard file's records)
     /// hands each episode's bytes on with it, or says which episodes it found unreadable.
     fn work<'a>(
         &'a self,
         s: usize,
         src: &'a Source<'a>,
         done: &'a (dyn Fn(u64) -> bool + Sync),
-    ) -> Box<dyn Iterator<Item = Work> + Send + 'a>;
+    ) -> Box<dyn Iterator<Item = Work> + Send + 'a> {
+        Box::new(
+            (src.range.0..src.range.1)
+                .filter(move |&e| !done(e))
+                .map(move |episode| Work::Read {
+                    source: s,
+                    episode,
+                    record: None,
+                }),
+        )
+    }
 
     /// Episode `episode` of source `s` read and mapped by `src.manifest` (or why its data could
     /// not be, in [`Read::mapped`]); `record` is what [`EpisodeSource::work`] read ahead. An
@@ -236,21 +247,4 @@ fn in_dataset(e: crate::manifest::ManifestError, entry: &MixtureDataset) -> Buil
         ),
         ..e
     })
-}
-
-/// The episodes of `src.range` not `done`, each to be read by the source on its own.
-fn each_episode<'a>(
-    s: usize,
-    src: &'a Source<'a>,
-    done: &'a (dyn Fn(u64) -> bool + Sync),
-) -> Box<dyn Iterator<Item = Work> + Send + 'a> {
-    Box::new(
-        (src.range.0..src.range.1)
-            .filter(move |&e| !done(e))
-            .map(move |episode| Work::Read {
-                source: s,
-                episode,
-                record: None,
-            }),
-    )
 }
