@@ -149,6 +149,23 @@ pub struct FixedBatchSteps {
     pub cpu_s: f64,
 }
 
+/// The optimiser every trainer benchmark steps with: AdamW at a constant 1e-4, betas (0.9,
+/// 0.95), clipping at 1.0, for `steps` timed steps after one warm-up.
+pub fn benchmark_optim(steps: usize) -> crate::optim::OptimConfig {
+    crate::optim::OptimConfig {
+        lr_context: 1e-4,
+        lr_expert: 1e-4,
+        min_lr: 1e-4,
+        warmup: 0,
+        steps: steps as u64 + 1,
+        beta1: 0.9,
+        beta2: 0.95,
+        eps: 1e-8,
+        weight_decay: 1e-8,
+        clip_norm: 1.0,
+    }
+}
+
 /// The trainer benchmarks' measurement (`oxemix bench train`, `gpu-bench train`): a new model
 /// of `cfg` on `device` takes one untimed warm-up step and then `steps` timed full training
 /// steps (forward, backward, AdamW at a constant 1e-4, betas (0.9, 0.95), clipping at 1.0, the
@@ -164,22 +181,7 @@ pub fn fixed_batch_steps(
 ) -> Result<FixedBatchSteps, String> {
     let e = |e: candle_core::Error| e.to_string();
     let model = crate::Model::new(cfg.clone(), 0, device)?;
-    let mut opt = crate::optim::AdamW::new(
-        &model.params,
-        crate::optim::OptimConfig {
-            lr_context: 1e-4,
-            lr_expert: 1e-4,
-            min_lr: 1e-4,
-            warmup: 0,
-            steps: steps as u64 + 1,
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: 1e-8,
-            clip_norm: 1.0,
-        },
-    )
-    .map_err(e)?;
+    let mut opt = crate::optim::AdamW::new(&model.params, benchmark_optim(steps)).map_err(e)?;
     let b = synthetic_batch(cfg, batch, replicas);
     let weights = crate::Stage::Pretrain.weights();
     let mut step = || -> candle_core::Result<f64> {

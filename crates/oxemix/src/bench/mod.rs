@@ -449,18 +449,7 @@ pub fn train_corpus_bench(
     let loader = (steps * batch) as f64 / t0.elapsed().as_secs_f64();
     let run_cfg = train::RunConfig {
         model: cfg.clone(),
-        optim: train::optim::OptimConfig {
-            lr_context: 1e-4,
-            lr_expert: 1e-4,
-            min_lr: 1e-4,
-            warmup: 0,
-            steps: steps as u64 + 1,
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            weight_decay: 1e-8,
-            clip_norm: 1.0,
-        },
+        optim: train::batch::benchmark_optim(steps),
         stage: train::Stage::Pretrain,
         weights: train::Stage::Pretrain.weights(),
         batch,
