@@ -18,7 +18,7 @@ use super::prepare::{finished_ranges, part_dir, range_dir};
 use super::progress::{Report, Start};
 use super::sources::Source;
 use super::{
-    add_valid_actions, io_err, read_assembled, spec_for, write_filtered_file,
+    add_valid_actions, io_err, manifest_provenance, read_assembled, spec_for, write_filtered_file,
     write_quarantine_file, Assembled, BuildError, VideoCounts, GRIPPER_SLOTS, VALID_ACTION,
 };
 use crate::manifest::mapping::ACTION_NAMES;
@@ -165,18 +165,7 @@ fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -
         .map(|b| format!("sha256:{:x}", Sha256::digest(&b)))
         .unwrap_or_default();
     Provenance {
-        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        source: source.data.provenance(entry, m),
-        manifest: entry.manifest_path.display().to_string(),
         manifest_hash: Some(manifest_sha),
-        dataset: m.name.clone(),
-        reproduces: m.reproduces.clone(),
-        physical_units: m.physical_units,
-        cameras: m
-            .cameras
-            .iter()
-            .map(|(r, k)| (format!("observation.images.{r}"), k.key.clone()))
-            .collect(),
         state: Some(m.state.iter().map(|k| k.key.clone()).collect()),
         action: Some(ActionLayout {
             names: ACTION_NAMES.iter().map(|n| n.to_string()).collect(),
@@ -184,10 +173,7 @@ fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -
             gripper_slots: GRIPPER_SLOTS.to_vec(),
             from_poses: Some(m.slots_from_poses()),
         }),
-        skipped: None,
-        video: None,
-        verbalize: None,
-        other: Default::default(),
+        ..manifest_provenance(m, &entry.manifest_path, source.data.provenance(entry, m))
     }
 }
 

@@ -321,25 +321,13 @@ pub fn convert_rlds(
         .into());
     };
     let provenance = corpus::provenance::Provenance {
-        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
-        source: serde_json::json!({"format": "rlds", "path": src.display().to_string(),
-            "name": ds.info.name, "version": ds.info.version}),
-        manifest: manifest.display().to_string(),
-        manifest_hash: None,
-        dataset: m.name.clone(),
-        reproduces: m.reproduces.clone(),
-        physical_units: m.physical_units,
-        cameras: m
-            .cameras
-            .iter()
-            .map(|(r, k)| (format!("observation.images.{r}"), k.key.clone()))
-            .collect(),
-        state: None,
-        action: None,
         skipped: Some(serde_json::json!(skipped)),
-        video: None,
-        verbalize: None,
-        other: Default::default(),
+        ..super::manifest_provenance(
+            &m,
+            manifest,
+            serde_json::json!({"format": "rlds", "path": src.display().to_string(),
+                "name": ds.info.name, "version": ds.info.version}),
+        )
     };
     writer.set_provenance(provenance.to_value());
     writer.finish()?;

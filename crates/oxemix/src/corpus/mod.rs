@@ -21,7 +21,7 @@ use lerobot::stats::{DatasetAccumulators, Moments, NumericAccumulator};
 use lerobot::writer::{write_atomic, DatasetSpec, EncodedCamera, WriteError};
 use lerobot::Episode;
 use serde::Serialize;
-use serde_json::json;
+use serde_json::{json, Value};
 use video::FrameRate;
 
 use crate::manifest::mixture::{sampling_probabilities, MixtureDataset};
@@ -71,6 +71,36 @@ pub struct BuildOptions {
     /// Where the build reports its progress, quarantined episodes and notices (it prints
     /// nothing itself).
     pub report: progress::Report,
+}
+
+/// What a source manifest says of a dataset written through it, as its `meta/oxemix.json`
+/// records it (build and convert): the tool, the source as `source` describes it, the
+/// manifest, the dataset's name and transform, its units and cameras; the rest for the caller.
+pub(crate) fn manifest_provenance(
+    m: &crate::manifest::SourceManifest,
+    manifest: &Path,
+    source: Value,
+) -> corpus::provenance::Provenance {
+    corpus::provenance::Provenance {
+        tool: format!("oxemix {}", env!("CARGO_PKG_VERSION")),
+        source,
+        manifest: manifest.display().to_string(),
+        manifest_hash: None,
+        dataset: m.name.clone(),
+        reproduces: m.reproduces.clone(),
+        physical_units: m.physical_units,
+        cameras: m
+            .cameras
+            .iter()
+            .map(|(r, k)| (format!("observation.images.{r}"), k.key.clone()))
+            .collect(),
+        state: None,
+        action: None,
+        skipped: None,
+        video: None,
+        verbalize: None,
+        other: Default::default(),
+    }
 }
 
 /// The CPU time this process has used so far, user and system, every thread, in seconds (0
