@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
-use oxemix::corpus::progress::{Event, Observer, Report, Start};
+use oxemix::corpus::progress::{Event, Observer, Part, Report, Start};
 use serde_json::{json, Value};
 
 /// The version of the JSON progress lines (`docs/PROGRESS.md`).
@@ -131,7 +131,7 @@ impl Counts {
         }
         // A stage that does not know its total before it reads (an RLDS convert) counts alone.
         let of = if s.total == 0 && self.done > 0 {
-            String::new()
+            format!(" {}", s.unit)
         } else {
             format!(
                 "/{} {} ({:.0}%)",
@@ -139,11 +139,6 @@ impl Counts {
                 s.unit,
                 100.0 * self.done as f64 / s.total.max(1) as f64
             )
-        };
-        let of = if of.is_empty() {
-            format!(" {}", s.unit)
-        } else {
-            of
         };
         format!(
             "oxemix {}: {stage}{}{of}, {rate:.1} {}/s{extra}, elapsed {}{}{}",
@@ -260,9 +255,8 @@ struct BarState {
     multi: MultiProgress,
     overall: ProgressBar,
     counts: Counts,
-    /// Per part: (its total, done so far).
-    parts: Vec<(u64, u64)>,
-    names: Vec<String>,
+    /// The stage's parts, each with what it has done so far.
+    parts: Vec<Part>,
     in_flight: BTreeMap<usize, ProgressBar>,
 }
 
@@ -290,8 +284,7 @@ impl BarState {
             multi,
             overall,
             counts: Counts::new(start),
-            parts: start.parts.iter().map(|p| (p.total, p.done)).collect(),
-            names: start.parts.iter().map(|p| p.name.clone()).collect(),
+            parts: start.parts.clone(),
             in_flight: BTreeMap::new(),
         }
     }
@@ -299,11 +292,11 @@ impl BarState {
     /// Part `p` advanced: its bar appears while it is in flight (room permitting) and goes when
     /// it is done.
     fn part(&mut self, p: usize, n: u64) {
-        let Some((total, done)) = self.parts.get_mut(p) else {
+        let Some(part) = self.parts.get_mut(p) else {
             return;
         };
-        *done = done.saturating_add(n);
-        let (total, done) = (*total, *done);
+        part.done = part.done.saturating_add(n);
+        let (total, done) = (part.total, part.done);
         if done >= total {
             if let Some(bar) = self.in_flight.remove(&p) {
                 bar.finish_and_clear();
@@ -316,7 +309,7 @@ impl BarState {
                 .multi
                 .insert_before(&self.overall, ProgressBar::new(total));
             bar.set_style(style(self.counts.start.unit));
-            bar.set_prefix(self.names[p].clone());
+            bar.set_prefix(self.parts[p].name.clone());
             bar.set_position(done);
             self.in_flight.insert(p, bar);
         }
