@@ -11,21 +11,12 @@
 //! (`oxemix.json`), frames uniformly within a dataset (episodes in proportion to their length,
 //! SPEC section 7).
 
-use std::collections::BTreeMap;
-use std::fs::File;
-use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::path::PathBuf;
 
-use arrow_array::cast::AsArray;
-use arrow_array::types::Int64Type;
-use arrow_array::Array;
-use lerobot::LeRobotDataset;
-use memmap2::Mmap;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::model::{Batch, LatentSource, ModelConfig, ACTION_DIM, CHUNK};
+use crate::model::{Batch, LatentSource, ModelConfig};
 use crate::rng::{Rng, Stream};
 
 pub use crate::batch::{make_batch, Sample, Source};
@@ -108,236 +99,12 @@ pub struct CorpusOptions {
     pub chunk_timing: ChunkTiming,
 }
 
-use corpus::latents::LatentsMeta;
 pub use corpus::norm::{each_valid_action, NormMode, Normalization, SlotStats};
-use corpus::provenance::{Provenance, PROVENANCE_PATH};
-use corpus::space::{GRIPPER_SLOTS, INT_KEY};
 pub use corpus::space::{PRIMARY_CAMERA, TEXT_KEY};
+pub use loader::pool_tokens;
 
-fn err(path: &Path, reason: impl std::fmt::Display) -> String {
+fn err(path: &std::path::Path, reason: impl std::fmt::Display) -> String {
     format!("{}: {reason}", path.display())
-}
-
-/// One latents shard, memory-mapped: rows of (tokens, width) in f32, f16 or bf16.
-struct Shard {
-    map: Mmap,
-    start: usize,
-    rows: usize,
-    dtype: safetensors::Dtype,
-}
-
-impl Shard {
-    fn open(path: &Path, tokens: usize, width: usize) -> Result<Shard, String> {
-        let file = File::open(path).map_err(|e| err(path, e))?;
-        // SAFETY: the file is only read; oxemix writes shards under latents.partial/ and renames
-        // the directory when complete, so a finished shard is not modified while mapped.
-        let map = unsafe { Mmap::map(&file) }.map_err(|e| err(path, e))?;
-        let (header, meta) = safetensors::SafeTensors::read_metadata(&map)
-            .map_err(|e| err(path, format!("not a safetensors file: {e}")))?;
-        let info = meta
-            .info("latents")
-            .ok_or_else(|| err(path, "no tensor 'latents'"))?;
-        if info.shape.len() != 3 || info.shape[1] != tokens || info.shape[2] != width {
-            return Err(err(
-                path,
-                format!(
-                    "'latents' is {:?}, meta.json says (rows, {tokens}, {width})",
-                    info.shape
-                ),
-            ));
-        }
-        if !matches!(
-            info.dtype,
-            safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16
-        ) {
-            return Err(err(
-                path,
-                format!("'latents' is {:?}; expected F32, F16 or BF16", info.dtype),
-            ));
-        }
-        Ok(Shard {
-            start: 8 + header + info.data_offsets.0,
-            rows: info.shape[0],
-            dtype: info.dtype,
-            map,
-        })
-    }
-
-    fn row(&self, r: usize, n: usize) -> Vec<f32> {
-        let size = self.dtype.bitsize() / 8;
-        let at = self.start + r * n * size;
-        let bytes = &self.map[at..at + n * size];
-        match self.dtype {
-            safetensors::Dtype::F32 => bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-            safetensors::Dtype::F16 => bytes
-                .chunks_exact(2)
-                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            _ => bytes
-                .chunks_exact(2)
-                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-        }
-    }
-}
-
-/// One frame a sample can be made from.
-#[derive(Debug, Clone, Copy)]
-struct FrameRef {
-    episode: usize,
-    frame: usize,
-    /// Its latent and its future's ((shard, row)), when the source reads latents.
-    at: Option<(usize, usize)>,
-    future: Option<(usize, usize)>,
-}
-
-struct EpisodeData {
-    /// (length * ACTION_DIM) normalised actions and mask.
-    actions: Vec<f32>,
-    mask: Vec<f32>,
-    tasks: Vec<String>,
-    descriptions: Vec<String>,
-    /// The primary camera's file and the episode's first timestamp in it.
-    video: (PathBuf, f64),
-}
-
-struct DatasetData {
-    name: String,
-    probability: f64,
-    fps: f64,
-    episodes: Vec<EpisodeData>,
-    shards: Vec<Shard>,
-    train: Vec<FrameRef>,
-    held_out: Vec<FrameRef>,
-    /// The slots a chunk takes one step later ([`ChunkTiming::Vlaflow`]), each with the
-    /// normalised zero step its chunk starts with.
-    shifted: Vec<(usize, f32)>,
-}
-
-/// Open video files, the most recently used last.
-struct Videos {
-    open: Vec<(PathBuf, video::Mp4Reader)>,
-}
-
-const OPEN_VIDEOS: usize = 16;
-
-/// A built corpus as a sample source.
-pub struct Corpus {
-    pub options: CorpusOptions,
-    /// (tokens, width) of the latents as samples carry them (after pooling).
-    latent: Option<(usize, usize)>,
-    /// Encoder tokens averaged into one by the trainer (on top of any pooling at extraction).
-    pool: usize,
-    /// How the latents were made (`latents/meta.json`), when read and recorded there.
-    latent_source: Option<LatentSource>,
-    datasets: Vec<DatasetData>,
-    videos: Mutex<Videos>,
-    /// What `oxemix.json` says about the corpus (its manifest hash), for the run's config.
-    pub manifest_hash: String,
-    /// The statistics each dataset's actions are normalised with.
-    pub normalization: Normalization,
-}
-
-/// Averages every `k` consecutive tokens of one frame's (tokens, width) latent, in token order:
-/// VLAFlow's AvgPool-k4 (`LatentCompressor`) for `k = 4`, as `oxemix latents --pool avg4` does.
-pub fn pool_tokens(z: &[f32], tokens: usize, width: usize, k: usize) -> Vec<f32> {
-    if k <= 1 {
-        return z.to_vec();
-    }
-    let mut out = vec![0f32; tokens / k * width];
-    for (o, group) in out.chunks_exact_mut(width).zip(z.chunks_exact(k * width)) {
-        for tok in group.chunks_exact(width) {
-            for (a, &v) in o.iter_mut().zip(tok) {
-                *a += v;
-            }
-        }
-        for a in o.iter_mut() {
-            *a /= k as f32;
-        }
-    }
-    out
-}
-
-/// How a dataset's latents were made, from its `latents/meta.json`.
-fn latent_source(meta: &LatentsMeta) -> Option<LatentSource> {
-    Some(LatentSource {
-        weights_hash: meta.weights_hash.clone(),
-        camera: meta.view.clone(),
-        offset: meta.offset,
-    })
-}
-
-/// The slots [`ChunkTiming::Vlaflow`] shifts in one dataset, from its `meta/oxemix.json`: those
-/// it derives from consecutive poses (`action.from_poses`), where the source is a LeRobot
-/// dataset (VLAFlow's loader takes those steps itself; an RLDS source's, Bridge's, it reads as
-/// its port stores them), and that have statistics; each with its normalised zero.
-fn shifted_slots(root: &Path, norm: &SlotStats) -> Result<Vec<(usize, f32)>, String> {
-    let meta = Provenance::read(root).map_err(|e| e.to_string())?;
-    let path = root.join(PROVENANCE_PATH);
-    if meta.source["format"] != "lerobot" {
-        return Ok(Vec::new());
-    }
-    let slots = meta.action.and_then(|a| a.from_poses).ok_or_else(|| {
-        err(
-            &path,
-            "no action.from_poses (written before oxemix recorded it; rebuild the corpus for --chunk-timing vlaflow)",
-        )
-    })?;
-    let mut out = Vec::new();
-    for slot in slots {
-        if slot >= ACTION_DIM {
-            return Err(err(
-                &path,
-                format!("action.from_poses: {slot} is not a slot 0..13"),
-            ));
-        }
-        if norm.has(slot) && !GRIPPER_SLOTS.contains(&slot) {
-            out.push((slot, norm.normalize(slot, 0.0) as f32));
-        }
-    }
-    Ok(out)
-}
-
-/// Reads `latents/index.parquet`: (episode, frame) -> ((shard, row), future (shard, row)).
-type LatentIndex = BTreeMap<(i64, i64), ((usize, usize), Option<(usize, usize)>)>;
-
-fn read_index(path: &Path) -> Result<LatentIndex, String> {
-    let file = File::open(path).map_err(|e| err(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
-    let mut out = BTreeMap::new();
-    for batch in reader {
-        let batch = batch.map_err(|e| err(path, format!("corrupt parquet data: {e}")))?;
-        let col = |name: &str| {
-            batch
-                .column_by_name(name)
-                .and_then(|c| c.as_primitive_opt::<Int64Type>().cloned())
-                .ok_or_else(|| err(path, format!("no int64 column '{name}'")))
-        };
-        let (ep, fr, sh, row) = (
-            col("episode_index")?,
-            col("frame_index")?,
-            col("shard")?,
-            col("row")?,
-        );
-        let (fsh, frow) = (col("future_shard")?, col("future_row")?);
-        for i in 0..batch.num_rows() {
-            let future = if fsh.is_null(i) || frow.is_null(i) {
-                None
-            } else {
-                Some((fsh.value(i) as usize, frow.value(i) as usize))
-            };
-            out.insert(
-                (ep.value(i), fr.value(i)),
-                ((sh.value(i) as usize, row.value(i) as usize), future),
-            );
-        }
-    }
-    Ok(out)
 }
 
 fn held_out_episodes(seed: u64, name: &str, n: usize, fraction: f64) -> Vec<bool> {
@@ -360,6 +127,24 @@ fn held_out_episodes(seed: u64, name: &str, n: usize, fraction: f64) -> Vec<bool
     out
 }
 
+/// A built corpus as a sample source: the shared loader ([`loader::Corpus`]) reading the
+/// primary camera at the model's size, actions normalised, split into training and held-out
+/// episodes.
+pub struct Corpus {
+    pub options: CorpusOptions,
+    frames: loader::Corpus,
+    /// Per dataset, the frame positions ([`loader::Dataset::frames`]) of each split (frames
+    /// with a latent only, for a corpus read with latents).
+    train: Vec<Vec<usize>>,
+    held_out: Vec<Vec<usize>>,
+    /// How the latents were made (`latents/meta.json`), when read.
+    latent_source: Option<LatentSource>,
+    /// What `oxemix.json` says about the corpus (its manifest hash), for the run's config.
+    pub manifest_hash: String,
+    /// The statistics each dataset's actions are normalised with.
+    pub normalization: Normalization,
+}
+
 impl Corpus {
     /// Opens every dataset of a corpus: its actions, tasks, descriptions and the primary
     /// camera's files, and with `options.latents` its latents (every dataset needs `latents/`,
@@ -375,297 +160,95 @@ impl Corpus {
         options: CorpusOptions,
         normalization: Option<&Normalization>,
     ) -> Result<Corpus, String> {
-        let (manifest, manifest_path, listed) =
-            corpus::norm::datasets_with_episodes(&options.corpus)?;
         let norm = match normalization {
-            Some(n) => {
-                if let Some((name, _, _)) = listed.iter().find(|(name, _, _)| n.get(name).is_none())
-                {
-                    return Err(err(
-                        &manifest_path,
-                        format!("the run's normalisation has no statistics for dataset '{name}' (was the corpus rebuilt with other datasets?)"),
-                    ));
-                }
-                n.clone()
+            Some(n) => n.clone(),
+            None => {
+                let (manifest, path, listed) =
+                    corpus::norm::datasets_with_episodes(&options.corpus)?;
+                Normalization::of(options.normalization, &manifest, &path, &listed)?
             }
-            None => Normalization::of(options.normalization, &manifest, &manifest_path, &listed)?,
         };
-        // Latent shape and source, from every dataset's latents/meta.json.
-        let mut latent: Option<(usize, usize, usize, PathBuf)> = None;
-        let mut source: Option<(Option<LatentSource>, PathBuf)> = None;
-        if options.latents {
-            let mut missing = Vec::new();
-            for (name, root, _) in &listed {
-                let lat = root.join("latents");
-                if !lat.join("meta.json").is_file() {
-                    missing.push(name.clone());
+        let side = options.image_size as u32;
+        let read = loader::Options {
+            corpus: options.corpus.clone(),
+            cameras: vec![PRIMARY_CAMERA.to_string()],
+            image_size: Some((side, side)),
+            normalization: Some(norm.mode),
+            chunk_timing: match options.chunk_timing {
+                ChunkTiming::Stored => loader::ChunkTiming::Stored,
+                ChunkTiming::Vlaflow => loader::ChunkTiming::Vlaflow,
+            },
+            latents: options.latents,
+            latent_pool: options.latent_pool,
+        };
+        let frames = loader::Corpus::open_with(read, Some(norm.clone())).map_err(|e| {
+            if e.contains("no latents for") {
+                format!("{e}; only wpi, lwpi and --current-latent read them")
+            } else {
+                e
+            }
+        })?;
+        let (mut train, mut held_out) = (Vec::new(), Vec::new());
+        for d in &frames.datasets {
+            let held = held_out_episodes(options.seed, &d.name, d.episodes.len(), options.holdout);
+            let (mut t, mut h) = (Vec::new(), Vec::new());
+            for (pos, fr) in d.frames.iter().enumerate() {
+                if options.latents && !fr.has_latent() {
                     continue;
                 }
-                let meta = LatentsMeta::read(&lat.join("meta.json")).map_err(|e| e.to_string())?;
-                let (tokens, width) = (meta.tokens_per_frame as usize, meta.hidden as usize);
-                let pooled = meta.pool.k();
-                match &latent {
-                    Some((t, w, p, first)) if (*t, *w, *p) != (tokens, width, pooled) => {
-                        return Err(err(
-                            &lat,
-                            format!("latents are ({tokens}, {width}) a frame pooled {pooled} but {} has ({t}, {w}) pooled {p}: compute all with the same model and pooling", first.display()),
-                        ))
-                    }
-                    None => latent = Some((tokens, width, pooled, lat.clone())),
-                    _ => {}
-                }
-                let made = latent_source(&meta);
-                match &source {
-                    Some((first, path)) if *first != made => {
-                        let say = |s: &Option<LatentSource>| {
-                            s.as_ref()
-                                .map_or("no record".to_string(), |s| s.to_string())
-                        };
-                        return Err(err(
-                            &lat.join("meta.json"),
-                            format!("latents made with {} but {} with {}: compute all with the same encoder, camera and offset", say(&made), path.display(), say(first)),
-                        ));
-                    }
-                    None => source = Some((made, lat.join("meta.json"))),
-                    _ => {}
+                if held[fr.episode] {
+                    h.push(pos);
+                } else {
+                    t.push(pos);
                 }
             }
-            if !missing.is_empty() {
-                return Err(err(
-                    &options.corpus,
-                    format!(
-                        "no latents for {} (run `oxemix latents --corpus {}` first; only wpi, lwpi and --current-latent read them)",
-                        missing.join(", "),
-                        options.corpus.display()
-                    ),
-                ));
-            }
+            train.push(t);
+            held_out.push(h);
         }
-        let (shape, pool) = match &latent {
-            Some((tokens, width, pooled, lat)) => {
-                let want = options.latent_pool.max(1);
-                if !want.is_multiple_of(*pooled) || !(tokens * pooled).is_multiple_of(want) {
-                    return Err(err(lat, format!("the latents were pooled {pooled} at extraction ({tokens} tokens a frame); the run wants {want} encoder tokens a token: recompute them with `oxemix latents --pool none`, or pick a pooling they allow")));
-                }
-                let k = want / pooled;
-                (Some((tokens / k, *width)), k)
-            }
-            None => (None, 1),
-        };
-        let mut datasets = Vec::new();
-        for (name, root, entry) in &listed {
-            let probability = entry.probability;
-            let stats = norm.get(name).expect("statistics for every listed dataset");
-            datasets.push(Corpus::open_dataset(
-                &options,
-                stats,
-                name,
-                root,
-                probability,
-                latent.as_ref().map(|l| (l.0, l.1)),
-            )?);
-        }
-        if datasets.iter().all(|d| d.train.is_empty()) {
+        if train.iter().all(Vec::is_empty) {
             return Err(err(&options.corpus, "no training frames"));
         }
+        let latent_source = frames.latents_meta.as_ref().map(|m| LatentSource {
+            weights_hash: m.weights_hash.clone(),
+            camera: m.view.clone(),
+            offset: m.offset,
+        });
         Ok(Corpus {
-            manifest_hash: manifest.manifest_hash.clone(),
+            manifest_hash: frames.manifest.manifest_hash.clone(),
             normalization: norm,
             options,
-            latent: shape,
-            pool,
-            latent_source: source.and_then(|s| s.0),
-            datasets,
-            videos: Mutex::new(Videos { open: Vec::new() }),
-        })
-    }
-
-    fn open_dataset(
-        o: &CorpusOptions,
-        norm: &SlotStats,
-        name: &str,
-        root: &Path,
-        probability: f64,
-        latent: Option<(usize, usize)>,
-    ) -> Result<DatasetData, String> {
-        let ds = LeRobotDataset::open(root).map_err(|e| e.to_string())?;
-        let lat = root.join("latents");
-        let mut shards = Vec::new();
-        let index = match latent {
-            Some((tokens, width)) => {
-                loop {
-                    let p = lat.join(format!("shard-{:05}.safetensors", shards.len()));
-                    if !p.is_file() {
-                        break;
-                    }
-                    shards.push(Shard::open(&p, tokens, width)?);
-                }
-                Some(read_index(&lat.join("index.parquet"))?)
-            }
-            None => None,
-        };
-        let shifted = match o.chunk_timing {
-            ChunkTiming::Stored => Vec::new(),
-            ChunkTiming::Vlaflow => shifted_slots(root, norm)?,
-        };
-        let held = held_out_episodes(o.seed, name, ds.num_episodes(), o.holdout);
-        let mut episodes = Vec::new();
-        let (mut train, mut held_out) = (Vec::new(), Vec::new());
-        for (e, rec) in ds.episodes.iter().enumerate() {
-            let span = rec.videos.get(PRIMARY_CAMERA).ok_or_else(|| {
-                err(
-                    &root.join("meta/info.json"),
-                    format!("no video feature '{PRIMARY_CAMERA}': the trainer shows the model the primary camera's current frame"),
-                )
-            })?;
-            let ep = ds.read_episode_data(e).map_err(|e| e.to_string())?;
-            let n = ep.length;
-            let mut actions = vec![0f32; n * ACTION_DIM];
-            let mut mask = vec![0f32; n * ACTION_DIM];
-            each_valid_action(&ep, norm, |i, a| {
-                mask[i] = 1.0;
-                actions[i] = a as f32;
-            })?;
-            let strings = |key: &str| {
-                ep.strings
-                    .get(key)
-                    .cloned()
-                    .unwrap_or_else(|| vec![String::new(); n])
-            };
-            let (text, int) = (strings(TEXT_KEY), strings(INT_KEY));
-            let descriptions = (0..n)
-                .map(|i| match o.language {
-                    Language::Text => text[i].clone(),
-                    Language::Int => int[i].clone(),
-                    Language::Auto if !text[i].is_empty() => text[i].clone(),
-                    Language::Auto => int[i].clone(),
-                })
-                .collect();
-            let tasks = (0..n).map(|i| ep.task(i).to_string()).collect();
-            for f in 0..n {
-                let (at, future) = match &index {
-                    Some(index) => {
-                        let Some(&(at, future)) = index.get(&(rec.episode_index as i64, f as i64))
-                        else {
-                            continue;
-                        };
-                        for (s, r) in std::iter::once(at).chain(future) {
-                            if s >= shards.len() || r >= shards[s].rows {
-                                return Err(err(&lat.join("index.parquet"), format!("episode {} frame {f} points at shard {s} row {r}, which does not exist", rec.episode_index)));
-                            }
-                        }
-                        (Some(at), future)
-                    }
-                    None => (None, None),
-                };
-                let fr = FrameRef {
-                    episode: e,
-                    frame: f,
-                    at,
-                    future,
-                };
-                if held[e] {
-                    held_out.push(fr);
-                } else {
-                    train.push(fr);
-                }
-            }
-            episodes.push(EpisodeData {
-                actions,
-                mask,
-                tasks,
-                descriptions,
-                video: (span.path.clone(), span.from_timestamp),
-            });
-        }
-        Ok(DatasetData {
-            name: name.to_string(),
-            probability,
-            fps: ds.fps().as_f64(),
-            episodes,
-            shards,
+            frames,
             train,
             held_out,
-            shifted,
+            latent_source,
         })
     }
 
-    /// Frame `frame` of an episode's primary camera, scaled to the image size.
-    fn image(&self, d: &DatasetData, ep: &EpisodeData, frame: usize) -> Result<Vec<u8>, String> {
-        let size = self.options.image_size;
-        let (path, from) = &ep.video;
-        let t = from + frame as f64 / d.fps;
-        let mut videos = self.videos.lock().unwrap_or_else(|p| p.into_inner());
-        let at = match videos.open.iter().position(|(p, _)| p == path) {
-            Some(i) => i,
-            None => {
-                let mut reader = video::Mp4Reader::open(path).map_err(|e| e.to_string())?;
-                reader.set_output_size(size as u32, size as u32);
-                if videos.open.len() >= OPEN_VIDEOS {
-                    videos.open.remove(0);
-                }
-                videos.open.push((path.clone(), reader));
-                videos.open.len() - 1
-            }
+    /// The trainer's sample of a dataset's frame position: the primary camera's frame, the
+    /// chunk with nothing past the episode's end, the description in the form asked for.
+    fn sample(&self, di: usize, position: usize) -> Result<Sample, String> {
+        let mut s = self.frames.sample(di, position)?;
+        self.frames.zero_padding(&mut s);
+        let description = match self.options.language {
+            Language::Text => s.text,
+            Language::Int => s.int,
+            Language::Auto if !s.text.is_empty() => s.text,
+            Language::Auto => s.int,
         };
-        let entry = videos.open.remove(at);
-        videos.open.push(entry);
-        let reader = &mut videos.open.last_mut().expect("pushed above").1;
-        let frames = reader
-            .decode_range_at_most(t, t + 0.5 / d.fps, 1)
-            .map_err(|e| e.to_string())?;
-        let frame_rgb = frames.into_iter().next().ok_or_else(|| {
-            err(
-                path,
-                format!("no frame at {t:.4} s ({} frame {frame})", d.name),
-            )
-        })?;
-        Ok(frame_rgb.rgb)
-    }
-
-    fn latent_row(&self, d: &DatasetData, (s, r): (usize, usize)) -> Vec<f32> {
-        let (tokens, width) = self.latent.expect("latents were read");
-        let raw = d.shards[s].row(r, tokens * self.pool * width);
-        pool_tokens(&raw, tokens * self.pool, width, self.pool)
-    }
-
-    fn sample(&self, di: usize, fr: &FrameRef) -> Result<Sample, String> {
-        let d = &self.datasets[di];
-        let ep = &d.episodes[fr.episode];
-        let len = ep.tasks.len();
-        let mut actions = vec![0f32; CHUNK * ACTION_DIM];
-        let mut mask = vec![0f32; CHUNK * ACTION_DIM];
-        for k in 0..CHUNK.min(len - fr.frame) {
-            let src = (fr.frame + k) * ACTION_DIM;
-            actions[k * ACTION_DIM..(k + 1) * ACTION_DIM]
-                .copy_from_slice(&ep.actions[src..src + ACTION_DIM]);
-            mask[k * ACTION_DIM..(k + 1) * ACTION_DIM]
-                .copy_from_slice(&ep.mask[src..src + ACTION_DIM]);
-        }
-        // VLAFlow's timing: the first step is the pose minus itself, step k the stored k - 1.
-        for &(slot, zero) in &d.shifted {
-            for k in 0..CHUNK {
-                let (value, valid) = match k {
-                    0 => (zero, 1.0),
-                    _ if fr.frame + k - 1 < len => {
-                        let src = (fr.frame + k - 1) * ACTION_DIM + slot;
-                        (ep.actions[src], ep.mask[src])
-                    }
-                    _ => (0.0, 0.0),
-                };
-                actions[k * ACTION_DIM + slot] = value;
-                mask[k * ACTION_DIM + slot] = valid;
-            }
-        }
         Ok(Sample {
             dataset: di,
-            task: ep.tasks[fr.frame].clone(),
-            image: self.image(d, ep, fr.frame)?,
-            z_cur: fr.at.map(|at| self.latent_row(d, at)).unwrap_or_default(),
-            z_fut: fr.future.map(|at| self.latent_row(d, at)),
-            actions,
-            mask,
-            description: ep.descriptions[fr.frame].clone(),
+            task: s.task,
+            image: s
+                .images
+                .into_iter()
+                .next()
+                .map(|i| i.rgb)
+                .unwrap_or_default(),
+            z_cur: s.latent.unwrap_or_default(),
+            z_fut: s.latent_future,
+            actions: s.actions,
+            mask: s.mask,
+            description,
         })
     }
 
@@ -677,25 +260,58 @@ impl Corpus {
         episode: usize,
         frame: usize,
     ) -> Option<Result<Sample, String>> {
-        let di = self.datasets.iter().position(|d| d.name == dataset)?;
-        let d = &self.datasets[di];
-        let fr = d
-            .train
+        let di = self
+            .frames
+            .datasets
             .iter()
-            .chain(&d.held_out)
-            .find(|f| f.episode == episode && f.frame == frame)?;
-        Some(self.sample(di, fr))
+            .position(|d| d.name == dataset)?;
+        let d = &self.frames.datasets[di];
+        let pos = self.train[di]
+            .iter()
+            .chain(&self.held_out[di])
+            .copied()
+            .find(|&p| d.frames[p].episode == episode && d.frames[p].frame == frame)?;
+        Some(self.sample(di, pos))
+    }
+
+    /// The descriptions of every frame, in the form read.
+    fn descriptions(&self) -> impl Iterator<Item = &str> + '_ {
+        let language = self.options.language;
+        self.frames
+            .datasets
+            .iter()
+            .flat_map(|d| &d.episodes)
+            .flat_map(move |e| {
+                (0..e.length).map(move |f| {
+                    let (text, int) = e.descriptions(f);
+                    match language {
+                        Language::Text => text,
+                        Language::Int => int,
+                        Language::Auto if !text.is_empty() => text,
+                        Language::Auto => int,
+                    }
+                })
+            })
     }
 
     /// The datasets none of whose frames has a description (a corpus not run through
     /// `oxemix verbalize`, or a description form the dataset does not have).
     pub fn without_descriptions(&self) -> Vec<String> {
-        self.datasets
+        let language = self.options.language;
+        self.frames
+            .datasets
             .iter()
             .filter(|d| {
-                d.episodes
-                    .iter()
-                    .all(|e| e.descriptions.iter().all(String::is_empty))
+                d.episodes.iter().all(|e| {
+                    (0..e.length).all(|f| {
+                        let (text, int) = e.descriptions(f);
+                        match language {
+                            Language::Text => text.is_empty(),
+                            Language::Int => int.is_empty(),
+                            Language::Auto => text.is_empty() && int.is_empty(),
+                        }
+                    })
+                })
             })
             .map(|d| d.name.clone())
             .collect()
@@ -707,40 +323,34 @@ impl Corpus {
         self.latent_source.as_ref()
     }
 
-    /// The byte lengths of every frame's description, in the form read.
-    fn description_lengths(&self) -> impl Iterator<Item = usize> + '_ {
-        self.datasets
-            .iter()
-            .flat_map(|d| &d.episodes)
-            .flat_map(|e| e.descriptions.iter().map(String::len))
-    }
-
     /// The longest description in bytes (0 without descriptions).
     pub fn longest_description(&self) -> usize {
-        self.description_lengths().max().unwrap_or(0)
+        self.descriptions().map(str::len).max().unwrap_or(0)
     }
 
     /// How many frames' descriptions `description_len` positions cut (longer than
     /// `description_len - 1` bytes, BOS taking the first position), of how many frames.
     pub fn descriptions_cut(&self, description_len: usize) -> (usize, usize) {
         let bytes = description_len.saturating_sub(1);
-        self.description_lengths().fold((0, 0), |(cut, all), n| {
-            (cut + usize::from(n > bytes), all + 1)
+        self.descriptions().fold((0, 0), |(cut, all), d| {
+            (cut + usize::from(d.len() > bytes), all + 1)
         })
     }
 
     /// Per dataset: name, training frames, held-out frames.
     pub fn split_summary(&self) -> Vec<(String, usize, usize)> {
-        self.datasets
+        self.frames
+            .datasets
             .iter()
-            .map(|d| (d.name.clone(), d.train.len(), d.held_out.len()))
+            .zip(self.train.iter().zip(&self.held_out))
+            .map(|(d, (t, h))| (d.name.clone(), t.len(), h.len()))
             .collect()
     }
 }
 
 impl Source for Corpus {
     fn latent_shape(&self) -> Option<(usize, usize)> {
-        self.latent
+        self.frames.latent_shape
     }
 
     fn image_size(&self) -> usize {
@@ -748,15 +358,21 @@ impl Source for Corpus {
     }
 
     fn datasets(&self) -> Vec<String> {
-        self.datasets.iter().map(|d| d.name.clone()).collect()
+        self.frames
+            .datasets
+            .iter()
+            .map(|d| d.name.clone())
+            .collect()
     }
 
     fn train_sample(&self, rng: &mut Rng) -> Result<Sample, String> {
         let weights: Vec<f64> = self
+            .frames
             .datasets
             .iter()
-            .map(|d| {
-                if d.train.is_empty() {
+            .zip(&self.train)
+            .map(|(d, t)| {
+                if t.is_empty() {
                     0.0
                 } else {
                     d.probability.max(0.0)
@@ -766,26 +382,26 @@ impl Source for Corpus {
         let weights = if weights.iter().sum::<f64>() > 0.0 {
             weights
         } else {
-            self.datasets.iter().map(|d| d.train.len() as f64).collect()
+            self.train.iter().map(|t| t.len() as f64).collect()
         };
         let di = rng.weighted(&weights);
-        let d = &self.datasets[di];
-        let fr = d.train[rng.below(d.train.len())];
-        self.sample(di, &fr)
+        let t = &self.train[di];
+        let pos = t[rng.below(t.len())];
+        self.sample(di, pos)
     }
 
     fn eval_samples(&self) -> Result<Vec<Sample>, String> {
-        let all: Vec<(usize, FrameRef)> = self
-            .datasets
+        let all: Vec<(usize, usize)> = self
+            .held_out
             .iter()
             .enumerate()
-            .flat_map(|(i, d)| d.held_out.iter().map(move |f| (i, *f)))
+            .flat_map(|(i, h)| h.iter().map(move |&p| (i, p)))
             .collect();
         let k = all.len().min(self.options.eval_samples);
         (0..k)
             .map(|j| {
-                let (i, fr) = all[j * all.len() / k];
-                self.sample(i, &fr)
+                let (i, p) = all[j * all.len() / k];
+                self.sample(i, p)
             })
             .collect()
     }

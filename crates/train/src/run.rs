@@ -652,26 +652,33 @@ pub fn train(
     let eval_set = source.eval_samples()?;
     let names = source.datasets();
     let metrics = run.join("metrics.jsonl");
-    // The loader makes the batches of the coming steps on its own thread.
-    let (tx, rx) = mpsc::sync_channel::<Result<crate::model::Batch, String>>(4);
-    let loader = {
+    // The loaders make the batches of the coming steps, one thread a core: loader j the steps
+    // first + j, first + j + n, ..., each batch a function of the seed and its step alone, so
+    // the run is the same whatever the number of threads.
+    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (mut feeds, mut loaders) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for j in 0..n as u64 {
+        let (tx, rx) = mpsc::sync_channel::<Result<crate::model::Batch, String>>(2);
         let (source, m, cfg) = (source.clone(), cfg.model.clone(), cfg.clone());
-        std::thread::spawn(move || {
-            for step in first..cfg.optim.steps {
+        loaders.push(std::thread::spawn(move || {
+            let mut step = first + j;
+            while step < cfg.optim.steps {
                 let b =
                     training_batch(source.as_ref(), &m, cfg.batch, cfg.replicas, cfg.seed, step);
                 if tx.send(b).is_err() {
                     break;
                 }
+                step += n as u64;
             }
-        })
-    };
+        }));
+        feeds.push(rx);
+    }
     let mut history = Vec::new();
     let mut last_eval = None;
     let mut checkpoint = None;
     let mut timer = Instant::now();
     for step in first..cfg.optim.steps {
-        let batch = rx
+        let batch = feeds[((step - first) % n as u64) as usize]
             .recv()
             .map_err(|_| TrainError("the data loader stopped".into()))??;
         let losses = model.losses(&batch, cfg.weights)?;
@@ -715,8 +722,10 @@ pub fn train(
             checkpoint = Some(save_checkpoint(run, cfg, &model, &opt)?);
         }
     }
-    drop(rx);
-    let _ = loader.join();
+    drop(feeds);
+    for l in loaders {
+        let _ = l.join();
+    }
     lock.release().map_err(files_err)?;
     let checkpoint = match checkpoint {
         Some(c) => c,

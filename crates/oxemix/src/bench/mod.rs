@@ -398,6 +398,9 @@ pub struct TrainCorpusBench {
     /// Batches made by `training_batch` alone, one after the other (frames decoded and scaled,
     /// latents read and pooled, actions normalised, tokens and noise).
     pub loader_samples_per_s: f64,
+    /// The same on `threads` threads, each making every `threads`-th step's batch, as
+    /// `oxemix train` makes them.
+    pub loader_threads_samples_per_s: f64,
     /// Training steps fed by the loader thread, as `oxemix train` runs them (the first step
     /// left out).
     pub real_samples_per_s: f64,
@@ -447,6 +450,28 @@ pub fn train_corpus_bench(
         training_batch(&source, &cfg, batch, replicas, 0, step).map_err(anyhow::Error::msg)?;
     }
     let loader = (steps * batch) as f64 / t0.elapsed().as_secs_f64();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let t0 = Instant::now();
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        let made: Vec<_> = (0..threads as u64)
+            .map(|j| {
+                let (source, cfg) = (&source, &cfg);
+                scope.spawn(move || -> Result<(), String> {
+                    for step in (j..steps as u64).step_by(threads) {
+                        training_batch(source, cfg, batch, replicas, 0, step)?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        for m in made {
+            m.join()
+                .map_err(|_| anyhow::anyhow!("a loader thread panicked"))?
+                .map_err(anyhow::Error::msg)?;
+        }
+        Ok(())
+    })?;
+    let loader_threads = (steps * batch) as f64 / t0.elapsed().as_secs_f64();
     let run_cfg = train::RunConfig {
         model: cfg.clone(),
         optim: train::batch::benchmark_optim(steps),
@@ -484,8 +509,9 @@ pub fn train_corpus_bench(
         batch,
         replicas,
         steps,
-        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        threads,
         loader_samples_per_s: loader,
+        loader_threads_samples_per_s: loader_threads,
         real_samples_per_s: real,
         fixed_samples_per_s: fixed.samples_per_s,
     })

@@ -62,8 +62,8 @@ pub(crate) enum BenchCommand {
     /// Time full training steps (forward, backward, clipping, AdamW) of the trainer's model on a
     /// fixed random batch, for comparing with the same model in PyTorch (bench/train_torch.py);
     /// with --corpus, on real samples: the data loader alone (frames decoded, latents read,
-    /// actions normalised), then training steps fed by the loader thread beside the same steps
-    /// on one fixed batch.
+    /// actions normalised) on one thread and on every core, then training steps fed by the
+    /// loader threads beside the same steps on one fixed batch.
     Train {
         /// Draw real samples from this built corpus (latents needed for wpi, lwpi and
         /// --current-latent; their shape replaces --latent-tokens/--latent-dim).
@@ -246,8 +246,8 @@ pub(crate) fn run(args: BenchArgs) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "{} ({} parameters), batch {} x {} replicas: loader {:.1} samples/s alone; training {:.2} samples/s on real samples, {:.2} on one fixed batch",
-                    r.corpus, r.parameters, r.batch, r.replicas, r.loader_samples_per_s, r.real_samples_per_s, r.fixed_samples_per_s
+                    "{} ({} parameters), batch {} x {} replicas: loader {:.1} samples/s alone on one thread, {:.1} on {}; training {:.2} samples/s on real samples, {:.2} on one fixed batch",
+                    r.corpus, r.parameters, r.batch, r.replicas, r.loader_samples_per_s, r.loader_threads_samples_per_s, r.threads, r.real_samples_per_s, r.fixed_samples_per_s
                 );
             }
             Ok(ExitCode::SUCCESS)
