@@ -1,13 +1,15 @@
 """One loader configuration on a corpus dataset: the Python side of bench/run_loader.sh.
 
     python bench/python_loader.py CORPUS DATASET oxemix THREADS WORKERS BATCHES
+    python bench/python_loader.py CORPUS DATASET oxemix-batched THREADS WORKERS BATCHES
     python bench/python_loader.py CORPUS DATASET lerobot BACKEND WORKERS BATCHES
 
 Both read every camera of DATASET (CORPUS/DATASET, a LeRobot v3.0 dataset of the corpus) with
 the 16-step action chunk from each frame (lerobot: `delta_timestamps` on `action`; oxemix: its
 `action`, `mask.action` and `action_is_pad`), frames drawn at random, batches of 32 collated by
 a torch DataLoader with WORKERS workers. oxemix: `oxemix.torch.CorpusStream` with THREADS
-loader threads a process; lerobot: `LeRobotDataset` with the video BACKEND (pyav or
+loader threads a process (oxemix-batched: the batches stacked by the loader, `batch_size=32`,
+and the DataLoader's `batch_size=None`); lerobot: `LeRobotDataset` with the video BACKEND (pyav or
 torchcodec), `shuffle=True`. One batch is read before the clock starts (workers started, files
 opened); then BATCHES batches. Prints one JSON line: samples, wall and CPU seconds (this process
 and its workers), samples/s, samples per CPU-second and the peak resident memory (this process's
@@ -43,6 +45,12 @@ def main():
 
         data = CorpusStream(corpus, seed=0, cameras=cams, threads=int(how), prefetch=2 * BATCH)
         loader = torch.utils.data.DataLoader(data, batch_size=BATCH, num_workers=workers)
+    elif kind == "oxemix-batched":
+        from oxemix.torch import CorpusStream
+
+        data = CorpusStream(corpus, seed=0, cameras=cams, threads=int(how), prefetch=2 * BATCH,
+                            batch_size=BATCH)
+        loader = torch.utils.data.DataLoader(data, batch_size=None, num_workers=workers)
     else:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -4,7 +4,8 @@
 # tests/fixtures/generate_auge_fixture.py --bench, built by `oxemix build` with its ur5e and
 # source cameras) with 16-step action chunks in batches of 32:
 #   1. oxemix's loader from Python (oxemix.torch.CorpusStream: every core's threads in one
-#      process; then one thread in each of two DataLoader workers);
+#      process, then one thread in each of two DataLoader workers; each with the DataLoader's
+#      collate, and with batches the loader stacks);
 #   2. LeRobotDataset with delta_timestamps and a DataLoader at 0, 2 and 8 workers (pyav, and
 #      torchcodec where it loads);
 #   3. the same loader inside `oxemix train` (`oxemix bench train --corpus`: batches made one
@@ -46,7 +47,9 @@ threads=$(nproc)
 run() { SVT_LOG=1 "$py" bench/python_loader.py "$corpus" auge_bench__ur5e "$@" "$batches"; }
 echo "== oxemix loader from Python"
 run oxemix "$threads" 0
+run oxemix-batched "$threads" 0
 run oxemix 1 2
+run oxemix-batched 1 2
 echo "== LeRobotDataset + DataLoader"
 for backend in pyav torchcodec; do
   if [ "$backend" = torchcodec ] && ! "$py" -c 'import torchcodec.decoders' 2>/dev/null; then

@@ -1,6 +1,8 @@
 //! The open video decoders. Each thread that makes a sample takes one [`Videos`] from the pool
 //! for the sample's time and puts it back after, so decoders are never shared between threads
-//! and a thread that reads on in the same file finds its decoder where it left it.
+//! and a thread that reads on in the same file finds its decoder where it left it. Each decoder
+//! runs on its caller's thread alone (the loader's threads are the parallelism) and decodes from
+//! the keyframe before a frame up to that frame, no further.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -26,7 +28,8 @@ impl Videos {
         let at = match self.open.iter().position(|(p, _)| p == path) {
             Some(i) => i,
             None => {
-                let mut reader = video::Mp4Reader::open(path).map_err(|e| e.to_string())?;
+                let mut reader =
+                    video::Mp4Reader::open_threads(path, 1).map_err(|e| e.to_string())?;
                 if let Some((w, h)) = size {
                     reader.set_output_size(w, h);
                 }
@@ -42,10 +45,8 @@ impl Videos {
         let reader = &mut self.open.last_mut().expect("pushed above").1;
         let (width, height) = size.unwrap_or((reader.info().width, reader.info().height));
         let frame = reader
-            .decode_range_at_most(t, t + 0.5 / fps, 1)
+            .frame_at(t, fps)
             .map_err(|e| e.to_string())?
-            .into_iter()
-            .next()
             .ok_or_else(|| format!("{}: no frame at {t:.4} s", path.display()))?;
         if frame.rgb.len() != width as usize * height as usize * 3 {
             return Err(format!(

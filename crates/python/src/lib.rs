@@ -126,6 +126,94 @@ fn sample_dict<'py>(
     Ok(d)
 }
 
+/// Samples stacked along a first axis of their own, as a DataLoader's default collate stacks
+/// them (strings as lists): one copy into each stacked array, made here rather than in Python.
+fn batch_dict<'py>(
+    py: Python<'py>,
+    corpus: &loader::Corpus,
+    samples: Vec<loader::Sample>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let b = samples.len();
+    let d = PyDict::new(py);
+    let names: Vec<&str> = samples
+        .iter()
+        .map(|s| corpus.datasets[s.dataset].name.as_str())
+        .collect();
+    d.set_item("dataset", names)?;
+    let ints = |f: &dyn Fn(&loader::Sample) -> i64| samples.iter().map(f).collect::<Vec<i64>>();
+    d.set_item(
+        "dataset_index",
+        array(py, ints(&|s| s.dataset as i64), &[b])?,
+    )?;
+    d.set_item(
+        "episode_index",
+        array(py, ints(&|s| s.episode_index as i64), &[b])?,
+    )?;
+    d.set_item("frame_index", array(py, ints(&|s| s.frame as i64), &[b])?)?;
+    d.set_item("index", array(py, ints(&|s| s.index as i64), &[b])?)?;
+    let times: Vec<f64> = samples.iter().map(|s| s.timestamp).collect();
+    d.set_item("timestamp", array(py, times, &[b])?)?;
+    let strings = |f: &dyn Fn(&loader::Sample) -> &str| -> Vec<String> {
+        samples.iter().map(|s| f(s).to_string()).collect()
+    };
+    d.set_item("task", strings(&|s| &s.task))?;
+    d.set_item(TEXT_KEY, strings(&|s| &s.text))?;
+    d.set_item(INT_KEY, strings(&|s| &s.int))?;
+    for (c, camera) in corpus.options.cameras.iter().enumerate() {
+        let first = &samples[0].images[c];
+        let (w, h) = (first.width, first.height);
+        let mut pixels = Vec::with_capacity(b * first.rgb.len());
+        for s in &samples {
+            let image = &s.images[c];
+            if (image.width, image.height) != (w, h) {
+                return Err(PyValueError::new_err(format!(
+                    "{camera}: frames of {w}x{h} and {}x{} in one batch (pass image_size to give them one size)",
+                    image.width, image.height
+                )));
+            }
+            pixels.extend_from_slice(&image.rgb);
+        }
+        d.set_item(camera, array(py, pixels, &[b, h as usize, w as usize, 3])?)?;
+    }
+    let stacked = |f: &dyn Fn(&loader::Sample) -> &[f32]| -> Vec<f32> {
+        samples.iter().flat_map(|s| f(s).iter().copied()).collect()
+    };
+    d.set_item(
+        "action",
+        array(py, stacked(&|s| &s.actions), &[b, CHUNK, ACTION_DIM])?,
+    )?;
+    d.set_item(
+        MASK_KEY,
+        array(py, stacked(&|s| &s.mask), &[b, CHUNK, ACTION_DIM])?,
+    )?;
+    let pad: Vec<bool> = samples
+        .iter()
+        .flat_map(|s| s.is_pad.iter().copied())
+        .collect();
+    d.set_item("action_is_pad", array(py, pad, &[b, CHUNK])?)?;
+    if let Some((tokens, width)) = corpus.latent_shape {
+        let zeros = vec![0f32; tokens * width];
+        for (key, pick) in [
+            (
+                "latent",
+                (|s: &loader::Sample| s.latent.as_deref()) as fn(&loader::Sample) -> Option<&[f32]>,
+            ),
+            ("latent_future", |s: &loader::Sample| {
+                s.latent_future.as_deref()
+            }),
+        ] {
+            let missing: Vec<bool> = samples.iter().map(|s| pick(s).is_none()).collect();
+            let values: Vec<f32> = samples
+                .iter()
+                .flat_map(|s| pick(s).unwrap_or(&zeros).iter().copied())
+                .collect();
+            d.set_item(format!("{key}_is_pad"), array(py, missing, &[b])?)?;
+            d.set_item(key, array(py, values, &[b, tokens, width])?)?;
+        }
+    }
+    Ok(d)
+}
+
 #[pymethods]
 impl Corpus {
     /// Opens a corpus (a directory with `oxemix.json`). `cameras`: the video features samples
@@ -368,7 +456,7 @@ impl Corpus {
     /// most), made on `threads` threads at most `prefetch` ahead. `order`: `"sampled"` (a
     /// dataset drawn by the probabilities, then a frame uniformly, position p's draw keyed by
     /// `seed` and p alone, without end) or `"sequential"` (every frame in turn).
-    #[pyo3(signature = (*, order="sampled", seed=0, start=0, step=1, count=None, threads=None, prefetch=64))]
+    #[pyo3(signature = (*, order="sampled", seed=0, start=0, step=1, count=None, threads=None, prefetch=64, batch_size=None))]
     // Python's keyword arguments, one parameter each.
     #[allow(clippy::too_many_arguments)]
     fn stream(
@@ -380,7 +468,11 @@ impl Corpus {
         count: Option<u64>,
         threads: Option<usize>,
         prefetch: usize,
+        batch_size: Option<usize>,
     ) -> PyResult<Stream> {
+        if batch_size == Some(0) {
+            return Err(PyValueError::new_err("batch_size is at least 1"));
+        }
         let order = match order {
             "sampled" => Order::Sampled { seed },
             "sequential" => Order::Sequential,
@@ -408,6 +500,7 @@ impl Corpus {
         Ok(Stream {
             corpus: self.inner.clone(),
             inner: Mutex::new(loader::Stream::new(self.inner.clone(), order, plan)),
+            batch: batch_size,
         })
     }
 }
@@ -439,11 +532,13 @@ impl Corpus {
     }
 }
 
-/// Samples in order, made ahead on the loader's threads (see `Corpus.stream`).
+/// Samples in order, made ahead on the loader's threads (see `Corpus.stream`), one at a time or
+/// stacked into batches.
 #[pyclass(module = "oxemix")]
 struct Stream {
     corpus: Arc<loader::Corpus>,
     inner: Mutex<loader::Stream>,
+    batch: Option<usize>,
 }
 
 #[pymethods]
@@ -453,12 +548,23 @@ impl Stream {
     }
 
     fn __next__<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let next = py.detach(|| self.inner.lock().unwrap_or_else(|p| p.into_inner()).next());
-        match next {
-            None => Ok(None),
-            Some(Err(e)) => Err(corpus_err(e)),
-            Some(Ok(s)) => sample_dict(py, &self.corpus, s).map(Some),
+        let Some(b) = self.batch else {
+            let next = py.detach(|| self.inner.lock().unwrap_or_else(|p| p.into_inner()).next());
+            return match next {
+                None => Ok(None),
+                Some(Err(e)) => Err(corpus_err(e)),
+                Some(Ok(s)) => sample_dict(py, &self.corpus, s).map(Some),
+            };
+        };
+        let samples = py.detach(|| {
+            let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+            inner.by_ref().take(b).collect::<Result<Vec<_>, _>>()
+        });
+        let samples = samples.map_err(corpus_err)?;
+        if samples.is_empty() {
+            return Ok(None);
         }
+        batch_dict(py, &self.corpus, samples).map(Some)
     }
 
     /// How many samples are left (None: without end).

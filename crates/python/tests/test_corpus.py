@@ -167,6 +167,27 @@ def test_a_stream_is_the_same_whatever_its_threads_and_resumes_where_it_stopped(
     assert s["observation.images.primary"].dtype == np.uint8
 
 
+def test_a_batched_stream_is_the_samples_stacked(corpus_dir):
+    c = oxemix.Corpus(corpus_dir, cameras=["observation.images.primary"], image_size=(32, 32),
+                      latents=True)
+    samples = list(c.stream(seed=9, count=10))
+    batches = list(c.stream(seed=9, count=10, batch_size=4))
+    assert [len(b["task"]) for b in batches] == [4, 4, 2]
+    for key in ["action", "mask.action", "action_is_pad", "observation.images.primary",
+                "latent", "latent_future", "latent_future_is_pad", "index", "frame_index",
+                "episode_index", "timestamp", "dataset_index"]:
+        got = np.concatenate([b[key] for b in batches])
+        want = np.stack([np.asarray(s[key]) for s in samples])
+        np.testing.assert_array_equal(got, want, err_msg=key)
+    for key in ["dataset", "task", "annotation.action_text", "annotation.action_int"]:
+        assert sum((b[key] for b in batches), []) == [s[key] for s in samples], key
+    native = oxemix.Corpus(corpus_dir, cameras=["observation.images.primary"])
+    sizes = {native[d["start"]]["observation.images.primary"].shape for d in native.datasets}
+    if len(sizes) > 1:
+        with pytest.raises(ValueError, match="pass image_size"):
+            list(native.stream(order="sequential", batch_size=len(native)))
+
+
 def test_normalised_actions_are_the_trainers(corpus_dir):
     raw = oxemix.Corpus(corpus_dir, cameras=[])
     norm = oxemix.Corpus(corpus_dir, cameras=[], normalization="dataset")

@@ -46,6 +46,14 @@ unsafe impl Send for Mp4Reader {}
 
 impl Mp4Reader {
     pub fn open(path: &Path) -> Result<Mp4Reader, VideoError> {
+        Mp4Reader::open_threads(path, 0)
+    }
+
+    /// [`Mp4Reader::open`] with a decoder of `threads` threads (0: FFmpeg's choice, one a core).
+    /// One thread is what random access wants: a frame-threaded decoder holds back a frame per
+    /// thread before the first comes out, so a seek decodes that many more, and several readers
+    /// each with a thread a core oversubscribe the machine.
+    pub fn open_threads(path: &Path, threads: usize) -> Result<Mp4Reader, VideoError> {
         init();
         if !path.is_file() {
             return Err(VideoError::invalid(path, "video file does not exist"));
@@ -58,8 +66,11 @@ impl Mp4Reader {
         let stream_index = stream.index();
         let tb = stream.time_base();
         let rate = stream.avg_frame_rate();
-        let ctx = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
+        let mut ctx = ffmpeg::codec::context::Context::from_parameters(stream.parameters())
             .map_err(VideoError::ff(path, "read codec parameters"))?;
+        if threads > 0 {
+            ctx.set_threading(ffmpeg::codec::threading::Config::count(threads));
+        }
         let codec = ctx.id();
         let decoder = ctx
             .decoder()
@@ -208,6 +219,62 @@ impl Mp4Reader {
         to_s: f64,
     ) -> Result<Vec<DecodedFrame>, VideoError> {
         self.decode_range_at_most(from_s, to_s, usize::MAX)
+    }
+
+    /// The frame shown at `t` seconds (the first whose time lies in `[t, t + 0.5 / fps)`, with
+    /// LeRobot's 1e-4 s margin), decoded from the keyframe before it and no further: unlike
+    /// [`Mp4Reader::decode_range`], which reads on to the next frame to know the range is over,
+    /// it stops at the frame it returns. `None` where no frame lies there.
+    pub fn frame_at(&mut self, t: f64, fps: f64) -> Result<Option<DecodedFrame>, VideoError> {
+        const EPS: f64 = 1e-4;
+        if !(t.is_finite() && fps.is_finite() && fps > 0.0) {
+            return Err(VideoError::invalid(
+                &self.path,
+                format!("no frame at {t} s of a stream at {fps} frames a second"),
+            ));
+        }
+        let (from_s, to_s) = (t - EPS, t + 0.5 / fps);
+        // The keyframe at or before a quarter frame past `t`: the frame's own where it is one
+        // (seeking to just before `t` would land on the keyframe before it and decode a GOP
+        // more), its timestamp a little late or early as a container rounds it.
+        let target = ((t + 0.25 / fps).max(0.0) * 1_000_000.0) as i64;
+        if self.ictx.seek(target, ..target.saturating_add(1)).is_err() {
+            self.rewind()?;
+        }
+        self.decoder.flush();
+        let mut decoded = ffmpeg::frame::Video::empty();
+        let stream_index = self.stream_index;
+        let mut iter = self.ictx.packets();
+        loop {
+            let next = iter.next();
+            match &next {
+                Some((stream, packet)) => {
+                    if stream.index() != stream_index {
+                        continue;
+                    }
+                    self.decoder
+                        .send_packet(packet)
+                        .map_err(VideoError::ff(&self.path, "decode packet"))?;
+                }
+                None => {
+                    let _ = self.decoder.send_eof();
+                }
+            }
+            while self.decoder.receive_frame(&mut decoded).is_ok() {
+                let pts = decoded.timestamp().or(decoded.pts()).unwrap_or(0);
+                let time = pts as f64 * self.time_base;
+                if time >= to_s {
+                    return Ok(None);
+                }
+                if time >= from_s {
+                    let rgb = to_rgb(&self.path, &mut self.scaler, &decoded, self.out_size)?;
+                    return Ok(Some(DecodedFrame { time_s: time, rgb }));
+                }
+            }
+            if next.is_none() {
+                return Ok(None);
+            }
+        }
     }
 
     /// [`Mp4Reader::decode_range`], refusing (before decoding further) a range that holds more

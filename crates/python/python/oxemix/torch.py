@@ -33,10 +33,11 @@ class CorpusStream(IterableDataset):
     threads in each worker (default: 1 in a worker, every core without workers)."""
 
     def __init__(self, path, *, order="sampled", seed=0, start=0, count=None, threads=None,
-                 prefetch=64, **options):
+                 prefetch=64, batch_size=None, **options):
         super().__init__()
         self.path, self.order, self.seed = str(path), order, seed
         self.start, self.count, self.threads, self.prefetch = start, count, threads, prefetch
+        self.batch_size = batch_size
         self.options = options
 
     def __iter__(self):
@@ -48,7 +49,8 @@ class CorpusStream(IterableDataset):
             count = max(0, math.ceil((self.count - w) / n))
         corpus = Corpus(self.path, **self.options)
         stream = corpus.stream(order=self.order, seed=self.seed, start=self.start + w, step=n,
-                               count=count, threads=threads, prefetch=self.prefetch)
+                               count=count, threads=threads, prefetch=self.prefetch,
+                               batch_size=self.batch_size)
         for sample in stream:
             yield to_torch(sample)
 
