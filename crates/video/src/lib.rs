@@ -261,6 +261,42 @@ mod tests {
         (codec, r.info().clone())
     }
 
+    /// `frame_at` (the loader's random access: a one-thread decoder, the frame's own keyframe,
+    /// no decoding past it) gives each frame exactly as `decode_range` does, in any order and
+    /// in either codec, and nothing between or past the frames.
+    #[test]
+    fn frame_at_is_each_frame_decode_range_gives_in_any_order() {
+        for config in [EncoderConfig::default(), EncoderConfig::h264()] {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("v.mp4");
+            let mut w = Mp4Writer::create(&path, 64, 64, ten(), &config).unwrap();
+            for t in 0..9 {
+                w.push_rgb(&gradient(64, 64, t)).unwrap();
+            }
+            w.finish().unwrap();
+            let all = Mp4Reader::open(&path)
+                .unwrap()
+                .decode_range(0.0, 1.0)
+                .unwrap();
+            assert_eq!(all.len(), 9);
+            let mut r = Mp4Reader::open_threads(&path, 1).unwrap();
+            for i in [4usize, 0, 8, 3, 3, 7, 1, 6, 2, 5] {
+                let f = r.frame_at(ten().time_of(i as u64), 10.0).unwrap().unwrap();
+                assert_eq!(f.time_s, all[i].time_s, "{:?} frame {i}", config.codec);
+                assert!(f.rgb == all[i].rgb, "{:?} frame {i}'s pixels", config.codec);
+            }
+            assert!(
+                r.frame_at(0.9, 10.0).unwrap().is_none(),
+                "past the last frame"
+            );
+            assert!(
+                r.frame_at(0.33, 10.0).unwrap().is_none(),
+                "between frames 3 and 4"
+            );
+            assert!(r.frame_at(f64::NAN, 10.0).is_err());
+        }
+    }
+
     /// yuv420p needs even sides: a 67x65 camera (odd, as bc_z's 171x213) is encoded 68x66, its
     /// last column and row repeated, in either codec.
     #[test]
