@@ -12,9 +12,9 @@
 //!
 //! [`Corpus::open`] reads every dataset's actions, tasks and descriptions into memory and maps
 //! the latents shards; frames are decoded when a sample is made, by whichever thread makes it,
-//! each thread with decoders of its own ([`videos`]). [`Stream`] makes samples in a seeded order
-//! (drawn by the corpus's sampling probabilities, or every frame in turn) on several threads
-//! with a bounded prefetch, in the same order whatever the number of threads.
+//! each thread with decoders of its own (the `videos` module). [`Stream`] makes samples in a
+//! seeded order (drawn by the corpus's sampling probabilities, or every frame in turn) on
+//! several threads with a bounded prefetch, in the same order whatever the number of threads.
 
 use std::path::{Path, PathBuf};
 

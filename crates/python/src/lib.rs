@@ -1,5 +1,5 @@
 //! `oxemix._native`: the corpus loader (`crates/loader`) for Python. The package's Python half
-//! (`python/oxemix/`) re-exports [`Corpus`] and adds the PyTorch datasets.
+//! (`python/oxemix/`) re-exports `Corpus` and adds the PyTorch datasets.
 //!
 //! A sample is a dict keyed as LeRobot keys its items, with numpy arrays that own the loader's
 //! buffers (no copy): each camera's frame (height, width, 3) uint8, `action` and `mask.action`
