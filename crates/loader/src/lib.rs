@@ -178,7 +178,10 @@ pub struct Sample {
     /// last step repeated, as LeRobot pads.
     pub actions: Vec<f32>,
     pub mask: Vec<f32>,
-    /// (CHUNK) whether step k lies past the episode's end.
+    /// (CHUNK) whether step k lies past the episode's end (LeRobot's `action_is_pad`). Under
+    /// [`ChunkTiming::Vlaflow`] a shifted slot reads one step later, so its step at the first
+    /// padded position still holds the episode's last action: the trainer's mask
+    /// ([`Corpus::zero_padding`]) keeps it.
     pub is_pad: Vec<bool>,
     pub text: String,
     pub int: String,
@@ -594,10 +597,9 @@ fn open_dataset(
             videos.push((span.path.clone(), span.from_timestamp));
         }
         let ep = ds.read_episode_data(e).map_err(|e| e.to_string())?;
+        // An episode without frames is kept (no frame refers to it), so episodes stay at the
+        // dataset's own positions.
         let n = ep.length;
-        if n == 0 {
-            continue;
-        }
         let (actions, mask) = episode_actions(&ep, norm)?;
         let strings = |key: &str| ep.strings.get(key).cloned().unwrap_or_default();
         for f in 0..n {

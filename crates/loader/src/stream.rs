@@ -5,12 +5,13 @@
 //! split between threads, DataLoader workers or resumed runs), or the corpus's frames in turn.
 //! A [`Stream`] takes the positions `start, start + step, start + 2 step, ...` (a worker `w` of
 //! `n` takes `start + w` and step `n`), makes their samples on its threads, at most `prefetch`
-//! ahead of the reader, and hands them out in position order.
+//! ahead of the reader (however slow one sample is), and hands them out in position order; a
+//! sample that fails is that position's error, and the stream goes on.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
 use crate::{Corpus, Sample};
@@ -119,6 +120,13 @@ impl Default for Plan {
 
 type Made = (u64, Result<Sample, String>);
 
+/// How far the reader has read: a worker makes position j only while j < handed + prefetch, so
+/// no more than `prefetch` samples wait, however slow one of them is.
+struct Gate {
+    handed: Mutex<u64>,
+    moved: Condvar,
+}
+
 /// Samples of an [`Order`] at a [`Plan`]'s positions, in order (see the module's docs).
 pub struct Stream {
     rx: Option<Receiver<Made>>,
@@ -127,13 +135,49 @@ pub struct Stream {
     /// there are.
     next: u64,
     total: Option<u64>,
+    /// Set once the workers are gone before the end: the error was handed out, nothing follows.
+    broken: bool,
     stop: Arc<AtomicBool>,
+    gate: Arc<Gate>,
     workers: Vec<JoinHandle<()>>,
+}
+
+/// Position `j`'s sample: its frame drawn, the sample made; a panic while making it becomes
+/// that position's error, so the stream goes on (and the reader is told which one failed).
+fn make(
+    corpus: &Corpus,
+    order: Order,
+    weights: &[f64],
+    plan: &Plan,
+    step: u64,
+    j: u64,
+) -> Result<Sample, String> {
+    let position = step
+        .checked_mul(j)
+        .and_then(|x| x.checked_add(plan.start))
+        .ok_or_else(|| format!("position {} + {j} x {step} is past 2^64", plan.start))?;
+    let made = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        match order.frame(corpus, weights, position) {
+            Some((d, f)) => corpus.sample(d, f),
+            None => Err(format!(
+                "{}: no frame at position {position} (the corpus has {} frames)",
+                corpus.options.corpus.display(),
+                corpus.len()
+            )),
+        }
+    }));
+    made.unwrap_or_else(|_| {
+        Err(format!(
+            "{}: the loader failed on position {position} (a bug: please report it with the message above)",
+            corpus.options.corpus.display()
+        ))
+    })
 }
 
 impl Stream {
     pub fn new(corpus: Arc<Corpus>, order: Order, plan: Plan) -> Stream {
         let step = plan.step.max(1);
+        let prefetch = plan.prefetch.max(1);
         let total = {
             let left = order
                 .len(&corpus)
@@ -143,36 +187,43 @@ impl Stream {
                 (a, b) => a.or(b),
             }
         };
-        let (tx, rx) = sync_channel::<Made>(plan.prefetch.max(1));
+        // The gate keeps every position a worker makes below handed + prefetch, so at most
+        // `prefetch` samples are ever sent and not yet handed out: a send never waits forever.
+        let (tx, rx) = sync_channel::<Made>(prefetch);
         let claimed = Arc::new(AtomicU64::new(0));
         let stop = Arc::new(AtomicBool::new(false));
+        let gate = Arc::new(Gate {
+            handed: Mutex::new(0),
+            moved: Condvar::new(),
+        });
         let weights = Arc::new(corpus.weights());
         let workers = (0..plan.threads.max(1))
             .map(|_| {
-                let (corpus, tx, claimed, stop, weights) = (
+                let (corpus, tx, claimed, stop, gate, weights) = (
                     corpus.clone(),
                     tx.clone(),
                     claimed.clone(),
                     stop.clone(),
+                    gate.clone(),
                     weights.clone(),
                 );
                 std::thread::spawn(move || loop {
-                    if stop.load(Ordering::Relaxed) {
-                        return;
-                    }
                     let j = claimed.fetch_add(1, Ordering::Relaxed);
                     if total.is_some_and(|t| j >= t) {
                         return;
                     }
-                    let position = plan.start + j * step;
-                    let made = match order.frame(&corpus, &weights, position) {
-                        Some((d, f)) => corpus.sample(d, f),
-                        None => Err(format!(
-                            "{}: no frame at position {position} (the corpus has {} frames)",
-                            corpus.options.corpus.display(),
-                            corpus.len()
-                        )),
-                    };
+                    {
+                        let mut handed = gate.handed.lock().unwrap_or_else(|p| p.into_inner());
+                        while j >= handed.saturating_add(prefetch as u64)
+                            && !stop.load(Ordering::Relaxed)
+                        {
+                            handed = gate.moved.wait(handed).unwrap_or_else(|p| p.into_inner());
+                        }
+                    }
+                    if stop.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    let made = make(&corpus, order, &weights, &plan, step, j);
                     if tx.send((j, made)).is_err() {
                         return;
                     }
@@ -184,7 +235,9 @@ impl Stream {
             waiting: BTreeMap::new(),
             next: 0,
             total,
+            broken: false,
             stop,
+            gate,
             workers,
         }
     }
@@ -199,16 +252,29 @@ impl Iterator for Stream {
     type Item = Result<Sample, String>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        if self.total.is_some_and(|t| self.next >= t) {
+        if self.broken || self.total.is_some_and(|t| self.next >= t) {
             return None;
         }
         loop {
             if let Some(made) = self.waiting.remove(&self.next) {
                 self.next += 1;
+                *self.gate.handed.lock().unwrap_or_else(|p| p.into_inner()) = self.next;
+                self.gate.moved.notify_all();
                 return Some(made);
             }
-            let (j, made) = self.rx.as_ref()?.recv().ok()?;
-            self.waiting.insert(j, made);
+            match self.rx.as_ref()?.recv() {
+                Ok((j, made)) => {
+                    self.waiting.insert(j, made);
+                }
+                Err(_) => {
+                    // Every worker is gone and position `next` never came.
+                    self.broken = true;
+                    return Some(Err(format!(
+                        "the loader's threads stopped before sample {} of the stream",
+                        self.next
+                    )));
+                }
+            }
         }
     }
 }
@@ -216,7 +282,12 @@ impl Iterator for Stream {
 impl Drop for Stream {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        // A worker waiting to send sees the channel closed.
+        // A worker waiting at the gate wakes and sees the stop; one waiting to send sees the
+        // channel closed.
+        {
+            let _handed = self.gate.handed.lock().unwrap_or_else(|p| p.into_inner());
+            self.gate.moved.notify_all();
+        }
         self.rx = None;
         for w in self.workers.drain(..) {
             let _ = w.join();

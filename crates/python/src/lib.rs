@@ -556,11 +556,16 @@ impl Stream {
                 Some(Ok(s)) => sample_dict(py, &self.corpus, s).map(Some),
             };
         };
-        let samples = py.detach(|| {
+        // The whole batch's positions are taken even where one fails, so the next batch starts
+        // where this one ends.
+        let made: Vec<Result<loader::Sample, String>> = py.detach(|| {
             let mut inner = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-            inner.by_ref().take(b).collect::<Result<Vec<_>, _>>()
+            inner.by_ref().take(b).collect()
         });
-        let samples = samples.map_err(corpus_err)?;
+        let samples = made
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(corpus_err)?;
         if samples.is_empty() {
             return Ok(None);
         }
@@ -568,12 +573,15 @@ impl Stream {
     }
 
     /// How many samples are left (None: without end).
-    fn __length_hint__(&self) -> usize {
-        self.inner
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .remaining()
-            .map_or(0, |n| n as usize)
+    fn __length_hint__(&self, py: Python<'_>) -> usize {
+        // Without the GIL: another thread may hold the stream, waiting for a sample.
+        let left = py.detach(|| {
+            self.inner
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .remaining()
+        });
+        left.map_or(0, |n| n as usize)
     }
 }
 

@@ -655,10 +655,11 @@ pub fn train(
     // The loaders make the batches of the coming steps, one thread a core: loader j the steps
     // first + j, first + j + n, ..., each batch a function of the seed and its step alone, so
     // the run is the same whatever the number of threads.
-    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // (At most 8 threads, each one batch ahead: 16 batches in memory at most.)
+    let n = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
     let (mut feeds, mut loaders) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for j in 0..n as u64 {
-        let (tx, rx) = mpsc::sync_channel::<Result<crate::model::Batch, String>>(2);
+        let (tx, rx) = mpsc::sync_channel::<Result<crate::model::Batch, String>>(1);
         let (source, m, cfg) = (source.clone(), cfg.model.clone(), cfg.clone());
         loaders.push(std::thread::spawn(move || {
             let mut step = first + j;

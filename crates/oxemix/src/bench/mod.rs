@@ -450,7 +450,7 @@ pub fn train_corpus_bench(
         training_batch(&source, &cfg, batch, replicas, 0, step).map_err(anyhow::Error::msg)?;
     }
     let loader = (steps * batch) as f64 / t0.elapsed().as_secs_f64();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(8));
     let t0 = Instant::now();
     std::thread::scope(|scope| -> anyhow::Result<()> {
         let made: Vec<_> = (0..threads as u64)
