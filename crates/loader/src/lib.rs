@@ -714,19 +714,9 @@ mod tests {
         v[k * ACTION_DIM + slot]
     }
 
-    #[test]
-    fn a_chunk_pads_past_the_end_as_lerobot_does_and_the_trainer_sees_only_valid_steps() {
-        let d = dataset(Vec::new());
-        let (actions, mask, is_pad) = chunk(&d, &d.episodes[0], 1);
-        assert_eq!(at(&actions, 0, 2), 102.0);
-        assert_eq!(at(&actions, 1, 2), 202.0);
-        // Past the end: the last step repeated, marked as padding, its mask as stored.
-        assert_eq!(at(&actions, 2, 2), 202.0);
-        assert_eq!(at(&actions, 15, 13), 213.0);
-        assert_eq!(at(&mask, 15, 13), 1.0);
-        assert_eq!(is_pad[..3], [false, false, true]);
-        assert!(is_pad[2..].iter().all(|&p| p));
-        let mut s = Sample {
+    /// The sample of frame 1 of [`dataset`]'s episode, with this chunk.
+    fn frame_one(actions: Vec<f32>, mask: Vec<f32>, is_pad: Vec<bool>) -> Sample {
+        Sample {
             dataset: 0,
             episode: 0,
             episode_index: 7,
@@ -742,7 +732,22 @@ mod tests {
             int: String::new(),
             latent: None,
             latent_future: None,
-        };
+        }
+    }
+
+    #[test]
+    fn a_chunk_pads_past_the_end_as_lerobot_does_and_the_trainer_sees_only_valid_steps() {
+        let d = dataset(Vec::new());
+        let (actions, mask, is_pad) = chunk(&d, &d.episodes[0], 1);
+        assert_eq!(at(&actions, 0, 2), 102.0);
+        assert_eq!(at(&actions, 1, 2), 202.0);
+        // Past the end: the last step repeated, marked as padding, its mask as stored.
+        assert_eq!(at(&actions, 2, 2), 202.0);
+        assert_eq!(at(&actions, 15, 13), 213.0);
+        assert_eq!(at(&mask, 15, 13), 1.0);
+        assert_eq!(is_pad[..3], [false, false, true]);
+        assert!(is_pad[2..].iter().all(|&p| p));
+        let mut s = frame_one(actions, mask, is_pad);
         zero_padding(&d, &mut s);
         assert_eq!(at(&s.actions, 1, 2), 202.0);
         assert_eq!((at(&s.actions, 2, 2), at(&s.mask, 2, 2)), (0.0, 0.0));
@@ -758,23 +763,7 @@ mod tests {
             [-0.5, 100.0, 200.0]
         );
         assert_eq!(at(&actions, 0, 1), 101.0);
-        let mut s = Sample {
-            dataset: 0,
-            episode: 0,
-            episode_index: 7,
-            frame: 1,
-            index: 1,
-            timestamp: 0.1,
-            task: "t".into(),
-            images: Vec::new(),
-            actions,
-            mask,
-            is_pad: vec![false; CHUNK],
-            text: String::new(),
-            int: String::new(),
-            latent: None,
-            latent_future: None,
-        };
+        let mut s = frame_one(actions, mask, vec![false; CHUNK]);
         zero_padding(&d, &mut s);
         // The shifted slot reads frame 1 + k - 1: valid one step longer than the others.
         assert_eq!(at(&s.mask, 2, 0), 1.0);
