@@ -9,7 +9,9 @@
 //! - [`lists`]: each dataset's quarantine and filtered lists, typed, with the runs of
 //!   unreadable episodes joined across shard boundaries.
 //! - [`provenance`]: a dataset's `meta/oxemix.json`, where its data came from and how it was
-//!   mapped.
+//!   mapped; [`slots`]: what each of its action slots holds.
+//! - [`gr00t`]: each dataset's `meta/modality.json` and `meta/stats_gr00t.json`, what
+//!   GR00T-style loaders (VLAFlow's, Isaac-GR00T's) read.
 //! - [`latents`]: a dataset's `latents/` store: its typed `meta.json` (stamped), the pooling
 //!   it records, the index's columns.
 //!
@@ -18,6 +20,8 @@
 //! files for a reader without the code. [`space`] needs nothing; the files' modules sit behind
 //! the default `files` feature (they read through `lerobot`, and so need FFmpeg).
 
+#[cfg(feature = "files")]
+pub mod gr00t;
 #[cfg(feature = "files")]
 pub mod latents;
 #[cfg(feature = "files")]
@@ -28,6 +32,8 @@ pub mod manifest;
 pub mod norm;
 #[cfg(feature = "files")]
 pub mod provenance;
+#[cfg(feature = "files")]
+pub mod slots;
 pub mod space;
 
 #[cfg(feature = "files")]

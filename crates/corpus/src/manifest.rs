@@ -221,6 +221,10 @@ pub struct DatasetEntry {
     /// built before it was recorded (then its group decides, [`StatsKind::of`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stats_kind: Option<StatsKind>,
+    /// What each of its 14 action slots holds, from its manifest (unit, step or target, frame,
+    /// rotation form, gripper convention); absent in a corpus built before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<Vec<crate::slots::SlotSemantics>>,
 }
 
 /// Which statistics the per-embodiment normalisation (VLAFlow's, [`crate::norm::NormMode::Embodiment`])

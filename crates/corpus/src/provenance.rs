@@ -70,6 +70,10 @@ pub struct ActionLayout {
     /// recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub from_poses: Option<Vec<usize>>,
+    /// What each of the 14 slots holds, in slot order; absent in datasets built before it was
+    /// recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slots: Option<Vec<crate::slots::SlotSemantics>>,
 }
 
 impl Provenance {

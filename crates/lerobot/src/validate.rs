@@ -137,6 +137,7 @@ pub fn validate(root: &Path) -> Report {
     check_data(&mut c, &info, &features, &episodes);
     check_stats(&mut c, &features);
     check_videos(&mut c, &info, &features, &episodes);
+    check_modality(&mut c, &features, &episodes);
     report.problems = c.problems;
     report.notes = c.notes;
     report
@@ -926,5 +927,88 @@ fn check_videos(c: &mut Checker, info: &Info, features: &[Feature], episodes: &[
                 }
             }
         }
+    }
+}
+
+/// `meta/modality.json`, where a dataset has one (GR00T-style loaders read it: VLAFlow's
+/// `LeRobotSingleDataset`, Isaac-GR00T's): every state and action entry a slice `start < end`
+/// within its `original_key` column, every video entry a camera, every annotation a column; and,
+/// since those loaders open an episode's video by its data file's chunk and file index, every
+/// episode's videos in the files its data indices name.
+fn check_modality(c: &mut Checker, features: &[Feature], episodes: &[EpisodeMeta]) {
+    let path = c.root.join("meta/modality.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return;
+    };
+    let m: Value = match serde_json::from_str(&text) {
+        Ok(v) => v,
+        Err(e) => return c.fail(&path, format!("not JSON: {e}")),
+    };
+    let feature = |k: &str| features.iter().find(|f| f.key == k);
+    for section in ["state", "action", "video"] {
+        if !m[section].is_object() {
+            c.fail(
+                &path,
+                format!("'{section}' is missing or not an object (GR00T's schema requires it)"),
+            );
+        }
+    }
+    for section in ["state", "action"] {
+        let default_key = if section == "state" {
+            "observation.state"
+        } else {
+            "action"
+        };
+        for (subkey, e) in m[section].as_object().into_iter().flatten() {
+            let key = e["original_key"].as_str().unwrap_or(default_key);
+            let (start, end) = (e["start"].as_u64(), e["end"].as_u64());
+            let width = feature(key)
+                .filter(|f| !f.is_video() && !f.is_image() && f.dtype != "string")
+                .map(|f| f.shape.iter().product::<usize>() as u64);
+            match (start, end, width) {
+                (Some(a), Some(b), Some(w)) if a < b && b <= w => {}
+                (Some(a), Some(b), Some(w)) => c.fail(
+                    &path,
+                    format!("{section}.{subkey}: [{a}:{b}] is not a slice of '{key}' ({w} values)"),
+                ),
+                (_, _, None) => c.fail(
+                    &path,
+                    format!("{section}.{subkey}: original_key '{key}' is not a numeric feature of info.json"),
+                ),
+                _ => c.fail(&path, format!("{section}.{subkey}: start and end must be whole numbers")),
+            }
+        }
+    }
+    for (subkey, e) in m["video"].as_object().into_iter().flatten() {
+        let key = e["original_key"].as_str().unwrap_or(subkey);
+        if !feature(key).is_some_and(|f| f.is_video() || f.is_image()) {
+            c.fail(
+                &path,
+                format!("video.{subkey}: original_key '{key}' is not a camera of info.json"),
+            );
+        }
+    }
+    for (subkey, e) in m["annotation"].as_object().into_iter().flatten() {
+        let fallback = format!("annotation.{subkey}");
+        let key = e["original_key"].as_str().unwrap_or(&fallback);
+        if feature(key).is_none() && !crate::format::is_default_feature(key) {
+            c.fail(
+                &path,
+                format!("annotation.{subkey}: original_key '{key}' is not a column"),
+            );
+        }
+    }
+    if let Some(ep) = episodes.iter().find(|ep| {
+        ep.videos
+            .values()
+            .any(|&(chunk, file, _, _)| (chunk, file) != ep.data)
+    }) {
+        c.fail(
+            &path,
+            format!(
+                "episode {}: its videos are not in the files its data indices (chunk {}, file {}) name, and GR00T-style loaders open them by those; write the dataset with the data and video files rolling over together (oxemix build does)",
+                ep.index, ep.data.0, ep.data.1
+            ),
+        );
     }
 }

@@ -29,6 +29,8 @@ pub use kind::SourceKind;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use corpus::slots::{Frame, Quantity, SlotSemantics, StepKind, Unit};
+use corpus::space::ACTION_NAMES;
 use ingest::rlds::tfds::{Leaf, TfdsFeature};
 use serde::Deserialize;
 use toml::Spanned;
@@ -224,7 +226,21 @@ struct ManifestFile {
     episode: EpisodeSection,
     #[serde(default)]
     filters: FiltersSection,
+    #[serde(default)]
+    action: ActionSection,
     arm: ArmsSection,
+}
+
+/// What the dataset's stored actions are, where the arms take them as stored (`"KEY[a:b]"`,
+/// `scaled_of`): steps, rates or targets, and the frame they are in. An operation on poses
+/// (`delta_of`, `relative_rotation_of`, ...) says this itself.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ActionSection {
+    /// `delta`, `velocity`, `absolute` or `unknown` (the default).
+    kind: Option<StepKind>,
+    /// `base`, `end_effector` or `unknown` (the default).
+    frame: Option<Frame>,
 }
 
 /// What the dataset records for the episode filters a mixture may apply.
@@ -420,6 +436,10 @@ pub struct SourceManifest {
     pub arms: [Option<Arm>; 2],
     /// Where the dataset records each episode's success (`[filters] success`).
     pub success: Option<filter::SuccessRule>,
+    /// What stored actions are (`[action] kind`), where a slot takes them as stored.
+    pub action_kind: StepKind,
+    /// The frame their steps are in (`[action] frame`).
+    pub action_frame: Frame,
 }
 
 pub(crate) fn line_of(text: &str, offset: usize) -> usize {
@@ -730,7 +750,130 @@ impl SourceManifest {
                 }
                 None => None,
             },
+            action_kind: file.action.kind.unwrap_or(StepKind::Unknown),
+            action_frame: file.action.frame.unwrap_or(Frame::Unknown),
         })
+    }
+
+    /// What each of the 14 slots holds (left arm 0..6, right 7..13), as `meta/oxemix.json`
+    /// records it (`action.slots`): a slot no arm fills is `none` (with OpenVLA's constant
+    /// under `--openvla-padding`); a filled one has its unit (m and rad for physical units),
+    /// whether it is a step or a target, the frame of a step and how a rotation is written.
+    /// A gripper is always a target in the corpus's convention, 1 open and 0 closed.
+    pub fn slot_semantics(&self) -> Vec<SlotSemantics> {
+        let (metre, radian) = if self.physical_units {
+            (Unit::Metre, Unit::Radian)
+        } else {
+            (Unit::Unitless, Unit::Unitless)
+        };
+        let mut out = Vec::with_capacity(14);
+        for arm in &self.arms {
+            let empty = Arm::default();
+            let arm = arm.as_ref().unwrap_or(&empty);
+            let groups = [
+                (
+                    Quantity::Translation,
+                    &arm.translation,
+                    3,
+                    arm.padded.translation,
+                ),
+                (Quantity::Rotation, &arm.rotation, 3, arm.padded.rotation),
+                (Quantity::Gripper, &arm.gripper, 1, arm.padded.gripper),
+            ];
+            for (quantity, slots, n, padded) in groups {
+                // A key narrower than its group (language_table's planar x, y) fills only its
+                // first values; the others are padding.
+                let filled = slots.as_ref().map_or(0, |s| match s.key().end {
+                    Some(end) if !s.reads_quaternion() => end.saturating_sub(s.key().start).min(n),
+                    _ => n,
+                });
+                for k in 0..n {
+                    let name = ACTION_NAMES[out.len()].to_string();
+                    let none = SlotSemantics {
+                        name,
+                        quantity: Quantity::None,
+                        unit: None,
+                        kind: None,
+                        frame: None,
+                        representation: None,
+                        convention: None,
+                        padded: padded.filter(|_| self.padding_valid),
+                    };
+                    let slot = match slots {
+                        Some(s) if k < filled => {
+                            self.filled_slot(none, quantity, s, metre, radian, arm)
+                        }
+                        _ => none,
+                    };
+                    out.push(slot);
+                }
+            }
+        }
+        out
+    }
+
+    fn filled_slot(
+        &self,
+        none: SlotSemantics,
+        quantity: Quantity,
+        s: &Slots,
+        metre: Unit,
+        radian: Unit,
+        arm: &Arm,
+    ) -> SlotSemantics {
+        let stored = |s: &Slots| match s {
+            Slots::Direct(_) | Slots::ScaledOf(..) | Slots::RpyOfQuaternion(..) => self.action_kind,
+            _ => StepKind::Delta,
+        };
+        let frame = match s {
+            Slots::RelativeRotationOf(_) | Slots::RelativeRotationOfQuaternion(..) => {
+                Frame::EndEffector
+            }
+            _ => self.action_frame,
+        };
+        let rotation = match s {
+            Slots::RelativeRotationOf(_) | Slots::RelativeRotationOfQuaternion(..) => {
+                "relative_rotation"
+            }
+            Slots::EulerDifferenceOf(_) | Slots::EulerDifferenceOfQuaternion(..) => {
+                "euler_difference"
+            }
+            Slots::RpyOfQuaternion(..) => "rpy",
+            _ => "as_stored",
+        };
+        let base = SlotSemantics {
+            quantity,
+            padded: None,
+            ..none
+        };
+        match quantity {
+            Quantity::Translation => SlotSemantics {
+                unit: Some(metre),
+                kind: Some(stored(s)),
+                frame: Some(frame),
+                ..base
+            },
+            Quantity::Rotation => SlotSemantics {
+                unit: Some(radian),
+                kind: Some(stored(s)),
+                frame: Some(frame),
+                representation: Some(rotation.into()),
+                ..base
+            },
+            _ => {
+                let binary = arm
+                    .gripper_ops
+                    .iter()
+                    .any(|o| o == "binarize" || o == "rel2abs");
+                SlotSemantics {
+                    unit: Some(Unit::Unitless),
+                    kind: Some(StepKind::Absolute),
+                    representation: Some(if binary { "binary" } else { "continuous" }.into()),
+                    convention: Some("1 = open, 0 = closed".into()),
+                    ..base
+                }
+            }
+        }
     }
 
     /// The 14-D slots whose values are differences of consecutive poses (left arm 0..6, right

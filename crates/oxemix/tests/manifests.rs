@@ -156,3 +156,71 @@ fn check_lerobot(dir: &Path, m: &SourceManifest) -> Option<String> {
     assert_eq!(serde_json::json!(names), state.names, "{}", m.name);
     Some(m.name.clone())
 }
+
+/// The slot semantics `meta/oxemix.json` records come from the manifests: what a pose
+/// operation implies, what `[action]` declares for values taken as stored, and the units.
+#[test]
+fn each_manifest_says_what_its_slots_hold() {
+    use corpus::slots::{Frame, Quantity, StepKind, Unit};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../manifests");
+    let load = |name: &str| SourceManifest::load(&dir.join(format!("{name}.toml"))).unwrap();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") && !p.ends_with("oxemix.toml") {
+            if let Ok(m) = SourceManifest::load(&p) {
+                let s = m.slot_semantics();
+                assert_eq!(s.len(), 14, "{}", p.display());
+                let names: Vec<&str> = s.iter().map(|s| s.name.as_str()).collect();
+                assert_eq!(names, corpus::space::ACTION_NAMES, "{}", p.display());
+            }
+        }
+    }
+
+    // Single-arm, as stored, declared: fractal's base-frame displacements.
+    let s = load("fractal20220817_data").slot_semantics();
+    assert!(s[..7]
+        .iter()
+        .all(|s| s.quantity == Quantity::None && s.padded.is_none()));
+    assert_eq!(s[7].quantity, Quantity::Translation);
+    assert_eq!(s[7].unit, Some(Unit::Metre));
+    assert_eq!(s[7].kind, Some(StepKind::Delta));
+    assert_eq!(s[7].frame, Some(Frame::Base));
+    assert_eq!(s[10].unit, Some(Unit::Radian));
+    assert_eq!(s[10].representation.as_deref(), Some("as_stored"));
+    assert_eq!(s[13].quantity, Quantity::Gripper);
+    assert_eq!(s[13].kind, Some(StepKind::Absolute));
+    assert_eq!(s[13].representation.as_deref(), Some("binary"));
+    assert_eq!(s[13].convention.as_deref(), Some("1 = open, 0 = closed"));
+    assert!(!s[7].absolute() && s[13].absolute());
+
+    // Derived from poses: Bridge's relative rotation is in the end effector's frame.
+    let s = load("bridge_orig").slot_semantics();
+    assert_eq!(s[7].kind, Some(StepKind::Delta));
+    assert_eq!(s[7].frame, Some(Frame::Unknown));
+    assert_eq!(s[10].frame, Some(Frame::EndEffector));
+    assert_eq!(s[10].representation.as_deref(), Some("relative_rotation"));
+
+    // Unitless commands and absolute targets.
+    let s = load("ucsd_kitchen_dataset_converted_externally_to_rlds").slot_semantics();
+    assert_eq!(s[7].unit, Some(Unit::Unitless));
+    assert_eq!(s[7].kind, Some(StepKind::Absolute));
+    assert!(s[7].absolute());
+
+    // A planar key fills x and y; z, the rotation and the gripper are OpenVLA's padding, recorded
+    // as such only where the build writes it.
+    let m = load("language_table");
+    let s = m.slot_semantics();
+    assert_eq!(s[8].quantity, Quantity::Translation);
+    assert_eq!(s[9].quantity, Quantity::None);
+    assert_eq!(s[9].padded, None);
+    let s = m.with_padding_valid(true).slot_semantics();
+    assert_eq!(s[9].padded, Some(0.0));
+    assert_eq!(s[13].padded, Some(1.0));
+    assert_eq!(s[12].quantity, Quantity::None);
+
+    // Bimanual, in the base frame.
+    let s = load("robocoin_cobot_magic").slot_semantics();
+    assert!(s.iter().all(|s| s.filled()));
+    assert_eq!(s[0].frame, Some(Frame::Base));
+    assert_eq!(s[3].frame, Some(Frame::EndEffector));
+}

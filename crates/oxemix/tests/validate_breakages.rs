@@ -619,3 +619,88 @@ fn strings_of(a: &dyn arrow_array::Array) -> Vec<String> {
         .map(|s| s.unwrap_or_default().to_string())
         .collect()
 }
+
+/// A `meta/modality.json` (GR00T-style loaders') is checked against the dataset: what
+/// `corpus::gr00t` writes passes; a slice past its column, a camera or a column that is not
+/// there are each a problem naming the file and the key.
+#[test]
+fn a_modality_json_that_names_what_is_not_there_is_reported() {
+    let write_modality = |root: &Path| {
+        let info = lerobot::read_info(root).unwrap();
+        let m = corpus::gr00t::modality(&info.features, None);
+        std::fs::write(root.join(corpus::gr00t::MODALITY_PATH), m.to_string()).unwrap();
+        m
+    };
+    let p = problems_after("modality_good", |root| {
+        write_modality(root);
+    });
+    assert!(p.is_empty(), "{p:?}");
+    let p = problems_after("modality_bad", |root| {
+        let mut m = write_modality(root);
+        m["action"]["right_gripper"]["end"] = 15.into();
+        m["state"]["state"]["original_key"] = "observation.nothing".into();
+        m["video"]["wrist"] = serde_json::json!({"original_key": "observation.images.wrist"});
+        m["annotation"]["notes"] = serde_json::json!({});
+        std::fs::write(root.join(corpus::gr00t::MODALITY_PATH), m.to_string()).unwrap();
+    });
+    assert_eq!(p.len(), 4, "{p:?}");
+    assert_reported(&p, "meta/modality.json", "action.right_gripper: [13:15]");
+    assert_reported(&p, "meta/modality.json", "'observation.nothing'");
+    assert_reported(&p, "meta/modality.json", "video.wrist");
+    assert_reported(
+        &p,
+        "meta/modality.json",
+        "'annotation.notes' is not a column",
+    );
+}
+
+/// GR00T-style loaders open an episode's video by its data file's indices: with a
+/// `modality.json`, a dataset whose video files rolled over apart from its data file is a
+/// problem, and one written with the files rolling over together passes.
+#[test]
+fn videos_in_other_files_than_their_data_are_reported_for_gr00t_loaders() {
+    let dir = tempfile::tempdir().unwrap();
+    let episodes: Vec<_> = (0..3)
+        .map(|e| {
+            let spec = SyntheticSpec {
+                frames: 6,
+                cameras: vec!["observation.images.primary".into()],
+                height: 64,
+                width: 64,
+                state_dim: 4,
+            };
+            synthetic::episode(&spec, e)
+        })
+        .collect();
+    for aligned in [false, true] {
+        let root = dir.path().join(format!("aligned_{aligned}"));
+        let spec =
+            DatasetSpec::from_episode(&episodes[0], video::FrameRate::whole(10).unwrap(), None);
+        let options = WriterOptions {
+            video_files_size_in_mb: 1e-6,
+            aligned_files: aligned,
+            ..WriterOptions::default()
+        };
+        write_dataset(&root, spec, options, &episodes).unwrap();
+        assert!(validate(&root).problems.is_empty());
+        let info = lerobot::read_info(&root).unwrap();
+        let m = corpus::gr00t::modality(&info.features, None);
+        std::fs::write(root.join(corpus::gr00t::MODALITY_PATH), m.to_string()).unwrap();
+        let p: Vec<String> = validate(&root)
+            .problems
+            .iter()
+            .map(|p| p.to_string())
+            .collect();
+        if aligned {
+            assert!(p.is_empty(), "{p:?}");
+            assert!(root.join("data/chunk-000/file-002.parquet").is_file());
+        } else {
+            assert_eq!(p.len(), 1, "{p:?}");
+            assert_reported(
+                &p,
+                "meta/modality.json",
+                "episode 1: its videos are not in the files",
+            );
+        }
+    }
+}

@@ -228,8 +228,8 @@ impl LeRobotWriter {
             };
             stats.insert(key.clone(), s.to_json());
         }
-        let stats_text = serde_json::to_string_pretty(&Value::Object(stats))
-            .map_err(|e| file_err(&self.root, e))?;
+        let stats_text =
+            serde_json::to_string_pretty(&stats).map_err(|e| file_err(&self.root, e))?;
         write_atomic(&self.root.join("meta/stats.json"), stats_text.as_bytes())?;
         let sidecar = self.accumulator_state().to_json();
         write_atomic(
@@ -241,6 +241,13 @@ impl LeRobotWriter {
             write_atomic(&self.root.join("meta/oxemix.json"), text.as_bytes())?;
         }
         let info = self.info();
+        if let Some(derive) = self.derived_meta {
+            for (path, value) in derive(&info, &stats, self.provenance.as_ref()) {
+                let text =
+                    serde_json::to_string_pretty(&value).map_err(|e| file_err(&self.root, e))?;
+                write_atomic(&self.root.join(path), text.as_bytes())?;
+            }
+        }
         let text = serde_json::to_string_pretty(&info).map_err(|e| file_err(&self.root, e))?;
         write_atomic(&self.root.join("meta/info.json"), text.as_bytes())?;
         Ok(info)

@@ -142,6 +142,10 @@ enum Accumulator {
     Camera(Box<ChannelCounts>),
 }
 
+/// Files a writer derives from a finished dataset's `info.json`, `stats.json` and provenance
+/// ([`LeRobotWriter::set_derived_meta`]): each one's path inside the dataset and its JSON.
+pub type DerivedMeta = fn(&Info, &Map<String, Value>, Option<&Value>) -> Vec<(&'static str, Value)>;
+
 /// Writes one LeRobot v3.0 dataset.
 pub struct LeRobotWriter {
     root: PathBuf,
@@ -168,6 +172,7 @@ pub struct LeRobotWriter {
     total_episodes: u64,
     total_frames: u64,
     provenance: Option<Value>,
+    derived_meta: Option<DerivedMeta>,
     /// Whether some episode brought its camera statistics ready-made (their dataset totals must
     /// then be added with `add_camera_totals`), and which totals were added.
     given_camera_stats: bool,
@@ -336,6 +341,7 @@ impl LeRobotWriter {
             total_episodes: 0,
             total_frames: 0,
             provenance: None,
+            derived_meta: None,
             given_camera_stats: false,
             camera_totals_added: vec![false; n_video],
             extra_accumulators: Default::default(),
@@ -346,6 +352,14 @@ impl LeRobotWriter {
     /// `meta/info.json`, so a complete dataset always has it).
     pub fn set_provenance(&mut self, provenance: Value) {
         self.provenance = Some(provenance);
+    }
+
+    /// Files derived from the finished dataset's metadata, written with it (before
+    /// `meta/info.json`, so a complete dataset always has them): `derive` is given the
+    /// `info.json` to be written, `meta/stats.json` and the provenance, and returns each file's
+    /// path inside the dataset and its JSON (another trainer's view of the same dataset).
+    pub fn set_derived_meta(&mut self, derive: DerivedMeta) {
+        self.derived_meta = Some(derive);
     }
 
     /// Declares how camera `key`'s frames were encoded where this writer's encoder did not
@@ -641,9 +655,13 @@ impl LeRobotWriter {
 
         // Data parquet, rolling over like LeRobot: a new file when this episode would reach the limit.
         let estimate = batch.get_array_memory_size() as u64;
+        if self.options.aligned_files {
+            self.roll_aligned(estimate, cameras)?;
+        }
         if let Some(open) = &self.data {
-            if mb(open.writer.bytes_written() as u64 + estimate)
-                >= self.options.data_files_size_in_mb
+            if !self.options.aligned_files
+                && mb(open.writer.bytes_written() as u64 + estimate)
+                    >= self.options.data_files_size_in_mb
             {
                 let open = self.data.take().expect("checked");
                 self.next_data = next_file(open.chunk, open.file, self.options.chunks_size);
@@ -688,6 +706,45 @@ impl LeRobotWriter {
         })
     }
 
+    /// [`WriterOptions::aligned_files`]: before an episode, closes the data file and every
+    /// camera's video file, and starts the next index for all of them, if any one is due to
+    /// roll over: the data file would reach its limit with this episode (`estimate` bytes), a
+    /// video file has reached its limit, or a camera's stream changes (another encoder's
+    /// parameters). They start together at (0, 0) and only ever roll together, so an
+    /// episode's data and videos always share their chunk and file index.
+    fn roll_aligned(&mut self, estimate: u64, cameras: &[EncodedCamera]) -> Result<(), WriteError> {
+        let Some(open) = &self.data else {
+            return Ok(());
+        };
+        let mut due =
+            mb(open.writer.bytes_written() as u64 + estimate) >= self.options.data_files_size_in_mb;
+        let next = next_file(open.chunk, open.file, self.options.chunks_size);
+        for v in 0..self.videos.len() {
+            if due {
+                break;
+            }
+            if let Some(video) = &self.videos[v] {
+                let key = &self.video_keys[v];
+                let cam = cameras.iter().find(|c| &c.key == key).expect("conformed");
+                due = mb(video.mp4.bytes()) >= self.options.video_files_size_in_mb
+                    || (video.mp4.frames() > 0 && !video.mp4.accepts(&cam.piece)?);
+            }
+        }
+        if !due {
+            return Ok(());
+        }
+        Self::close_parquet(self.data.take().expect("checked"))?;
+        self.next_data = next;
+        for v in 0..self.videos.len() {
+            if let Some(video) = self.videos[v].take() {
+                video.mp4.finish()?;
+                commit(&video.partial, &video.target)?;
+            }
+            self.next_video[v] = next;
+        }
+        Ok(())
+    }
+
     /// Copies one camera's frames into the camera's current video file. A file is closed once
     /// it reaches the size limit, so it holds at most the limit plus one episode; the decision
     /// uses the bytes of the packets copied, which are the same whichever machine encoded them.
@@ -699,7 +756,10 @@ impl LeRobotWriter {
         // A piece whose stream differs from the open file's (another encoder's parameters:
         // episodes copied from a source beside re-encoded ones) starts the camera's next file.
         if let Some(open) = &self.videos[v] {
-            if open.mp4.frames() > 0 && !open.mp4.accepts(&cam.piece)? {
+            if !self.options.aligned_files
+                && open.mp4.frames() > 0
+                && !open.mp4.accepts(&cam.piece)?
+            {
                 let open = self.videos[v].take().expect("checked");
                 self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
                 open.mp4.finish()?;
@@ -745,7 +805,9 @@ impl LeRobotWriter {
             fps.time_of(first),
             fps.time_of(first + cam.piece.frames),
         );
-        if mb(open.mp4.bytes()) >= self.options.video_files_size_in_mb {
+        if !self.options.aligned_files
+            && mb(open.mp4.bytes()) >= self.options.video_files_size_in_mb
+        {
             let open = self.videos[v].take().expect("checked");
             self.next_video[v] = next_file(open.chunk, open.file, self.options.chunks_size);
             open.mp4.finish()?;

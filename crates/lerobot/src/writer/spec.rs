@@ -73,6 +73,12 @@ pub struct WriterOptions {
     pub data_files_size_in_mb: f64,
     pub video_files_size_in_mb: f64,
     pub chunks_size: u64,
+    /// Roll the data file and every camera's video file over together, at the same episode,
+    /// whenever any of them reaches its limit, so that each episode's data and videos share
+    /// one chunk and file index. LeRobot rolls each over on its own (`false`, the default);
+    /// GR00T-style loaders (VLAFlow's `LeRobotSingleDataset`) open an episode's video by its
+    /// data file's indices, so a corpus written for them needs `true`.
+    pub aligned_files: bool,
 }
 
 impl Default for WriterOptions {
@@ -82,6 +88,7 @@ impl Default for WriterOptions {
             data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_IN_MB,
             video_files_size_in_mb: DEFAULT_VIDEO_FILE_SIZE_IN_MB,
             chunks_size: DEFAULT_CHUNK_SIZE,
+            aligned_files: false,
         }
     }
 }

@@ -2,8 +2,9 @@
 //! every frame of every dataset of a corpus (the descriptions of [`crate::annotate::verbalize`]).
 //!
 //! A dataset is rewritten beside itself and swapped in: under `DIR/.oxemix-verbalize/<dataset>/`
-//! the new copy gets its rewritten data parquet files, `meta/info.json` (two more string features)
-//! and `meta/oxemix.json` (how the descriptions were made); every other file is hard-linked, so
+//! the new copy gets its rewritten data parquet files, `meta/info.json` (two more string features),
+//! `meta/modality.json` (with them as annotations) and `meta/oxemix.json` (how the descriptions
+//! were made); every other file is hard-linked, so
 //! the videos are neither copied nor touched. Once the copy is complete a `staged` marker is
 //! written and the directories are swapped by two renames. A run killed before the marker leaves
 //! the dataset as it was (the next run starts that dataset again); one killed after it is finished
@@ -302,7 +303,10 @@ fn verbalize_dataset(
     let new = work.join("new");
     let data_dir = root.join("data");
     let files = nested_parquet_files(&data_dir)?;
-    let skip = |p: &Path| p == info_path || p == prov_path || files.iter().any(|f| f == p);
+    let modality_path = root.join(corpus::gr00t::MODALITY_PATH);
+    let skip = |p: &Path| {
+        p == info_path || p == prov_path || p == modality_path || files.iter().any(|f| f == p)
+    };
     link_tree(root, &new, &skip)?;
     let mut frames = 0;
     for f in &files {
@@ -326,6 +330,8 @@ fn verbalize_dataset(
             .map_err(|e| io_err(&info_path, e))?
             .as_bytes(),
     )?;
+    // GR00T's modality.json names the two new string columns as annotations.
+    corpus::gr00t::write(&new, &new)?;
     // The new tree's links and directories must survive a power loss before the marker says so.
     lerobot::files::sync_tree(&new)?;
     write_atomic(&work.join("staged"), b"complete\n")?;

@@ -172,6 +172,7 @@ fn provenance(entry: &MixtureDataset, m: &SourceManifest, source: &Source<'_>) -
             mask: MASK_KEY.into(),
             gripper_slots: GRIPPER_SLOTS.to_vec(),
             from_poses: Some(m.slots_from_poses()),
+            slots: Some(m.slot_semantics()),
         }),
         ..manifest_provenance(m, &entry.manifest_path, source.data.provenance(entry, m))
     }
@@ -244,7 +245,13 @@ fn assemble(
                         m.robot_type.clone(),
                         source.state_names.as_ref(),
                     );
-                    writer = Some(LeRobotWriter::create(&root, spec, options.clone())?);
+                    // A corpus dataset's files roll over together (GR00T-style loaders find an
+                    // episode's videos by its data file's indices).
+                    let options = WriterOptions {
+                        aligned_files: true,
+                        ..options.clone()
+                    };
+                    writer = Some(LeRobotWriter::create(&root, spec, options)?);
                 }
                 add_valid_actions(&mut valid, &episode);
                 writer
@@ -283,6 +290,7 @@ fn assemble(
         }
     }
     writer.set_extra_accumulator(VALID_ACTION, valid.clone());
+    writer.set_derived_meta(corpus::gr00t::derived_meta);
     let info = writer.finish()?;
     lerobot::files::remove_dir_within(out, &parts.join(&entry.name))?;
     Ok(Assembled {

@@ -187,6 +187,8 @@ fn settings_of(ds: &LeRobotDataset) -> (WriterOptions, Value) {
             .video_files_size_in_mb
             .unwrap_or(defaults.video_files_size_in_mb),
         chunks_size: ds.info.chunks_size,
+        // As every corpus dataset's (the corpus build's assemble step).
+        aligned_files: true,
         ..defaults
     };
     let cameras: serde_json::Map<String, Value> = ds
@@ -431,6 +433,7 @@ fn merge_dataset(
         p.video = Some(video);
         w.set_provenance(p.to_value());
     }
+    w.set_derived_meta(corpus::gr00t::derived_meta);
     w.set_extra_accumulator(VALID_ACTION, valid.clone());
     let info = w.finish()?;
     Ok(Assembled {

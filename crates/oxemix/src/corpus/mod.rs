@@ -442,6 +442,9 @@ pub(crate) struct DatasetRow {
     /// The statistics the per-embodiment normalisation takes for it (absent: its group's).
     #[serde(default)]
     pub stats_kind: Option<corpus::norm::StatsKind>,
+    /// What each of its 14 action slots holds (its manifest's).
+    #[serde(default)]
+    pub action: Option<Vec<corpus::slots::SlotSemantics>>,
 }
 
 impl DatasetRow {
@@ -463,6 +466,7 @@ impl DatasetRow {
             filters: m.filters.clone(),
             fps: m.manifest.fps,
             stats_kind: Some(m.stats_kind),
+            action: Some(m.manifest.slot_semantics()),
         }
     }
 }
@@ -525,6 +529,7 @@ pub(crate) fn corpus_manifest(
                 hours,
                 probability: *p,
                 stats_kind: r.stats_kind,
+                action: r.action.clone(),
             }
         })
         .collect();
