@@ -232,16 +232,7 @@ mod tests {
         }));
         let mut slots: Vec<SlotSemantics> = ACTION_NAMES
             .iter()
-            .map(|n| SlotSemantics {
-                name: n.to_string(),
-                quantity: Quantity::None,
-                unit: None,
-                kind: None,
-                frame: None,
-                representation: None,
-                convention: None,
-                padded: None,
-            })
+            .map(|n| SlotSemantics::unfilled(n))
             .collect();
         slots[7].quantity = Quantity::Translation;
         slots[7].unit = Some(Unit::Metre);

@@ -79,6 +79,20 @@ pub enum Frame {
 }
 
 impl SlotSemantics {
+    /// Slot `name` of a dataset that does not fill it (no padding constant).
+    pub fn unfilled(name: &str) -> SlotSemantics {
+        SlotSemantics {
+            name: name.to_string(),
+            quantity: Quantity::None,
+            unit: None,
+            kind: None,
+            frame: None,
+            representation: None,
+            convention: None,
+            padded: None,
+        }
+    }
+
     /// Whether the dataset records this slot (its mask can be 1 without padding).
     pub fn filled(&self) -> bool {
         self.quantity != Quantity::None

@@ -788,16 +788,9 @@ impl SourceManifest {
                     _ => n,
                 });
                 for k in 0..n {
-                    let name = ACTION_NAMES[out.len()].to_string();
                     let none = SlotSemantics {
-                        name,
-                        quantity: Quantity::None,
-                        unit: None,
-                        kind: None,
-                        frame: None,
-                        representation: None,
-                        convention: None,
                         padded: padded.filter(|_| self.padding_valid),
+                        ..SlotSemantics::unfilled(ACTION_NAMES[out.len()])
                     };
                     let slot = match slots {
                         Some(s) if k < filled => {

@@ -22,7 +22,9 @@ use oxemix::bench::synthetic::{self, SyntheticSpec};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 
-fn good_dataset(dir: &Path) -> PathBuf {
+/// A dataset of synthetic episodes of these lengths (one 64x64 camera, a 4-D state), written
+/// at `root` with `options`.
+fn write_synthetic(root: &Path, lengths: &[usize], options: WriterOptions) {
     let spec = SyntheticSpec {
         frames: 0,
         cameras: vec!["observation.images.primary".into()],
@@ -30,7 +32,7 @@ fn good_dataset(dir: &Path) -> PathBuf {
         width: 64,
         state_dim: 4,
     };
-    let episodes: Vec<_> = [9usize, 14, 6]
+    let episodes: Vec<_> = lengths
         .iter()
         .enumerate()
         .map(|(e, &n)| {
@@ -43,10 +45,14 @@ fn good_dataset(dir: &Path) -> PathBuf {
             )
         })
         .collect();
-    let root = dir.join("good");
     let ds_spec =
         DatasetSpec::from_episode(&episodes[0], video::FrameRate::whole(10).unwrap(), None);
-    write_dataset(&root, ds_spec, WriterOptions::default(), &episodes).unwrap();
+    write_dataset(root, ds_spec, options, &episodes).unwrap();
+}
+
+fn good_dataset(dir: &Path) -> PathBuf {
+    let root = dir.join("good");
+    write_synthetic(&root, &[9, 14, 6], WriterOptions::default());
     root
 }
 
@@ -660,28 +666,14 @@ fn a_modality_json_that_names_what_is_not_there_is_reported() {
 #[test]
 fn videos_in_other_files_than_their_data_are_reported_for_gr00t_loaders() {
     let dir = tempfile::tempdir().unwrap();
-    let episodes: Vec<_> = (0..3)
-        .map(|e| {
-            let spec = SyntheticSpec {
-                frames: 6,
-                cameras: vec!["observation.images.primary".into()],
-                height: 64,
-                width: 64,
-                state_dim: 4,
-            };
-            synthetic::episode(&spec, e)
-        })
-        .collect();
     for aligned in [false, true] {
         let root = dir.path().join(format!("aligned_{aligned}"));
-        let spec =
-            DatasetSpec::from_episode(&episodes[0], video::FrameRate::whole(10).unwrap(), None);
         let options = WriterOptions {
             video_files_size_in_mb: 1e-6,
             aligned_files: aligned,
             ..WriterOptions::default()
         };
-        write_dataset(&root, spec, options, &episodes).unwrap();
+        write_synthetic(&root, &[6, 6, 6], options);
         assert!(validate(&root).problems.is_empty());
         let info = lerobot::read_info(&root).unwrap();
         let m = corpus::gr00t::modality(&info.features, None);
