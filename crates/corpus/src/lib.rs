@@ -12,6 +12,8 @@
 //!   mapped; [`slots`]: what each of its action slots holds.
 //! - [`gr00t`]: each dataset's `meta/modality.json` and `meta/stats_gr00t.json`, what
 //!   GR00T-style loaders (VLAFlow's, Isaac-GR00T's) read.
+//! - [`openpi`]: openpi's `norm_stats.json` for each normalisation group, from the corpus's
+//!   own statistics.
 //! - [`latents`]: a dataset's `latents/` store: its typed `meta.json` (stamped), the pooling
 //!   it records, the index's columns.
 //!
@@ -30,6 +32,8 @@ pub mod lists;
 pub mod manifest;
 #[cfg(feature = "files")]
 pub mod norm;
+#[cfg(feature = "files")]
+pub mod openpi;
 #[cfg(feature = "files")]
 pub mod provenance;
 #[cfg(feature = "files")]

@@ -2,10 +2,12 @@
 
 pub mod arrow_values;
 pub mod episode;
+pub mod episode_stats;
 pub mod files;
 pub mod format;
 mod reader;
 pub mod stats;
+pub mod v21;
 pub mod validate;
 pub mod writer;
 

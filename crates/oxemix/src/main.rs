@@ -95,6 +95,9 @@ enum Command {
     /// Join the corpora of the shards of one build into one corpus, without re-encoding video,
     /// with the encoding and file settings the shards were built with.
     Merge(cli::merge::MergeArgs),
+    /// Write a corpus in the layout another trainer reads: LeRobot v2.1 (lerobot 0.3.x, openpi,
+    /// Isaac-GR00T), video packets copied; or openpi's norm_stats.json per normalisation group.
+    Export(cli::export::ExportArgs),
     /// Copy a mixture's remote sources (--data-root gs://, s3://, hf://) to a local data root,
     /// in parallel, verified, resumable.
     Fetch(cli::fetch::FetchArgs),
@@ -199,6 +202,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Init(args) => cli::init::run(args),
         Command::Build(args) => cli::build::run(args),
         Command::Merge(args) => cli::merge::run(args),
+        Command::Export(args) => cli::export::run(args),
         Command::Fetch(args) => cli::fetch::run(args),
         Command::Verbalize(args) => cli::verbalize::run(args),
         Command::Latents(args) => cli::latents::run(args),

@@ -62,6 +62,9 @@ pub enum WriteError {
     Video(#[from] video::VideoError),
     #[error(transparent)]
     Files(#[from] crate::files::FilesError),
+    /// A dataset read to write another (an export) could not be.
+    #[error(transparent)]
+    Read(#[from] crate::ReadError),
 }
 
 impl WriteError {
@@ -73,6 +76,7 @@ impl WriteError {
                 crate::files::is_resource_error(source)
             }
             WriteError::Video(v) => v.errno().is_some_and(crate::files::is_resource_errno),
+            WriteError::Read(r) => r.is_resource(),
             _ => false,
         }
     }

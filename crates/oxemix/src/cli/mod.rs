@@ -4,6 +4,7 @@
 pub(crate) mod bench;
 pub(crate) mod build;
 pub(crate) mod convert;
+pub(crate) mod export;
 pub(crate) mod fetch;
 pub(crate) mod init;
 pub(crate) mod inspect;

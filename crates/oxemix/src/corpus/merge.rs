@@ -7,12 +7,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use arrow_array::cast::AsArray;
-use arrow_array::{Array, ArrayRef};
-use arrow_schema::DataType;
 use corpus::provenance::{Provenance, PROVENANCE_PATH};
 use lerobot::format::is_default_feature;
-use lerobot::{nested_parquet_files, read_parquet, LeRobotDataset};
+use lerobot::LeRobotDataset;
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -21,7 +18,7 @@ use crate::corpus::{
     write_quarantine_file, Assembled, BuildError, CorpusHead, CorpusManifest, DatasetRow,
     DatasetSummary, GlobalQuantiles, Shard, VideoCounts, CORPUS_MANIFEST, VALID_ACTION,
 };
-use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator, QUANTILES};
+use lerobot::stats::{DatasetAccumulators, FeatureStats, NumericAccumulator};
 use lerobot::writer::{
     video_feature, CameraStats, DatasetSpec, EncodedCamera, LeRobotWriter, WriterOptions,
 };
@@ -59,91 +56,6 @@ fn read_corpus(root: &Path) -> Result<Input, BuildError> {
         manifest,
         shard,
     })
-}
-
-/// Every value of row `r` of a (nested) list column of float64 or int64, flattened.
-fn flat_row(col: &ArrayRef, r: usize) -> Option<Vec<f64>> {
-    fn flatten(a: &dyn Array, out: &mut Vec<f64>) -> Option<()> {
-        match a.data_type() {
-            DataType::List(_) => {
-                let l = a.as_list::<i32>();
-                for i in 0..l.len() {
-                    flatten(l.value(i).as_ref(), out)?;
-                }
-            }
-            DataType::Float64 => out.extend(
-                a.as_primitive::<arrow_array::types::Float64Type>()
-                    .values()
-                    .iter(),
-            ),
-            DataType::Int64 => out.extend(
-                a.as_primitive::<arrow_array::types::Int64Type>()
-                    .values()
-                    .iter()
-                    .map(|&v| v as f64),
-            ),
-            _ => return None,
-        }
-        Some(())
-    }
-    let l = col.as_list_opt::<i32>()?;
-    let mut out = Vec::new();
-    flatten(l.value(r).as_ref(), &mut out)?;
-    Some(out)
-}
-
-/// The per-episode statistics of camera `key`, by episode index, from `meta/episodes`.
-fn camera_episode_stats(root: &Path, key: &str) -> Result<Vec<FeatureStats>, BuildError> {
-    let mut rows: Vec<(i64, FeatureStats)> = Vec::new();
-    for path in nested_parquet_files(&root.join("meta/episodes"))? {
-        for batch in read_parquet(&path)? {
-            let col = |name: &str| {
-                batch
-                    .column_by_name(name)
-                    .cloned()
-                    .ok_or_else(|| io_err(&path, format!("no column '{name}'")))
-            };
-            let ep = col("episode_index")?;
-            let ep = ep
-                .as_primitive_opt::<arrow_array::types::Int64Type>()
-                .ok_or_else(|| io_err(&path, "episode_index is not int64"))?;
-            let stat = |name: &str| col(&format!("stats/{key}/{name}"));
-            let (min, max, mean, std, count) = (
-                stat("min")?,
-                stat("max")?,
-                stat("mean")?,
-                stat("std")?,
-                stat("count")?,
-            );
-            let qs: Vec<ArrayRef> = QUANTILES
-                .iter()
-                .map(|(_, q)| stat(q))
-                .collect::<Result<_, _>>()?;
-            for r in 0..batch.num_rows() {
-                let get = |c: &ArrayRef, what: &str| {
-                    flat_row(c, r).ok_or_else(|| {
-                        io_err(&path, format!("row {r}: stats/{key}/{what} is malformed"))
-                    })
-                };
-                let s = FeatureStats {
-                    min: get(&min, "min")?,
-                    max: get(&max, "max")?,
-                    mean: get(&mean, "mean")?,
-                    std: get(&std, "std")?,
-                    count: get(&count, "count")?.first().copied().unwrap_or(0.0) as u64,
-                    quantiles: qs
-                        .iter()
-                        .zip(QUANTILES)
-                        .map(|(c, (_, q))| get(c, q))
-                        .collect::<Result<_, _>>()?,
-                    per_channel: true,
-                };
-                rows.push((ep.value(r), s));
-            }
-        }
-    }
-    rows.sort_by_key(|(e, _)| *e);
-    Ok(rows.into_iter().map(|(_, s)| s).collect())
 }
 
 /// The writer's spec for a dataset as its `info.json` declares it.
@@ -344,6 +256,7 @@ fn merge_dataset(
         }
         let acc = DatasetAccumulators::load(&src).map_err(|e| io_err(&src, e))?;
         let cameras: Vec<_> = ds.features.iter().filter(|f| f.is_video()).collect();
+        let episode_stats = lerobot::episode_stats::read_episode_stats(&ds)?;
         let mut cam_stats = Vec::new();
         for f in &cameras {
             let counts = acc
@@ -351,18 +264,21 @@ fn merge_dataset(
                 .get(&f.key)
                 .ok_or_else(|| io_err(&src, format!("no pixel counts for '{}'", f.key)))?;
             w.add_camera_totals(&f.key, counts)?;
-            let s = camera_episode_stats(&src, &f.key)?;
-            if s.len() != ds.num_episodes() {
-                return Err(io_err(
-                    &src,
-                    format!(
-                        "camera '{}': {} episodes of statistics for {} episodes",
-                        f.key,
-                        s.len(),
-                        ds.num_episodes()
-                    ),
-                ));
-            }
+            let s: Vec<FeatureStats> = episode_stats
+                .iter()
+                .zip(&ds.episodes)
+                .map(|(stats, rec)| {
+                    stats.get(&f.key).cloned().ok_or_else(|| {
+                        io_err(
+                            &src.join("meta/episodes"),
+                            format!(
+                                "episode {}: no statistics for camera '{}'",
+                                rec.episode_index, f.key
+                            ),
+                        )
+                    })
+                })
+                .collect::<Result<_, _>>()?;
             cam_stats.push(s);
         }
         let fps = ds.fps().as_f64();

@@ -33,6 +33,7 @@ pub use corpus::{CorpusManifest, ListedDataset};
 mod assemble;
 pub mod build;
 pub mod convert;
+pub mod export;
 pub mod merge;
 pub mod plan;
 mod prepare;
