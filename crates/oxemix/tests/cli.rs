@@ -48,6 +48,7 @@ fn completions_for_each_shell_name_every_subcommand() {
         for sub in [
             "build",
             "merge",
+            "export",
             "fetch",
             "verbalize",
             "latents",

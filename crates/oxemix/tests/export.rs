@@ -3,6 +3,8 @@
 //! lerobot 0.3.3 loads the export frame for frame as lerobot 0.6.1 loads the corpus is
 //! crates/python/tests/test_export.py.)
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::path::Path;
@@ -119,6 +121,17 @@ fn a_corpus_exported_to_v21_reads_back_row_for_row_and_packet_for_packet() {
     let again = export_v21(&corpus, &out, &Report::none()).unwrap_err();
     assert!(again.to_string().contains("is not empty"), "{again}");
     assert_eq!(common::tree(&out), before);
+    // A v2.1 dataset is not exported again, and nothing is written for it.
+    let twice = dir.path().join("twice");
+    let refused = export_v21(
+        &out.join(&summary.datasets[0].name),
+        &twice,
+        &Report::none(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(refused.contains("is a LeRobot v2.1 dataset"), "{refused}");
+    assert!(!twice.exists());
 }
 
 #[test]
@@ -256,7 +269,7 @@ fn openpi_norm_stats_hold_the_statistics_oxemix_trains_with() {
                 }
                 covered += 1;
             }
-            for d in 0..ACTION_DIM {
+            for (d, values) in values.iter().enumerate() {
                 if asset.unfilled_slots.contains(&d) {
                     assert_eq!(
                         (get("mean")[d], get("std")[d], get("q01")[d], get("q99")[d]),
@@ -268,9 +281,9 @@ fn openpi_norm_stats_hold_the_statistics_oxemix_trains_with() {
                     (get("q01")[d], get("q99")[d]),
                     (stats.low[d], stats.high[d])
                 );
-                let n = values[d].len() as f64;
-                let mean = values[d].iter().sum::<f64>() / n;
-                let var = values[d].iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+                let n = values.len() as f64;
+                let mean = values.iter().sum::<f64>() / n;
+                let var = values.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
                 let tol = 1e-9 * (1.0 + mean.abs());
                 assert!((get("mean")[d] - mean).abs() < tol, "{mode:?} slot {d}");
                 assert!(

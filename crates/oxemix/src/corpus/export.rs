@@ -92,10 +92,23 @@ pub fn export_v21(
         ));
     };
     // Each dataset is opened in the worker that writes it (an open dataset keeps its video
-    // readers, one thread's); the bar's total comes from the info.json files.
-    let total = jobs.iter().try_fold(0u64, |n, (_, root, _)| {
-        Ok::<_, BuildError>(n.saturating_add(lerobot::read_info(root)?.total_episodes))
-    })?;
+    // readers, one thread's); the bar's total comes from the info.json files, read first so that
+    // a dataset that cannot be exported stops the export before anything is written.
+    let mut total = 0u64;
+    for (_, root, _) in &jobs {
+        let info = lerobot::read_info(root)?;
+        if info.codebase_version != lerobot::format::CODEBASE_VERSION {
+            return Err(io_err(
+                &root.join("meta/info.json"),
+                format!(
+                    "is a LeRobot {} dataset; only {} datasets are exported to v2.1",
+                    info.codebase_version,
+                    lerobot::format::CODEBASE_VERSION
+                ),
+            ));
+        }
+        total = total.saturating_add(info.total_episodes);
+    }
     let bar = report.stage(Start {
         command: "export",
         stage: "export",
