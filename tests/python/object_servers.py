@@ -19,6 +19,10 @@ FILE (one JSON line per request: method, path, status, bytes) and injects faults
   corrupt:SUBSTR:K       the first K such responses have one body byte flipped (K=0: all)
   slow:SUBSTR:RATE       every such response's body is sent at RATE bytes a second (a
                          download a test can kill in the middle)
+  drop:SUBSTR:K          the first K such requests are read whole and their connection closed
+                         with no answer (an upload whose connection dropped)
+  delay:SUBSTR:MS        every such request waits MS milliseconds before it is answered (an
+                         upload a test can kill in the middle)
 and, as a hostile store would:
   link:SUBSTR:TARGET     every such response names a next page in a `Link: <URL>; rel="next"`
                          header: TARGET "self" is the request's own URL, "other" the same path
@@ -235,6 +239,10 @@ class Faults:
             elif kind == "corrupt":
                 k = int(parts[2])
                 self.rules.append({"kind": kind, "sub": parts[1], "left": k if k > 0 else -1})
+            elif kind == "drop":
+                self.rules.append({"kind": kind, "sub": parts[1], "left": int(parts[2])})
+            elif kind == "delay":
+                self.rules.append({"kind": kind, "sub": parts[1], "ms": int(parts[2]), "left": -1})
             elif kind == "slow":
                 self.rules.append({"kind": kind, "sub": parts[1], "rate": int(parts[2]), "left": -1})
             elif kind == "link":
@@ -271,6 +279,17 @@ def start_proxy(upstream_port, faults, log_path):
         def handle_any(self):
             n = int(self.headers.get("Content-Length") or 0)
             body = self.rfile.read(n) if n else None
+            delay = faults.take("delay", self.path)
+            if delay:
+                time.sleep(delay["ms"] / 1000)
+            if faults.take("drop", self.path):
+                log({"method": self.command, "path": self.path, "status": 0, "bytes": 0, "fault": "drop"}, self)
+                self.close_connection = True
+                try:
+                    self.connection.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                return
             status_fault = faults.take("status", self.path)
             if status_fault:
                 msg = b"injected fault"

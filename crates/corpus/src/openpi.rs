@@ -113,6 +113,13 @@ pub fn norm_stats(corpus: &Path, mode: NormMode) -> Result<Vec<NormStatsAsset>, 
                     stats_path.display()
                 )
             })?;
+            if a.moments.len() != ACTION_DIM || a.histograms.len() != ACTION_DIM {
+                return Err(format!(
+                    "{}: '{VALID_ACTION}' has {} dimensions, not {ACTION_DIM}",
+                    stats_path.display(),
+                    a.moments.len()
+                ));
+            }
             valid.merge(a);
             // Every frame adds one value to each dimension of its action.
             frames += acc
@@ -126,6 +133,12 @@ pub fn norm_stats(corpus: &Path, mode: NormMode) -> Result<Vec<NormStatsAsset>, 
             match (acc.numeric.get("observation.state"), &mut state) {
                 (None, _) => {
                     state_left_out = Some(format!("{name} has no observation.state statistics"))
+                }
+                (Some(s), _) if s.histograms.len() != s.moments.len() => {
+                    return Err(format!(
+                        "{}: observation.state's statistics are malformed",
+                        stats_path.display()
+                    ))
                 }
                 (Some(s), None) => state = Some((s.clone(), s.moments.len())),
                 (Some(s), Some((merged, width))) if s.moments.len() == *width => merged.merge(s),

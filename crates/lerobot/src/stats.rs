@@ -423,7 +423,7 @@ impl FeatureStats {
             "count" => vec![self.count as f64],
             q => {
                 let i = QUANTILES.iter().position(|(_, k)| *k == q)?;
-                self.quantiles[i].clone()
+                self.quantiles.get(i)?.clone()
             }
         })
     }

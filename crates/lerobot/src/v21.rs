@@ -169,7 +169,11 @@ fn write_camera(
     create_dir_durably(target.parent().unwrap_or(Path::new(".")))?;
     let partial = partial_of(target);
     drop(create_partial(&partial)?);
-    let why = Mp4Reader::open(&span.path)?.copy_check(from_frame, rec.length, fps)?;
+    let mut reader = Mp4Reader::open(&span.path)?;
+    let why = reader.copy_check(from_frame, rec.length, fps)?;
+    // copy_check passes only AV1 and H.264 streams.
+    let stream_codec = reader.info().codec.parse::<Codec>().unwrap_or(codec);
+    drop(reader);
     let written = match &why {
         None => {
             let mut mp4 = Mp4Concat::create(&partial, fps)?;
@@ -179,7 +183,7 @@ fn write_camera(
                 frames: rec.length,
             })?;
             mp4.finish()?;
-            codec
+            stream_codec
         }
         Some(_) => {
             let frames = ds.read_camera(i, key)?;
@@ -220,6 +224,10 @@ fn info_v21(ds: &LeRobotDataset, codecs: &BTreeMap<String, Codec>) -> Value {
                 ) {
                     info.insert("video.codec".into(), json!(codec.stream_name()));
                 }
+                // Copied streams are yuv420p (copy_check passes no other), and so are encoded ones.
+                if let Some(info) = o.get_mut("info").and_then(Value::as_object_mut) {
+                    info.insert("video.pix_fmt".into(), json!("yuv420p"));
+                }
             } else {
                 // lerobot's v2.1-to-v3.0 converter adds the dataset's fps to every non-video
                 // feature; v2.1 had none.
@@ -232,7 +240,8 @@ fn info_v21(ds: &LeRobotDataset, codecs: &BTreeMap<String, Codec>) -> Value {
     info.insert("codebase_version".into(), json!(CODEBASE_VERSION_V21));
     info.insert("robot_type".into(), json!(ds.info.robot_type));
     info.insert("total_episodes".into(), json!(episodes));
-    info.insert("total_frames".into(), json!(ds.info.total_frames));
+    let frames: u64 = ds.episodes.iter().map(|e| e.length).sum();
+    info.insert("total_frames".into(), json!(frames));
     info.insert("total_tasks".into(), json!(ds.tasks.len()));
     info.insert("total_videos".into(), json!(episodes * cameras));
     info.insert("total_chunks".into(), json!(episodes.div_ceil(chunks)));
@@ -284,6 +293,27 @@ pub fn write_v21(
             .is_some()
     {
         return Err(file_err(out, "is not empty; export into a new directory"));
+    }
+    // lerobot 0.3.x finds episode i's files by counting up to total_episodes and its rows by
+    // episode_index: both must be 0..n-1, and every episode must have a frame.
+    for (i, rec) in ds.episodes.iter().enumerate() {
+        if rec.episode_index != i as u64 || rec.length == 0 {
+            return Err(file_err(
+                &ds.root.join("meta/episodes"),
+                if rec.length == 0 {
+                    format!(
+                        "episode {} has no frames; v2.1 has no place for it",
+                        rec.episode_index
+                    )
+                } else {
+                    format!(
+                        "episode {} is the dataset's episode number {i}: v2.1 needs episodes numbered 0 to {} without gaps",
+                        rec.episode_index,
+                        ds.episodes.len().saturating_sub(1)
+                    )
+                },
+            ));
+        }
     }
     create_dir_durably(out)?;
     let stats = read_episode_stats(ds)?;

@@ -98,6 +98,9 @@ enum Command {
     /// Write a corpus in the layout another trainer reads: LeRobot v2.1 (lerobot 0.3.x, openpi,
     /// Isaac-GR00T), video packets copied; or openpi's norm_stats.json per normalisation group.
     Export(cli::export::ExportArgs),
+    /// Copy a built corpus to an object store (s3://, gs://): files in parallel, large ones in
+    /// parts, each verified against the store's checksum, resumable after a kill.
+    Push(cli::push::PushArgs),
     /// Copy a mixture's remote sources (--data-root gs://, s3://, hf://) to a local data root,
     /// in parallel, verified, resumable.
     Fetch(cli::fetch::FetchArgs),
@@ -203,6 +206,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Build(args) => cli::build::run(args),
         Command::Merge(args) => cli::merge::run(args),
         Command::Export(args) => cli::export::run(args),
+        Command::Push(args) => cli::push::run(args),
         Command::Fetch(args) => cli::fetch::run(args),
         Command::Verbalize(args) => cli::verbalize::run(args),
         Command::Latents(args) => cli::latents::run(args),

@@ -2,10 +2,12 @@
 //! `hf://datasets/...` and `https://` URLs, read through the Arrow project's `object_store` into
 //! a local, content-addressed cache that checks every object against what its store publishes
 //! ([`cache`]), and presented to the readers as local directories ([`view`]) so that only the
-//! files a build opens are fetched.
+//! files a build opens are fetched; and the other way, a local directory pushed to a store,
+//! verified and resumable ([`push`]).
 
 pub mod cache;
 pub mod location;
+pub mod push;
 pub mod remote;
 pub mod view;
 

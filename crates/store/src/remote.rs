@@ -17,6 +17,8 @@ use object_store::{ClientOptions, ObjectStore, ObjectStoreExt, RetryConfig};
 use crate::location::{Location, Store};
 use crate::Error;
 
+mod upload;
+
 /// What a store publishes about an object's content, checked after every download.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Checksum {

@@ -11,6 +11,7 @@ pub(crate) mod inspect;
 pub(crate) mod latents;
 pub(crate) mod merge;
 pub(crate) mod progress;
+pub(crate) mod push;
 pub(crate) mod report;
 pub(crate) mod train;
 pub(crate) mod validate;

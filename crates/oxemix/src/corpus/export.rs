@@ -49,7 +49,7 @@ fn refuse_non_empty(out: &Path) -> Result<(), BuildError> {
         if entries.next().is_some() {
             return Err(io_err(
                 out,
-                "is not empty; export into a new or empty directory (one without export.json is an export that did not finish: remove it and export again)",
+                "is not empty; export into a new or empty directory (an export that did not finish lacks export.json, or for one dataset meta/info.json: remove it and export again)",
             ));
         }
     }
@@ -75,6 +75,14 @@ pub fn export_v21(
         (None, vec![(name, source.to_path_buf(), out.to_path_buf())])
     } else if source.join(CORPUS_MANIFEST).is_file() {
         let manifest = CorpusManifest::read(source)?;
+        if manifest.datasets.iter().any(|d| d.name == EXPORT_RECORD) {
+            return Err(io_err(
+                &source.join(CORPUS_MANIFEST),
+                format!(
+                    "a dataset named {EXPORT_RECORD} would be overwritten by the export's record"
+                ),
+            ));
+        }
         let jobs = manifest
             .listed(source)?
             .into_iter()

@@ -268,15 +268,19 @@ fn merge_dataset(
                 .iter()
                 .zip(&ds.episodes)
                 .map(|(stats, rec)| {
-                    stats.get(&f.key).cloned().ok_or_else(|| {
-                        io_err(
-                            &src.join("meta/episodes"),
-                            format!(
-                                "episode {}: no statistics for camera '{}'",
-                                rec.episode_index, f.key
-                            ),
-                        )
-                    })
+                    stats
+                        .get(&f.key)
+                        .filter(|s| s.quantiles.len() == lerobot::stats::QUANTILES.len())
+                        .cloned()
+                        .ok_or_else(|| {
+                            io_err(
+                                &src.join("meta/episodes"),
+                                format!(
+                                    "episode {}: no statistics (with quantiles) for camera '{}'",
+                                    rec.episode_index, f.key
+                                ),
+                            )
+                        })
                 })
                 .collect::<Result<_, _>>()?;
             cam_stats.push(s);

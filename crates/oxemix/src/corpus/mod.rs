@@ -38,6 +38,7 @@ pub mod merge;
 pub mod plan;
 mod prepare;
 pub mod progress;
+pub mod push;
 pub mod report;
 mod sources;
 

@@ -1,0 +1,284 @@
+//! `oxemix push` to the object stores of the remote tests (moto's S3, gcp-storage-emulator),
+//! started on 127.0.0.1 behind the fault-injecting proxy of `tests/python/object_servers.py`:
+//! with refused and dropped requests, a file large enough for multipart and resumable uploads,
+//! and a push killed in the middle, the pushed corpus read back by the stores' own clients
+//! equals the local one byte for byte, and what was there verified is not sent again.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Stdio;
+
+use common::servers::{command, oxemix, servers_python, Server};
+use serde_json::Value;
+
+/// The sample corpus, built, plus an 11 MiB file (more than two S3 parts of 5 MiB).
+fn corpus_with_a_large_file(dir: &Path) -> std::path::PathBuf {
+    let corpus = dir.join("corpus");
+    common::build(
+        &common::repo().join("manifests/sample.toml"),
+        None,
+        &corpus,
+        false,
+    );
+    let mut x = 0x2545_F491_4F6C_DD1Du64;
+    let big: Vec<u8> = (0..11 << 20)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+        .collect();
+    std::fs::create_dir_all(corpus.join("extra")).unwrap();
+    std::fs::write(corpus.join("extra/large.bin"), big).unwrap();
+    corpus
+}
+
+fn json(out: std::process::Output) -> Value {
+    serde_json::from_str(&common::ok(out)).unwrap()
+}
+
+/// What the store holds under `prefix`, downloaded by its own client.
+fn read_back(
+    py: &str,
+    server: &Server,
+    kind: &str,
+    prefix: &str,
+    dir: &Path,
+) -> Vec<(String, Vec<u8>)> {
+    let out = dir.join(format!("read-back-{kind}"));
+    let status = std::process::Command::new(py)
+        .arg(common::repo().join("tests/python/read_back.py"))
+        .args([kind, &server.endpoint, prefix])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success(), "{kind}: read_back.py failed");
+    common::tree(&out).into_iter().collect()
+}
+
+fn local_tree(corpus: &Path) -> Vec<(String, Vec<u8>)> {
+    common::servers::output_tree(corpus).into_iter().collect()
+}
+
+#[test]
+fn a_push_through_faults_leaves_each_store_holding_the_corpus_byte_for_byte() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let corpus = corpus_with_a_large_file(tmp.path());
+    let c = corpus.to_str().unwrap();
+    for (kind, faults) in [
+        (
+            "s3",
+            vec![
+                "status:bridge_orig/meta/info.json:503:2",
+                "status:modality.json:429:1",
+                "drop:data/chunk-000/file-000.parquet:1",
+                "status:partNumber=2:500:1",
+            ],
+        ),
+        (
+            "gcs",
+            vec![
+                "status:bridge_orig%2Fmeta%2Finfo.json:503:2",
+                "status:modality.json:429:1",
+                "drop:data%2Fchunk-000%2Ffile-000.parquet:1",
+                "status:upload_id:503:1",
+            ],
+        ),
+    ] {
+        let server = Server::start(&py, kind, &[], &faults, tmp.path());
+        let (root, env) = server.root();
+        let dest = format!("{root}/pushed");
+        let summary = json(oxemix(
+            &[
+                "push",
+                c,
+                &dest,
+                "--part-size",
+                "5M",
+                "--json",
+                "--progress",
+                "off",
+            ],
+            &env,
+        ));
+        assert_eq!(summary["already_there"], 0, "{kind}: {summary}");
+        assert_eq!(summary["sent"], summary["files"], "{kind}: {summary}");
+        let log = server.log();
+        let faulted: Vec<&str> = log.iter().filter_map(|l| l["fault"].as_str()).collect();
+        for want in ["status", "drop"] {
+            assert!(
+                faulted.contains(&want),
+                "{kind}: no {want} fault was met: {faulted:?}"
+            );
+        }
+        // Parts: the large file went in more than one request.
+        let large = log
+            .iter()
+            .filter(|l| {
+                let p = l["path"].as_str().unwrap();
+                p.contains("large.bin") || p.contains("upload_id")
+            })
+            .count();
+        assert!(large >= 3, "{kind}: the large file in {large} requests");
+        assert_eq!(
+            read_back(&py, &server, kind, "pushed", tmp.path()),
+            local_tree(&corpus),
+            "{kind}: the store does not hold the corpus"
+        );
+        // Pushed again: everything is there and verified, nothing is sent.
+        let before = server.requests().len();
+        let again = json(oxemix(
+            &["push", c, &dest, "--json", "--part-size", "5M"],
+            &env,
+        ));
+        assert_eq!(again["sent"], 0, "{kind}: {again}");
+        assert_eq!(again["already_there"], summary["files"]);
+        let puts = server.requests()[before..]
+            .iter()
+            .filter(|(m, ..)| m == "PUT" || m == "POST")
+            .count();
+        assert_eq!(puts, 0, "{kind}: a second push sent {puts} requests");
+        // Read through oxemix's own remote reader, a pushed dataset validates.
+        let out = oxemix(
+            &[
+                "validate",
+                &format!("{dest}/bridge_orig"),
+                "--cache-dir",
+                tmp.path().join(format!("cache-{kind}")).to_str().unwrap(),
+            ],
+            &env,
+        );
+        assert!(
+            out.status.success(),
+            "{kind}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+#[test]
+fn a_killed_push_goes_on_without_sending_what_is_there_again() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let corpus = corpus_with_a_large_file(tmp.path());
+    let c = corpus.to_str().unwrap();
+    // Every upload waits 150 ms: one at a time, the push is still sending when it is killed.
+    let server = Server::start(&py, "s3", &[], &["delay:/oxemix/pushed/:150"], tmp.path());
+    let (root, env) = server.root();
+    let dest = format!("{root}/pushed");
+    let mut child = command(
+        &["push", c, &dest, "--jobs", "1", "--progress", "off"],
+        &env,
+    )
+    .stdout(Stdio::null())
+    .stderr(Stdio::null())
+    .spawn()
+    .unwrap();
+    let puts = |server: &Server| {
+        server
+            .requests()
+            .into_iter()
+            .filter(|(m, _, s, _)| m == "PUT" && *s == 200)
+            .map(|(_, p, ..)| p)
+            .collect::<Vec<_>>()
+    };
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while puts(&server).len() < 6 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the push sent nothing"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the push ended before it was killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let sent_before = puts(&server);
+    // The remote corpus is not whole: oxemix.json goes last.
+    assert!(!sent_before
+        .iter()
+        .any(|p| p.ends_with("/pushed/oxemix.json")));
+    // A dry run says what is left and sends nothing.
+    let n = server.requests().len();
+    let plan = json(oxemix(&["push", c, &dest, "--dry-run", "--json"], &env));
+    assert!(server.requests()[n..]
+        .iter()
+        .all(|(m, ..)| m == "GET" || m == "HEAD"));
+    let files = plan["files"].as_u64().unwrap();
+    let there = plan["already_there"].as_u64().unwrap();
+    assert!(there >= 5 && there < files, "{plan}");
+    let to_send: Vec<String> = plan["to_send"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(to_send.len() as u64, files - there);
+    // Run again: it sends exactly what was left, and the store holds the corpus.
+    let n = server.requests().len();
+    let summary = json(oxemix(
+        &["push", c, &dest, "--json", "--progress", "off"],
+        &env,
+    ));
+    assert_eq!(
+        summary["sent"].as_u64().unwrap(),
+        files - there,
+        "{summary}"
+    );
+    let resent: Vec<String> = server.requests()[n..]
+        .iter()
+        .filter(|(m, ..)| m == "PUT")
+        .map(|(_, p, ..)| p.clone())
+        .collect();
+    for p in &resent {
+        let rel = p
+            .split("/pushed/")
+            .nth(1)
+            .unwrap()
+            .split('?')
+            .next()
+            .unwrap();
+        assert!(
+            to_send.iter().any(|t| t == rel),
+            "{rel} was there verified and sent again"
+        );
+    }
+    assert!(
+        resent.last().unwrap().ends_with("/pushed/oxemix.json"),
+        "oxemix.json not last"
+    );
+    assert_eq!(
+        read_back(&py, &server, "s3", "pushed", tmp.path()),
+        local_tree(&corpus)
+    );
+}
+
+#[test]
+fn a_push_names_what_it_cannot_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = oxemix(
+        &["push", tmp.path().to_str().unwrap(), "s3://bucket/x"],
+        &[],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("is neither a corpus"), "{err}");
+    let dataset = common::repo().join("tests/fixtures/lerobot_v30");
+    for (dest, why) in [
+        ("hf://datasets/org/name", "not supported yet"),
+        ("https://example.com/x", "read-only"),
+    ] {
+        let out = oxemix(&["push", dataset.to_str().unwrap(), dest], &[]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(why), "{dest}: {err}");
+    }
+}

@@ -1,0 +1,477 @@
+//! The other direction: a local directory (a built corpus) copied to an object store, verified,
+//! and resumable. `oxemix push` is this.
+//!
+//! - What is already at the destination with the same size and content (the MD5 the store
+//!   publishes: S3's ETag, or for an S3 multipart upload the ETag of the same parts; GCS's
+//!   `md5Hash`, else its `crc32c`) is not sent again, so a push that was killed or failed goes on
+//!   where it stopped when run again.
+//! - Files are sent `jobs` at a time; those larger than the part size in parts (S3 multipart
+//!   uploads, GCS resumable uploads), each part held in memory once.
+//! - Every request the store refuses with 429 or 5xx, or whose connection drops, is tried again
+//!   after a wait that doubles each time, with random jitter (S3 through `object_store`'s retry,
+//!   GCS here).
+//! - After the upload the destination is listed again and every file checked against it; one
+//!   that does not match is sent once more, and then it is an error naming the object.
+//! - The files named `last` (a corpus's `oxemix.json`) are sent only after everything else is
+//!   there and verified, so a destination that has them holds the whole directory.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use md5::{Digest, Md5};
+use serde::Serialize;
+
+use crate::location::{Location, Store};
+use crate::remote::{Checksum, Object, Remote};
+use crate::Error;
+
+/// The default part size: S3 allows 5 MiB to 5 GiB parts and 10,000 of them; 64 MiB parts keep
+/// a 640 GB object within that, and memory at `jobs` x 64 MiB.
+pub const DEFAULT_PART_SIZE: u64 = 64 << 20;
+/// S3's smallest part (all but the last).
+pub const S3_MIN_PART: u64 = 5 << 20;
+/// GCS's resumable uploads take chunks in multiples of 256 KiB.
+pub const GCS_CHUNK: u64 = 256 << 10;
+
+#[derive(Debug, Clone)]
+pub struct PushOptions {
+    /// Files sent at once.
+    pub jobs: usize,
+    /// Files above this go in parts of this size.
+    pub part_size: u64,
+    /// List what would be sent, send nothing.
+    pub dry_run: bool,
+    /// Relative paths sent after everything else is there and verified.
+    pub last: Vec<String>,
+    /// Top-level entries of the directory not pushed (a corpus's `.oxemix` work directory).
+    pub skip: Vec<String>,
+}
+
+impl Default for PushOptions {
+    fn default() -> Self {
+        PushOptions {
+            jobs: 8,
+            part_size: DEFAULT_PART_SIZE,
+            dry_run: false,
+            last: Vec::new(),
+            skip: Vec::new(),
+        }
+    }
+}
+
+/// What a push did (or, in a dry run, would do).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PushSummary {
+    pub destination: String,
+    pub dry_run: bool,
+    /// Files in the directory, and their bytes.
+    pub files: u64,
+    pub bytes: u64,
+    /// Files that were already there, verified, and not sent.
+    pub already_there: u64,
+    /// Files sent (to send, in a dry run), and their bytes.
+    pub sent: u64,
+    pub sent_bytes: u64,
+    /// Of those, files that were there with other content and were replaced.
+    pub replaced: u64,
+    /// Files sent a second time because the first upload did not verify.
+    pub resent: u64,
+    /// In a dry run, the relative paths that would be sent.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub to_send: Vec<String>,
+    pub seconds: f64,
+}
+
+/// One local file: its path, size and the digests a store's checksum is compared with.
+#[derive(Debug, Clone)]
+pub(crate) struct LocalFile {
+    pub rel: String,
+    pub path: PathBuf,
+    pub size: u64,
+    pub md5: [u8; 16],
+    /// The MD5 of each `part_size` part, for S3's multipart ETag.
+    pub part_md5s: Vec<[u8; 16]>,
+    pub crc32c: u32,
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Cache {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+fn hash_file(rel: String, path: &Path, part_size: u64) -> Result<LocalFile, Error> {
+    let mut f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let (mut whole, mut part) = (Md5::new(), Md5::new());
+    let (mut size, mut in_part, mut crc) = (0u64, 0u64, 0u32);
+    let mut part_md5s = Vec::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| io_err(path, e))?;
+        if n == 0 {
+            break;
+        }
+        let mut chunk = &buf[..n];
+        whole.update(chunk);
+        crc = crc32c::crc32c_append(crc, chunk);
+        size += n as u64;
+        while !chunk.is_empty() {
+            let take = chunk.len().min((part_size - in_part) as usize);
+            part.update(&chunk[..take]);
+            in_part += take as u64;
+            chunk = &chunk[take..];
+            if in_part == part_size {
+                part_md5s.push(part.finalize_reset().into());
+                in_part = 0;
+            }
+        }
+    }
+    if in_part > 0 {
+        part_md5s.push(part.finalize().into());
+    }
+    Ok(LocalFile {
+        rel,
+        path: path.to_path_buf(),
+        size,
+        md5: whole.finalize().into(),
+        part_md5s,
+        crc32c: crc,
+    })
+}
+
+/// Every regular file under `root` (relative paths, `/`-separated, sorted), the top-level
+/// entries in `skip` left out. A symlink is refused: what it points at is not the directory's.
+fn walk(root: &Path, skip: &[String]) -> Result<Vec<(String, PathBuf)>, Error> {
+    let mut out = Vec::new();
+    let mut stack = vec![(root.to_path_buf(), String::new())];
+    while let Some((dir, rel)) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).map_err(|e| io_err(&dir, e))? {
+            let entry = entry.map_err(|e| io_err(&dir, e))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if rel.is_empty() && skip.contains(&name) {
+                continue;
+            }
+            let path = entry.path();
+            let child = if rel.is_empty() {
+                name.clone()
+            } else {
+                format!("{rel}/{name}")
+            };
+            let kind = entry.file_type().map_err(|e| io_err(&path, e))?;
+            if kind.is_symlink() {
+                return Err(io_err(
+                    &path,
+                    "is a symlink; push copies a directory's own files only",
+                ));
+            } else if kind.is_dir() {
+                stack.push((path, child));
+            } else if kind.is_file() {
+                out.push((child, path));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// The ETag S3 gives a multipart upload of these parts: the MD5 of their MD5s, `-` and their
+/// number.
+pub(crate) fn multipart_etag(parts: &[[u8; 16]]) -> String {
+    let mut h = Md5::new();
+    for p in parts {
+        h.update(p);
+    }
+    format!("{}-{}", hex(&h.finalize()), parts.len())
+}
+
+/// Whether `obj` at the destination holds `file` (the same size and checksum).
+fn holds(obj: &Object, file: &LocalFile) -> bool {
+    if obj.size != file.size {
+        return false;
+    }
+    match &obj.checksum {
+        Some(Checksum::Md5(m)) => *m == file.md5,
+        Some(Checksum::Crc32c(c)) => *c == file.crc32c,
+        _ => obj
+            .tag
+            .as_deref()
+            .is_some_and(|t| t.trim_matches('"') == multipart_etag(&file.part_md5s)),
+    }
+}
+
+/// Why `obj` (or its absence) does not hold `file`, for an error message.
+fn mismatch(obj: Option<&Object>, file: &LocalFile) -> String {
+    match obj {
+        None => "it is not there after the upload".into(),
+        Some(o) if o.size != file.size => {
+            format!(
+                "the store holds {} bytes, the file has {}",
+                o.size, file.size
+            )
+        }
+        Some(o) => format!(
+            "the store's checksum ({:?}, tag {:?}) is not the file's (md5 {})",
+            o.checksum,
+            o.tag,
+            hex(&file.md5)
+        ),
+    }
+}
+
+/// The key of `rel` under the destination's key.
+fn key_of(dest: &Location, rel: &str) -> String {
+    if dest.key.is_empty() {
+        rel.to_string()
+    } else {
+        format!("{}/{rel}", dest.key)
+    }
+}
+
+/// What the destination holds under its key, by key.
+fn listing(remote: &Remote, dest: &Location) -> Result<BTreeMap<String, Object>, Error> {
+    let prefix = if dest.key.is_empty() {
+        String::new()
+    } else {
+        format!("{}/", dest.key)
+    };
+    Ok(remote
+        .list(&prefix)?
+        .into_iter()
+        .filter(|o| o.key.starts_with(&prefix))
+        .map(|o| (o.key.clone(), o))
+        .collect())
+}
+
+/// Sends `files` `jobs` at a time; `on_bytes` is told of each file's bytes once it is sent.
+fn send_all(
+    remote: &Remote,
+    dest: &Location,
+    files: &[&LocalFile],
+    opts: &PushOptions,
+    on_bytes: &(dyn Fn(u64) + Sync),
+) -> Result<(), Error> {
+    let next = AtomicUsize::new(0);
+    let failed: Mutex<Option<Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..opts.jobs.clamp(1, files.len().max(1)) {
+            s.spawn(|| loop {
+                if failed.lock().map(|f| f.is_some()).unwrap_or(true) {
+                    return;
+                }
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(file) = files.get(i) else {
+                    return;
+                };
+                match remote.put_file(
+                    &key_of(dest, &file.rel),
+                    &file.path,
+                    file.size,
+                    opts.part_size,
+                ) {
+                    Ok(()) => on_bytes(file.size),
+                    Err(e) => {
+                        if let Ok(mut f) = failed.lock() {
+                            f.get_or_insert(e);
+                        }
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    match failed.into_inner() {
+        Ok(None) => Ok(()),
+        Ok(Some(e)) => Err(e),
+        Err(_) => Err(Error::Url {
+            url: dest.url(),
+            reason: "an upload worker panicked".into(),
+        }),
+    }
+}
+
+/// Sends `files`, then checks each against a new listing; those that do not match are sent once
+/// more and checked again. Returns how many were sent a second time.
+fn send_verified(
+    remote: &Remote,
+    dest: &Location,
+    files: &[&LocalFile],
+    opts: &PushOptions,
+    on_bytes: &(dyn Fn(u64) + Sync),
+) -> Result<u64, Error> {
+    if files.is_empty() {
+        return Ok(0);
+    }
+    send_all(remote, dest, files, opts, on_bytes)?;
+    let there = listing(remote, dest)?;
+    let bad: Vec<&LocalFile> = files
+        .iter()
+        .copied()
+        .filter(|f| {
+            !there
+                .get(&key_of(dest, &f.rel))
+                .is_some_and(|o| holds(o, f))
+        })
+        .collect();
+    if bad.is_empty() {
+        return Ok(0);
+    }
+    send_all(remote, dest, &bad, opts, on_bytes)?;
+    let there = listing(remote, dest)?;
+    for f in &bad {
+        let key = key_of(dest, &f.rel);
+        if !there.get(&key).is_some_and(|o| holds(o, f)) {
+            return Err(Error::Remote {
+                url: remote.url_of(&key),
+                reason: format!(
+                    "sent twice and still not verified: {}",
+                    mismatch(there.get(&key), f)
+                ),
+                retryable: false,
+            });
+        }
+    }
+    Ok(bad.len() as u64)
+}
+
+/// Copies every file under `local` to `dest` (`s3://BUCKET/PREFIX` or `gs://BUCKET/PREFIX`), as
+/// the module says. `on_plan` is told the bytes to send once the destination has been compared
+/// with the directory, `on_bytes` the bytes of each file as it is sent.
+pub fn push(
+    local: &Path,
+    dest: &Location,
+    opts: &PushOptions,
+    on_plan: &dyn Fn(u64),
+    on_bytes: &(dyn Fn(u64) + Sync),
+) -> Result<PushSummary, Error> {
+    let start = Instant::now();
+    match &dest.store {
+        Store::S3 { .. } | Store::Gcs { .. } => {}
+        Store::Hf { .. } => {
+            return Err(Error::Url {
+                url: dest.url(),
+                reason:
+                    "pushing to the Hugging Face Hub is not supported yet; push to s3:// or gs://"
+                        .into(),
+            })
+        }
+        Store::Http { .. } => {
+            return Err(Error::Url {
+                url: dest.url(),
+                reason: "an http(s) URL is read-only; push to s3:// or gs://".into(),
+            })
+        }
+    }
+    let mut opts = opts.clone();
+    opts.part_size = match dest.store {
+        Store::S3 { .. } => opts.part_size.max(S3_MIN_PART),
+        _ => opts.part_size.max(GCS_CHUNK).div_ceil(GCS_CHUNK) * GCS_CHUNK,
+    };
+    let files = walk(local, &opts.skip)?
+        .into_iter()
+        .map(|(rel, path)| hash_file(rel, &path, opts.part_size))
+        .collect::<Result<Vec<_>, _>>()?;
+    let remote = Remote::open(dest)?;
+    let there = listing(&remote, dest)?;
+    let mut summary = PushSummary {
+        destination: dest.url(),
+        dry_run: opts.dry_run,
+        files: files.len() as u64,
+        bytes: files.iter().map(|f| f.size).sum(),
+        ..PushSummary::default()
+    };
+    let mut first = Vec::new();
+    let mut last = Vec::new();
+    for f in &files {
+        match there.get(&key_of(dest, &f.rel)) {
+            Some(o) if holds(o, f) => {
+                summary.already_there += 1;
+                continue;
+            }
+            Some(_) => summary.replaced += 1,
+            None => {}
+        }
+        summary.sent += 1;
+        summary.sent_bytes += f.size;
+        if opts.last.contains(&f.rel) {
+            last.push(f);
+        } else {
+            first.push(f);
+        }
+    }
+    on_plan(summary.sent_bytes);
+    if opts.dry_run {
+        summary.to_send = first.iter().chain(&last).map(|f| f.rel.clone()).collect();
+        summary.seconds = start.elapsed().as_secs_f64();
+        return Ok(summary);
+    }
+    summary.resent += send_verified(&remote, dest, &first, &opts, on_bytes)?;
+    summary.resent += send_verified(&remote, dest, &last, &opts, on_bytes)?;
+    summary.seconds = start.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Waits before try `attempt` (1, 2, ...) of a request: 200 ms doubling to at most 10 s, times a
+/// random factor in [0.5, 1.5) so that many uploads refused at once do not come back at once.
+pub(crate) fn backoff(attempt: u32) -> Duration {
+    static SEED: AtomicU64 = AtomicU64::new(0);
+    let mut x = SEED.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed)
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+    // xorshift64*
+    x ^= x >> 12;
+    x ^= x << 25;
+    x ^= x >> 27;
+    let unit = (x.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
+    let base = (0.2 * 2f64.powi(attempt.saturating_sub(1).min(6) as i32)).min(10.0);
+    Duration::from_secs_f64(base * (0.5 + unit))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_multipart_etag_is_the_md5_of_the_parts_md5s() {
+        // 11 bytes in parts of 4: three parts, the last of 3 bytes; the ETag is the MD5 of
+        // the parts' MD5s, as S3 documents it.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f");
+        std::fs::write(&path, vec![7u8; 11]).unwrap();
+        let f = hash_file("f".into(), &path, 4).unwrap();
+        assert_eq!(f.part_md5s.len(), 3);
+        assert_eq!(f.part_md5s[0], <[u8; 16]>::from(Md5::digest([7u8; 4])));
+        assert_eq!(f.part_md5s[2], <[u8; 16]>::from(Md5::digest([7u8; 3])));
+        assert_eq!(f.md5, <[u8; 16]>::from(Md5::digest([7u8; 11])));
+        let mut cat = Vec::new();
+        for p in &f.part_md5s {
+            cat.extend_from_slice(p);
+        }
+        assert_eq!(
+            multipart_etag(&f.part_md5s),
+            format!("{}-3", hex(&Md5::digest(&cat)))
+        );
+        assert_eq!(f.crc32c, crc32c::crc32c(&[7u8; 11]));
+    }
+
+    #[test]
+    fn waits_grow_and_are_jittered() {
+        for attempt in 1..10 {
+            let w = backoff(attempt).as_secs_f64();
+            let base = (0.2 * 2f64.powi((attempt - 1).min(6) as i32)).min(10.0);
+            assert!(w >= 0.5 * base && w < 1.5 * base, "{attempt}: {w}");
+        }
+        let many: std::collections::BTreeSet<u128> =
+            (0..16).map(|_| backoff(3).as_nanos()).collect();
+        assert!(many.len() > 1, "no jitter");
+    }
+}

@@ -1,0 +1,234 @@
+//! Writing one file to a store: S3 through `object_store` (a single PUT, or a multipart upload
+//! in parts of the part size), GCS through its JSON API (a media upload, or a resumable upload in
+//! chunks of the part size), every request retried on 429, 5xx and dropped connections.
+
+use std::io::Read;
+use std::path::Path;
+
+use object_store::path::Path as StorePath;
+use object_store::{ObjectStoreExt, PutPayload, WriteMultipart};
+
+use super::{block_on, encode, store_err, Remote};
+use crate::location::Store;
+use crate::Error;
+
+/// Tries of one GCS request (the first and five more); S3's are `object_store`'s retry.
+const ATTEMPTS: u32 = 6;
+
+fn read_err(path: &Path, e: std::io::Error) -> Error {
+    Error::Cache {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+/// `n` bytes of `f`, or fewer at its end.
+fn read_part(f: &mut std::fs::File, path: &Path, n: u64) -> Result<Vec<u8>, Error> {
+    let mut buf = Vec::with_capacity(n as usize);
+    f.by_ref()
+        .take(n)
+        .read_to_end(&mut buf)
+        .map_err(|e| read_err(path, e))?;
+    Ok(buf)
+}
+
+/// What a GCS request came back with: the response, or why it failed and whether to try again.
+enum Answer {
+    Done(reqwest::Response),
+    Failed { reason: String, again: bool },
+}
+
+async fn answer(req: reqwest::RequestBuilder) -> Answer {
+    match req.send().await {
+        Ok(r) if r.status().is_success() || r.status().as_u16() == 308 => Answer::Done(r),
+        Ok(r) => {
+            let code = r.status().as_u16();
+            let body = r.text().await.unwrap_or_default();
+            Answer::Failed {
+                reason: format!(
+                    "HTTP {code}: {}",
+                    body.chars().take(200).collect::<String>()
+                ),
+                again: code == 429 || code >= 500,
+            }
+        }
+        Err(e) => Answer::Failed {
+            reason: format!("the connection failed: {e}"),
+            again: true,
+        },
+    }
+}
+
+impl Remote {
+    /// Writes the file at `path` (`size` bytes) to `key`: in parts of `part_size` when it is
+    /// larger. Idempotent: writing it again leaves the same object.
+    pub(crate) fn put_file(
+        &self,
+        key: &str,
+        path: &Path,
+        size: u64,
+        part_size: u64,
+    ) -> Result<(), Error> {
+        match &self.root.store {
+            Store::S3 { .. } => self.put_s3(key, path, size, part_size),
+            Store::Gcs { bucket } => block_on(self.put_gcs(bucket, key, path, size, part_size)),
+            _ => Err(Error::Url {
+                url: self.url_of(key),
+                reason: "this store is not written to".into(),
+            }),
+        }
+    }
+
+    fn put_s3(&self, key: &str, path: &Path, size: u64, part_size: u64) -> Result<(), Error> {
+        let url = self.url_of(key);
+        let mut f = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
+        let location = StorePath::from(key);
+        if size <= part_size {
+            let bytes = read_part(&mut f, path, size.saturating_add(1))?;
+            if bytes.len() as u64 != size {
+                return Err(read_err(
+                    path,
+                    std::io::Error::other(format!(
+                        "changed while it was pushed ({} bytes, {size} before)",
+                        bytes.len()
+                    )),
+                ));
+            }
+            block_on(self.store.put(&location, PutPayload::from(bytes)))
+                .map_err(|e| store_err(&url, e))?;
+            return Ok(());
+        }
+        block_on(async {
+            let upload = self
+                .store
+                .put_multipart(&location)
+                .await
+                .map_err(|e| store_err(&url, e))?;
+            let mut w = WriteMultipart::new_with_chunk_size(upload, part_size as usize);
+            let mut sent = 0u64;
+            while sent < size {
+                // At most two parts in flight: memory stays at a few parts per file.
+                if let Err(e) = w.wait_for_capacity(2).await {
+                    return Err(store_err(&url, e));
+                }
+                let part = read_part(&mut f, path, part_size.min(size - sent))?;
+                if part.is_empty() {
+                    let _ = w.abort().await;
+                    return Err(read_err(
+                        path,
+                        std::io::Error::other(format!(
+                            "ended after {sent} of {size} bytes while it was pushed"
+                        )),
+                    ));
+                }
+                sent += part.len() as u64;
+                w.write(&part);
+            }
+            w.finish().await.map_err(|e| store_err(&url, e))?;
+            Ok(())
+        })
+    }
+
+    /// One GCS request, tried again after [`crate::push::backoff`] while it fails in a way
+    /// that another try can mend.
+    async fn gcs_request(
+        &self,
+        url: &str,
+        make: impl Fn(Option<&str>) -> reqwest::RequestBuilder,
+    ) -> Result<reqwest::Response, Error> {
+        let token = self.gcs_token(url).await?;
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            match answer(make(token.as_deref())).await {
+                Answer::Done(r) => return Ok(r),
+                Answer::Failed { reason, again } if !again || attempt >= ATTEMPTS => {
+                    return Err(Error::Remote {
+                        url: url.to_string(),
+                        reason: format!("upload failed after {attempt} tries: {reason}"),
+                        retryable: false,
+                    })
+                }
+                Answer::Failed { .. } => {
+                    tokio::time::sleep(crate::push::backoff(attempt)).await;
+                }
+            }
+        }
+    }
+
+    async fn put_gcs(
+        &self,
+        bucket: &str,
+        key: &str,
+        path: &Path,
+        size: u64,
+        part_size: u64,
+    ) -> Result<(), Error> {
+        let url = self.url_of(key);
+        let api = format!(
+            "{}/upload/storage/v1/b/{}/o?name={}",
+            self.gcs_base,
+            encode(bucket),
+            encode(key)
+        );
+        let auth = |req: reqwest::RequestBuilder, token: Option<&str>| match token {
+            Some(t) => req.bearer_auth(t),
+            None => req,
+        };
+        let mut f = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
+        if size <= part_size {
+            let bytes = read_part(&mut f, path, size)?;
+            let media = format!("{api}&uploadType=media");
+            self.gcs_request(&url, |t| {
+                auth(self.http.post(&media), t)
+                    .header("Content-Type", "application/octet-stream")
+                    .body(bytes.clone())
+            })
+            .await?;
+            return Ok(());
+        }
+        // A resumable upload: a session, then the file in chunks, each answered 308 until the
+        // last.
+        let start = format!("{api}&uploadType=resumable");
+        let session = self
+            .gcs_request(&url, |t| {
+                auth(self.http.post(&start), t)
+                    .header("Content-Type", "application/json")
+                    .header("X-Upload-Content-Type", "application/octet-stream")
+                    .header("X-Upload-Content-Length", size.to_string())
+                    .body(format!("{{\"name\": {}}}", serde_json::json!(key)))
+            })
+            .await?;
+        let session = session
+            .headers()
+            .get("Location")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string)
+            .ok_or_else(|| Error::Remote {
+                url: url.clone(),
+                reason: "the store started no resumable upload (no Location)".into(),
+                retryable: false,
+            })?;
+        let mut sent = 0u64;
+        while sent < size {
+            let chunk = read_part(&mut f, path, part_size.min(size - sent))?;
+            if chunk.is_empty() {
+                return Err(read_err(
+                    path,
+                    std::io::Error::other(format!(
+                        "ended after {sent} of {size} bytes while it was pushed"
+                    )),
+                ));
+            }
+            let range = format!("bytes {sent}-{}/{size}", sent + chunk.len() as u64 - 1);
+            self.gcs_request(&url, |t| {
+                auth(self.http.put(&session), t)
+                    .header("Content-Range", range.clone())
+                    .body(chunk.clone())
+            })
+            .await?;
+            sent += chunk.len() as u64;
+        }
+        Ok(())
+    }
+}
