@@ -38,6 +38,7 @@ and serves until stdin closes.
 """
 
 import argparse
+import base64
 import hashlib
 import http.client
 import http.server
@@ -133,10 +134,132 @@ def start_hf_or_http(files, kind):
     for path, key, rev in files:
         with open(path, "rb") as f:
             revs.setdefault(rev, {})[key] = f.read()
+    if kind == "hf":
+        revs.setdefault("main", {})
     commits = {rev: hashlib.sha1(rev.encode()).hexdigest() for rev in revs}
+
+    lfs = {}       # oid -> bytes, uploaded and checked
+    parts = {}     # oid -> {part number: bytes}
+    write_lock = threading.Lock()
 
     class Hub(http.server.BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+
+        def json_body(self):
+            n = int(self.headers.get("Content-Length") or 0)
+            return self.rfile.read(n) if n else b""
+
+        def reply(self, status, value, headers=()):
+            self.send_body(status, json.dumps(value).encode(), [("Content-Type", "application/json"), *headers])
+
+        def base(self):
+            return f"http://{self.headers.get('Host')}"
+
+        def do_PUT(self):
+            path = urllib.parse.unquote(urllib.parse.urlsplit(self.path).path)
+            data = self.json_body()
+            if kind != "hf" or not path.startswith("/lfs-upload/"):
+                return self.not_found()
+            rest = path[len("/lfs-upload/"):].split("/")
+            oid = rest[0]
+            with write_lock:
+                if len(rest) == 3 and rest[1] == "part":
+                    parts.setdefault(oid, {})[int(rest[2])] = data
+                    return self.send_body(200, b"", [("ETag", f'"{hashlib.md5(data).hexdigest()}"')])
+                if hashlib.sha256(data).hexdigest() != oid:
+                    return self.reply(400, {"error": "the content's sha256 is not the oid"})
+                lfs[oid] = data
+            return self.send_body(200, b"")
+
+        def do_POST(self):
+            url = urllib.parse.urlsplit(self.path)
+            path = urllib.parse.unquote(url.path)
+            data = self.json_body()
+            if kind != "hf":
+                return self.not_found()
+            if path == "/api/repos/create":
+                v = json.loads(data)
+                repo = f"{v.get('organization') or ''}/{v['name']}".lstrip("/")
+                if repo == REPO:
+                    return self.reply(409, {"error": "You already created this dataset repo", "url": f"{self.base()}/datasets/{REPO}"})
+                return self.reply(403, {"error": "this stand-in holds one repository, " + REPO})
+            pre = f"/api/datasets/{REPO}/preupload/"
+            if path.startswith(pre):
+                rev = path[len(pre):]
+                have = revs.get(rev, {})
+                files = []
+                for f in json.loads(data)["files"]:
+                    # As the Hub decides: binary data (by the repository's .gitattributes) and
+                    # anything over 10 MB goes to LFS.
+                    mode = "lfs" if is_lfs(f["path"]) or f["size"] > 10_000_000 else "regular"
+                    old = have.get(f["path"])
+                    files.append({"path": f["path"], "uploadMode": mode, "shouldIgnore": False,
+                                  "oid": git_blob_sha1(old) if old is not None else None})
+                return self.reply(200, {"files": files, "commitOid": commits.get(rev)})
+            if path == f"/datasets/{REPO}.git/info/lfs/objects/batch":
+                v = json.loads(data)
+                out, multipart = [], False
+                for o in v["objects"]:
+                    entry = {"oid": o["oid"], "size": o["size"], "authenticated": True}
+                    if o["oid"] not in lfs:
+                        href = f"{self.base()}/lfs-upload/{o['oid']}"
+                        header = {}
+                        if o["size"] > 5 << 20 and "multipart" in v.get("transfers", []):
+                            chunk = 5 << 20
+                            n = (o["size"] + chunk - 1) // chunk
+                            header = {"chunk_size": str(chunk),
+                                      **{str(i): f"{href}/part/{i}" for i in range(1, n + 1)}}
+                            multipart = True
+                        entry["actions"] = {"upload": {"href": href, "header": header},
+                                            "verify": {"href": f"{self.base()}/lfs-verify"}}
+                    out.append(entry)
+                return self.reply(200, {"transfer": "multipart" if multipart else "basic", "objects": out})
+            if path.startswith("/lfs-upload/"):
+                # A multipart upload's completion: the parts joined in order.
+                oid = path[len("/lfs-upload/"):]
+                v = json.loads(data)
+                with write_lock:
+                    got = parts.pop(oid, {})
+                    joined = b"".join(got[p["partNumber"]] for p in sorted(v["parts"], key=lambda p: p["partNumber"]))
+                    if hashlib.sha256(joined).hexdigest() != oid:
+                        return self.reply(400, {"error": "the parts do not make the oid"})
+                    lfs[oid] = joined
+                return self.reply(200, {})
+            if path == "/lfs-verify":
+                v = json.loads(data)
+                ok = v["oid"] in lfs and len(lfs[v["oid"]]) == v["size"]
+                return self.reply(200 if ok else 404, {} if ok else {"error": "not uploaded"})
+            commit = f"/api/datasets/{REPO}/commit/"
+            if path.startswith(commit):
+                rev = path[len(commit):]
+                lines = [json.loads(l) for l in data.splitlines() if l.strip()]
+                if not lines or lines[0].get("key") != "header":
+                    return self.reply(400, {"error": "the commit has no header"})
+                changes = {}
+                for l in lines[1:]:
+                    k, v = l["key"], l["value"]
+                    if k == "file":
+                        changes[v["path"]] = base64.b64decode(v["content"])
+                    elif k == "lfsFile":
+                        if v["oid"] not in lfs or len(lfs[v["oid"]]) != v["size"]:
+                            return self.reply(422, {"error": f"LFS object {v['oid']} of {v['path']} was not uploaded"})
+                        changes[v["path"]] = lfs[v["oid"]]
+                    elif k == "deletedFile":
+                        changes[v["path"]] = None
+                    else:
+                        return self.reply(400, {"error": f"unknown line {k}"})
+                with write_lock:
+                    tree = revs.setdefault(rev, {})
+                    for key, value in changes.items():
+                        if value is None:
+                            tree.pop(key, None)
+                        else:
+                            tree[key] = value
+                    sha = hashlib.sha1((commits.get(rev, "") + json.dumps(sorted(changes))).encode()).hexdigest()
+                    commits[rev] = sha
+                return self.reply(200, {"commitOid": sha, "commitUrl": f"{self.base()}/datasets/{REPO}/commit/{sha}",
+                                        "success": True})
+            return self.not_found()
 
         def log_message(self, *a):
             pass
@@ -276,9 +399,22 @@ def start_proxy(upstream_port, faults, log_path):
         def log_message(self, *a):
             pass
 
-        def handle_any(self):
+        def read_body(self):
+            if self.headers.get("Transfer-Encoding", "").lower() == "chunked":
+                out = b""
+                while True:
+                    size = int(self.rfile.readline().split(b";")[0].strip() or b"0", 16)
+                    if size == 0:
+                        while self.rfile.readline() not in (b"\r\n", b"\n", b""):
+                            pass
+                        return out
+                    out += self.rfile.read(size)
+                    self.rfile.readline()
             n = int(self.headers.get("Content-Length") or 0)
-            body = self.rfile.read(n) if n else None
+            return self.rfile.read(n) if n else None
+
+        def handle_any(self):
+            body = self.read_body()
             delay = faults.take("delay", self.path)
             if delay:
                 time.sleep(delay["ms"] / 1000)
@@ -317,7 +453,10 @@ def start_proxy(upstream_port, faults, log_path):
                      "bytes": written, "fault": "endless"}, self)
                 return
             conn = http.client.HTTPConnection("127.0.0.1", upstream_port, timeout=60)
-            headers = {k: v for k, v in self.headers.items() if k.lower() not in ("connection",)}
+            headers = {k: v for k, v in self.headers.items()
+                       if k.lower() not in ("connection", "transfer-encoding", "content-length")}
+            if body is not None:
+                headers["Content-Length"] = str(len(body))
             conn.request(self.command, self.path, body=body, headers=headers)
             resp = conn.getresponse()
             data = resp.read()

@@ -98,8 +98,9 @@ enum Command {
     /// Write a corpus in the layout another trainer reads: LeRobot v2.1 (lerobot 0.3.x, openpi,
     /// Isaac-GR00T), video packets copied; or openpi's norm_stats.json per normalisation group.
     Export(cli::export::ExportArgs),
-    /// Copy a built corpus to an object store (s3://, gs://): files in parallel, large ones in
-    /// parts, each verified against the store's checksum, resumable after a kill.
+    /// Copy a built corpus to an object store or the Hub (s3://, gs://, hf://datasets/): files
+    /// in parallel, large ones in parts, each verified against the store's checksum, resumable
+    /// after a kill.
     Push(cli::push::PushArgs),
     /// Copy a mixture's remote sources (--data-root gs://, s3://, hf://) to a local data root,
     /// in parallel, verified, resumable.

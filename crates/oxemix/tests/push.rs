@@ -1,5 +1,6 @@
-//! `oxemix push` to the object stores of the remote tests (moto's S3, gcp-storage-emulator),
-//! started on 127.0.0.1 behind the fault-injecting proxy of `tests/python/object_servers.py`:
+//! `oxemix push` to the object stores of the remote tests (moto's S3, gcp-storage-emulator, the
+//! Hub stand-in), started on 127.0.0.1 behind the fault-injecting proxy of
+//! `tests/python/object_servers.py`:
 //! with refused and dropped requests, a file large enough for multipart and resumable uploads,
 //! and a push killed in the middle, the pushed corpus read back by the stores' own clients
 //! equals the local one byte for byte, and what was there verified is not sent again.
@@ -272,13 +273,105 @@ fn a_push_names_what_it_cannot_do() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("is neither a corpus"), "{err}");
     let dataset = common::repo().join("tests/fixtures/lerobot_v30");
-    for (dest, why) in [
-        ("hf://datasets/org/name", "not supported yet"),
-        ("https://example.com/x", "read-only"),
-    ] {
-        let out = oxemix(&["push", dataset.to_str().unwrap(), dest], &[]);
-        assert!(!out.status.success());
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(why), "{dest}: {err}");
+    let out = oxemix(
+        &["push", dataset.to_str().unwrap(), "https://example.com/x"],
+        &[],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("read-only"), "{err}");
+}
+
+/// The stand-in's tree entries under `prefix` (path below it, size, git oid, LFS oid).
+fn hub_tree(py: &str, endpoint: &str, prefix: &str) -> Vec<(String, u64, String, String)> {
+    let script = r#"
+import json, sys, requests
+ep, prefix = sys.argv[1], sys.argv[2]
+items = requests.get(f"{ep}/api/datasets/oxemix/sample/tree/main/{prefix}", params={"recursive": "true"}).json()
+print(json.dumps([[i["path"][len(prefix) + 1:], i["size"], i["oid"], (i.get("lfs") or {}).get("oid", "")]
+                  for i in items if i["type"] == "file"]))
+"#;
+    let out = std::process::Command::new(py)
+        .args(["-c", script, endpoint, prefix])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut v: Vec<(String, u64, String, String)> = serde_json::from_slice(&out.stdout).unwrap();
+    v.sort();
+    v
+}
+
+#[test]
+fn a_push_to_the_hub_commits_what_huggingface_hub_commits() {
+    let Some(py) = servers_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let corpus = corpus_with_a_large_file(tmp.path());
+    let c = corpus.to_str().unwrap();
+    let server = Server::start(
+        &py,
+        "hf",
+        &[],
+        &[
+            "status:preupload:503:1",
+            "status:objects/batch:429:1",
+            "drop:/lfs-upload/:1",
+            "status:/commit/main:503:1",
+        ],
+        tmp.path(),
+    );
+    let (root, env) = server.root();
+    let dest = format!("{root}/pushed");
+    let summary = json(oxemix(
+        &["push", c, &dest, "--json", "--progress", "off"],
+        &env,
+    ));
+    let files = summary["files"].as_u64().unwrap();
+    assert_eq!(summary["sent"].as_u64(), Some(files), "{summary}");
+    let log = server.log();
+    for want in ["status", "drop"] {
+        assert!(
+            log.iter().any(|l| l["fault"] == want),
+            "no {want} fault was met"
+        );
     }
+    // Commits of at most 96 files, oxemix.json in a commit of its own after them.
+    let commits = log
+        .iter()
+        .filter(|l| {
+            l["method"] == "POST"
+                && l["path"].as_str().unwrap().contains("/commit/main")
+                && l["status"] == 200
+        })
+        .count() as u64;
+    assert_eq!(commits, (files - 1).div_ceil(96) + 1);
+    // The large file (11 MiB, over the stand-in's 5 MiB part size) went in parts.
+    assert!(log
+        .iter()
+        .any(|l| l["path"].as_str().unwrap().contains("/part/")));
+    assert_eq!(
+        read_back(&py, &server, "hf", "pushed", tmp.path()),
+        local_tree(&corpus)
+    );
+    // The real huggingface_hub client, uploading the same folder to the same server, makes the
+    // same files: the stand-in answers both alike.
+    let status = std::process::Command::new(&py)
+        .arg(common::repo().join("tests/python/hub_upload.py"))
+        .args([&server.endpoint, c, "by-hub"])
+        .status()
+        .unwrap();
+    assert!(status.success(), "huggingface_hub's upload_folder failed");
+    let ours = hub_tree(&py, &server.endpoint, "pushed");
+    assert_eq!(ours.len() as u64, files);
+    assert_eq!(ours, hub_tree(&py, &server.endpoint, "by-hub"));
+    // Pushed again: nothing is sent, no commit made.
+    let before = server.requests().len();
+    let again = json(oxemix(&["push", c, &dest, "--json"], &env));
+    assert_eq!(again["sent"], 0, "{again}");
+    assert!(server.requests()[before..]
+        .iter()
+        .all(|(m, ..)| m == "GET" || m == "HEAD"));
 }

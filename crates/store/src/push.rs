@@ -1,15 +1,18 @@
 //! The other direction: a local directory (a built corpus) copied to an object store, verified,
 //! and resumable. `oxemix push` is this.
 //!
-//! - What is already at the destination with the same size and content (the MD5 the store
+//! - What is already at the destination with the same size and content (the checksum the store
 //!   publishes: S3's ETag, or for an S3 multipart upload the ETag of the same parts; GCS's
-//!   `md5Hash`, else its `crc32c`) is not sent again, so a push that was killed or failed goes on
+//!   `md5Hash`, else its `crc32c`; the Hub's LFS SHA-256 or git blob id) is not sent again, so a push that was killed or failed goes on
 //!   where it stopped when run again.
 //! - Files are sent `jobs` at a time; those larger than the part size in parts (S3 multipart
-//!   uploads, GCS resumable uploads), each part held in memory once.
+//!   uploads, GCS resumable uploads), each part held in memory once. To the Hub, files go in
+//!   commits of at most [`HUB_COMMIT_FILES`], their LFS objects uploaded `jobs` at a time first
+//!   (in the parts the Hub asks for), and a directory the Hub would refuse (a folder of more than
+//!   10,000 entries, a file over 50 GB) is refused before anything is sent.
 //! - Every request the store refuses with 429 or 5xx, or whose connection drops, is tried again
 //!   after a wait that doubles each time, with random jitter (S3 through `object_store`'s retry,
-//!   GCS here).
+//!   GCS and the Hub through the `remote` module's).
 //! - After the upload the destination is listed again and every file checked against it; one
 //!   that does not match is sent once more, and then it is an error naming the object.
 //! - The files named `last` (a corpus's `oxemix.json`) are sent only after everything else is
@@ -18,9 +21,9 @@
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use md5::{Digest, Md5};
 use serde::Serialize;
@@ -96,6 +99,9 @@ pub(crate) struct LocalFile {
     /// The MD5 of each `part_size` part, for S3's multipart ETag.
     pub part_md5s: Vec<[u8; 16]>,
     pub crc32c: u32,
+    /// For the Hub: the SHA-256 (an LFS object's id) and the git blob id (a regular file's).
+    pub sha256: [u8; 32],
+    pub git_sha1: [u8; 20],
 }
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> Error {
@@ -105,9 +111,16 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> Error {
     }
 }
 
-fn hash_file(rel: String, path: &Path, part_size: u64) -> Result<LocalFile, Error> {
+fn hash_file(rel: String, path: &Path, part_size: u64, hub: bool) -> Result<LocalFile, Error> {
+    use sha1::Sha1;
+    use sha2::Sha256;
     let mut f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let len = f.metadata().map_err(|e| io_err(path, e))?.len();
     let (mut whole, mut part) = (Md5::new(), Md5::new());
+    let (mut sha256, mut git) = (Sha256::new(), Sha1::new());
+    if hub {
+        git.update(format!("blob {len}\0").as_bytes());
+    }
     let (mut size, mut in_part, mut crc) = (0u64, 0u64, 0u32);
     let mut part_md5s = Vec::new();
     let mut buf = vec![0u8; 1 << 20];
@@ -119,6 +132,10 @@ fn hash_file(rel: String, path: &Path, part_size: u64) -> Result<LocalFile, Erro
         let mut chunk = &buf[..n];
         whole.update(chunk);
         crc = crc32c::crc32c_append(crc, chunk);
+        if hub {
+            sha256.update(chunk);
+            git.update(chunk);
+        }
         size += n as u64;
         while !chunk.is_empty() {
             let take = chunk.len().min((part_size - in_part) as usize);
@@ -134,6 +151,9 @@ fn hash_file(rel: String, path: &Path, part_size: u64) -> Result<LocalFile, Erro
     if in_part > 0 {
         part_md5s.push(part.finalize().into());
     }
+    if size != len {
+        return Err(io_err(path, "changed while it was read"));
+    }
     Ok(LocalFile {
         rel,
         path: path.to_path_buf(),
@@ -141,6 +161,8 @@ fn hash_file(rel: String, path: &Path, part_size: u64) -> Result<LocalFile, Erro
         md5: whole.finalize().into(),
         part_md5s,
         crc32c: crc,
+        sha256: sha256.finalize().into(),
+        git_sha1: git.finalize().into(),
     })
 }
 
@@ -201,7 +223,9 @@ fn holds(obj: &Object, file: &LocalFile) -> bool {
     match &obj.checksum {
         Some(Checksum::Md5(m)) => *m == file.md5,
         Some(Checksum::Crc32c(c)) => *c == file.crc32c,
-        _ => obj
+        Some(Checksum::Sha256(h)) => *h == file.sha256,
+        Some(Checksum::GitSha1(h)) => *h == file.git_sha1,
+        None => obj
             .tag
             .as_deref()
             .is_some_and(|t| t.trim_matches('"') == multipart_etag(&file.part_md5s)),
@@ -243,8 +267,16 @@ fn listing(remote: &Remote, dest: &Location) -> Result<BTreeMap<String, Object>,
     } else {
         format!("{}/", dest.key)
     };
-    Ok(remote
-        .list(&prefix)?
+    let listed = match remote.list(&prefix) {
+        // The Hub answers 404 for a path (or a repository) that is not there yet.
+        Err(Error::Remote { reason, .. })
+            if matches!(dest.store, Store::Hf { .. }) && reason.starts_with("not found (404)") =>
+        {
+            Vec::new()
+        }
+        other => other?,
+    };
+    Ok(listed
         .into_iter()
         .filter(|o| o.key.starts_with(&prefix))
         .map(|o| (o.key.clone(), o))
@@ -259,6 +291,27 @@ fn send_all(
     opts: &PushOptions,
     on_bytes: &(dyn Fn(u64) + Sync),
 ) -> Result<(), Error> {
+    if let Store::Hf { repo, revision } = &dest.store {
+        let commits = files.len().div_ceil(HUB_COMMIT_FILES);
+        for (i, chunk) in files.chunks(HUB_COMMIT_FILES).enumerate() {
+            let batch: Vec<crate::remote::HubFile> = chunk
+                .iter()
+                .map(|f| crate::remote::HubFile {
+                    key: key_of(dest, &f.rel),
+                    path: &f.path,
+                    size: f.size,
+                    sha256: f.sha256,
+                })
+                .collect();
+            let message = format!(
+                "oxemix push: {} files ({} of {commits})",
+                batch.len(),
+                i + 1
+            );
+            remote.hub_commit(repo, revision, &batch, &message, opts.jobs, on_bytes)?;
+        }
+        return Ok(());
+    }
     let next = AtomicUsize::new(0);
     let failed: Mutex<Option<Error>> = Mutex::new(None);
     std::thread::scope(|s| {
@@ -342,6 +395,50 @@ fn send_verified(
     Ok(bad.len() as u64)
 }
 
+/// Files per commit to the Hub: its documentation asks for fewer than 100.
+pub const HUB_COMMIT_FILES: usize = 96;
+/// The Hub's limits on a folder's entries and on a file's size.
+pub const HUB_FOLDER_ENTRIES: usize = 10_000;
+pub const HUB_MAX_FILE: u64 = 50 << 30;
+
+/// Refuses a directory the Hub would not take: a folder of more than [`HUB_FOLDER_ENTRIES`]
+/// entries, a file over [`HUB_MAX_FILE`].
+fn hub_limits(dest: &Location, files: &[(String, PathBuf)]) -> Result<(), Error> {
+    let mut entries: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
+    for (rel, path) in files {
+        let full = key_of(dest, rel);
+        let mut parent = String::new();
+        for part in full.split('/') {
+            entries
+                .entry(parent.clone())
+                .or_default()
+                .insert(part.to_string());
+            parent = if parent.is_empty() {
+                part.to_string()
+            } else {
+                format!("{parent}/{part}")
+            };
+        }
+        let size = std::fs::metadata(path).map_err(|e| io_err(path, e))?.len();
+        if size > HUB_MAX_FILE {
+            return Err(io_err(
+                path,
+                format!("is {size} bytes; the Hub takes files up to 50 GB"),
+            ));
+        }
+    }
+    if let Some((folder, e)) = entries.iter().find(|(_, e)| e.len() > HUB_FOLDER_ENTRIES) {
+        return Err(Error::Url {
+            url: dest.url(),
+            reason: format!(
+                "the folder '{folder}' would hold {} entries; the Hub takes at most {HUB_FOLDER_ENTRIES} per folder",
+                e.len()
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Copies every file under `local` to `dest` (`s3://BUCKET/PREFIX` or `gs://BUCKET/PREFIX`), as
 /// the module says. `on_plan` is told the bytes to send once the destination has been compared
 /// with the directory, `on_bytes` the bytes of each file as it is sent.
@@ -354,19 +451,12 @@ pub fn push(
 ) -> Result<PushSummary, Error> {
     let start = Instant::now();
     match &dest.store {
-        Store::S3 { .. } | Store::Gcs { .. } => {}
-        Store::Hf { .. } => {
-            return Err(Error::Url {
-                url: dest.url(),
-                reason:
-                    "pushing to the Hugging Face Hub is not supported yet; push to s3:// or gs://"
-                        .into(),
-            })
-        }
+        Store::S3 { .. } | Store::Gcs { .. } | Store::Hf { .. } => {}
         Store::Http { .. } => {
             return Err(Error::Url {
                 url: dest.url(),
-                reason: "an http(s) URL is read-only; push to s3:// or gs://".into(),
+                reason: "an http(s) URL is read-only; push to s3://, gs:// or hf://datasets/"
+                    .into(),
             })
         }
     }
@@ -375,9 +465,14 @@ pub fn push(
         Store::S3 { .. } => opts.part_size.max(S3_MIN_PART),
         _ => opts.part_size.max(GCS_CHUNK).div_ceil(GCS_CHUNK) * GCS_CHUNK,
     };
-    let files = walk(local, &opts.skip)?
+    let hub = matches!(dest.store, Store::Hf { .. });
+    let listed = walk(local, &opts.skip)?;
+    if hub {
+        hub_limits(dest, &listed)?;
+    }
+    let files = listed
         .into_iter()
-        .map(|(rel, path)| hash_file(rel, &path, opts.part_size))
+        .map(|(rel, path)| hash_file(rel, &path, opts.part_size, hub))
         .collect::<Result<Vec<_>, _>>()?;
     let remote = Remote::open(dest)?;
     let there = listing(&remote, dest)?;
@@ -419,23 +514,6 @@ pub fn push(
     Ok(summary)
 }
 
-/// Waits before try `attempt` (1, 2, ...) of a request: 200 ms doubling to at most 10 s, times a
-/// random factor in [0.5, 1.5) so that many uploads refused at once do not come back at once.
-pub(crate) fn backoff(attempt: u32) -> Duration {
-    static SEED: AtomicU64 = AtomicU64::new(0);
-    let mut x = SEED.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed)
-        ^ std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64);
-    // xorshift64*
-    x ^= x >> 12;
-    x ^= x << 25;
-    x ^= x >> 27;
-    let unit = (x.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
-    let base = (0.2 * 2f64.powi(attempt.saturating_sub(1).min(6) as i32)).min(10.0);
-    Duration::from_secs_f64(base * (0.5 + unit))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -447,7 +525,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f");
         std::fs::write(&path, vec![7u8; 11]).unwrap();
-        let f = hash_file("f".into(), &path, 4).unwrap();
+        let f = hash_file("f".into(), &path, 4, true).unwrap();
         assert_eq!(f.part_md5s.len(), 3);
         assert_eq!(f.part_md5s[0], <[u8; 16]>::from(Md5::digest([7u8; 4])));
         assert_eq!(f.part_md5s[2], <[u8; 16]>::from(Md5::digest([7u8; 3])));
@@ -461,17 +539,9 @@ mod tests {
             format!("{}-3", hex(&Md5::digest(&cat)))
         );
         assert_eq!(f.crc32c, crc32c::crc32c(&[7u8; 11]));
-    }
-
-    #[test]
-    fn waits_grow_and_are_jittered() {
-        for attempt in 1..10 {
-            let w = backoff(attempt).as_secs_f64();
-            let base = (0.2 * 2f64.powi((attempt - 1).min(6) as i32)).min(10.0);
-            assert!(w >= 0.5 * base && w < 1.5 * base, "{attempt}: {w}");
-        }
-        let many: std::collections::BTreeSet<u128> =
-            (0..16).map(|_| backoff(3).as_nanos()).collect();
-        assert!(many.len() > 1, "no jitter");
+        // git's blob id: SHA-1 of "blob 11\0" and the content.
+        let mut blob = b"blob 11\0".to_vec();
+        blob.extend_from_slice(&[7u8; 11]);
+        assert_eq!(f.git_sha1, <[u8; 20]>::from(sha1::Sha1::digest(&blob)));
     }
 }

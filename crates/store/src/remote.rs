@@ -17,7 +17,10 @@ use object_store::{ClientOptions, ObjectStore, ObjectStoreExt, RetryConfig};
 use crate::location::{Location, Store};
 use crate::Error;
 
+mod hub;
 mod upload;
+
+pub(crate) use hub::HubFile;
 
 /// What a store publishes about an object's content, checked after every download.
 #[derive(Debug, Clone, PartialEq, Eq)]

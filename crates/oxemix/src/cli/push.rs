@@ -8,22 +8,24 @@ use store::push::{PushOptions, DEFAULT_PART_SIZE};
 
 use super::count;
 
-/// Copy a built corpus (or one LeRobot dataset) to an object store, s3://BUCKET/PREFIX or
-/// gs://BUCKET/PREFIX: --jobs files at a time, large files in parts, every object checked
-/// against the store's checksum after the upload, oxemix.json last. Run again after a failure or
-/// a kill, it sends only what is not there verified.
+/// Copy a built corpus (or one LeRobot dataset) to an object store or the Hub,
+/// s3://BUCKET/PREFIX, gs://BUCKET/PREFIX or hf://datasets/ORG/NAME[@REVISION][/PREFIX]: --jobs
+/// files at a time, large files in parts (to the Hub in commits of at most 96 files), every object
+/// checked against the store's checksum after the upload, oxemix.json last. Run again after a
+/// failure or a kill, it sends only what is not there verified.
 #[derive(Args)]
 pub(crate) struct PushArgs {
     /// The corpus directory (with oxemix.json), or a LeRobot dataset (with meta/info.json).
     corpus: PathBuf,
-    /// Where: s3://BUCKET/PREFIX or gs://BUCKET/PREFIX (credentials and endpoints from the
-    /// standard environment: AWS_*, GOOGLE_*, STORAGE_EMULATOR_HOST).
+    /// Where: s3://BUCKET/PREFIX, gs://BUCKET/PREFIX or hf://datasets/ORG/NAME[@REVISION][/PREFIX]
+    /// (credentials and endpoints from the standard environment: AWS_*, GOOGLE_*,
+    /// STORAGE_EMULATOR_HOST, HF_TOKEN, HF_ENDPOINT).
     dest: String,
     /// Files sent at once.
     #[arg(long, default_value_t = 8)]
     jobs: usize,
     /// Files above this size are sent in parts of it (S3: at least 5M; GCS: a multiple of
-    /// 256K).
+    /// 256K; the Hub chooses its own parts).
     #[arg(long, default_value = "64M", value_parser = super::parse_size)]
     part_size: u64,
     /// List what would be sent and send nothing.

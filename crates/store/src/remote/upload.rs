@@ -4,6 +4,8 @@
 
 use std::io::Read;
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
 use object_store::path::Path as StorePath;
 use object_store::{ObjectStoreExt, PutPayload, WriteMultipart};
@@ -12,7 +14,7 @@ use super::{block_on, encode, store_err, Remote};
 use crate::location::Store;
 use crate::Error;
 
-/// Tries of one GCS request (the first and five more); S3's are `object_store`'s retry.
+/// Tries of one GCS or Hub request (the first and five more); S3's are `object_store`'s retry.
 const ATTEMPTS: u32 = 6;
 
 fn read_err(path: &Path, e: std::io::Error) -> Error {
@@ -72,6 +74,7 @@ impl Remote {
         match &self.root.store {
             Store::S3 { .. } => self.put_s3(key, path, size, part_size),
             Store::Gcs { bucket } => block_on(self.put_gcs(bucket, key, path, size, part_size)),
+            // The Hub takes files in commits: `Remote::hub_commit`.
             _ => Err(Error::Url {
                 url: self.url_of(key),
                 reason: "this store is not written to".into(),
@@ -129,31 +132,41 @@ impl Remote {
         })
     }
 
-    /// One GCS request, tried again after [`crate::push::backoff`] while it fails in a way
-    /// that another try can mend.
+    /// A request, tried again after [`backoff`] while it fails in a way that
+    /// another try can mend (429, 5xx, a dropped connection); 308 counts as an answer (a GCS
+    /// resumable upload's "go on").
+    pub(crate) async fn send_retrying(
+        &self,
+        url: &str,
+        make: impl Fn() -> reqwest::RequestBuilder,
+    ) -> Result<reqwest::Response, Error> {
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            match answer(make()).await {
+                Answer::Done(r) => return Ok(r),
+                Answer::Failed { reason, again } if !again || attempt >= ATTEMPTS => {
+                    return Err(Error::Remote {
+                        url: url.to_string(),
+                        reason: format!("failed after {attempt} tries: {reason}"),
+                        retryable: false,
+                    })
+                }
+                Answer::Failed { .. } => {
+                    tokio::time::sleep(backoff(attempt)).await;
+                }
+            }
+        }
+    }
+
+    /// A GCS request with this store's token, [`Remote::send_retrying`].
     async fn gcs_request(
         &self,
         url: &str,
         make: impl Fn(Option<&str>) -> reqwest::RequestBuilder,
     ) -> Result<reqwest::Response, Error> {
         let token = self.gcs_token(url).await?;
-        let mut attempt = 0;
-        loop {
-            attempt += 1;
-            match answer(make(token.as_deref())).await {
-                Answer::Done(r) => return Ok(r),
-                Answer::Failed { reason, again } if !again || attempt >= ATTEMPTS => {
-                    return Err(Error::Remote {
-                        url: url.to_string(),
-                        reason: format!("upload failed after {attempt} tries: {reason}"),
-                        retryable: false,
-                    })
-                }
-                Answer::Failed { .. } => {
-                    tokio::time::sleep(crate::push::backoff(attempt)).await;
-                }
-            }
-        }
+        self.send_retrying(url, || make(token.as_deref())).await
     }
 
     async fn put_gcs(
@@ -230,5 +243,39 @@ impl Remote {
             sent += chunk.len() as u64;
         }
         Ok(())
+    }
+}
+
+/// Waits before try `attempt` (1, 2, ...) of a request: 200 ms doubling to at most 10 s, times a
+/// random factor in [0.5, 1.5) so that many uploads refused at once do not come back at once.
+pub(crate) fn backoff(attempt: u32) -> Duration {
+    static SEED: AtomicU64 = AtomicU64::new(0);
+    let mut x = SEED.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed)
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+    // xorshift64*
+    x ^= x >> 12;
+    x ^= x << 25;
+    x ^= x >> 27;
+    let unit = (x.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64;
+    let base = (0.2 * 2f64.powi(attempt.saturating_sub(1).min(6) as i32)).min(10.0);
+    Duration::from_secs_f64(base * (0.5 + unit))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn waits_grow_and_are_jittered() {
+        for attempt in 1..10 {
+            let w = backoff(attempt).as_secs_f64();
+            let base = (0.2 * 2f64.powi((attempt - 1).min(6) as i32)).min(10.0);
+            assert!(w >= 0.5 * base && w < 1.5 * base, "{attempt}: {w}");
+        }
+        let many: std::collections::BTreeSet<u128> =
+            (0..16).map(|_| backoff(3).as_nanos()).collect();
+        assert!(many.len() > 1, "no jitter");
     }
 }
