@@ -374,4 +374,20 @@ fn a_push_to_the_hub_commits_what_huggingface_hub_commits() {
     assert!(server.requests()[before..]
         .iter()
         .all(|(m, ..)| m == "GET" || m == "HEAD"));
+    // Read through oxemix's own remote reader, a pushed dataset validates.
+    let cache = tmp.path().join("cache-hf");
+    let out = oxemix(
+        &[
+            "validate",
+            &format!("{dest}/bridge_orig"),
+            "--cache-dir",
+            cache.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
