@@ -260,6 +260,43 @@ fn a_killed_push_goes_on_without_sending_what_is_there_again() {
         read_back(&py, &server, "s3", "pushed", tmp.path()),
         local_tree(&corpus)
     );
+    // A changed corpus pushed over the old one: the old manifest leaves before anything else is
+    // sent, and comes back last.
+    std::fs::write(
+        corpus.join("extra/new.txt"),
+        b"a file the first push did not have",
+    )
+    .unwrap();
+    let n = server.requests().len();
+    let summary = json(oxemix(
+        &["push", c, &dest, "--json", "--progress", "off"],
+        &env,
+    ));
+    assert_eq!(summary["sent"], 2, "{summary}");
+    // (S3 deletes through its bulk DeleteObjects call, `POST /BUCKET?delete`.)
+    let order: Vec<String> = server.requests()[n..]
+        .iter()
+        .filter(|(m, ..)| m != "GET" && m != "HEAD")
+        .map(|(m, p, ..)| {
+            if m == "POST" && p.contains("?delete") {
+                "delete".to_string()
+            } else {
+                format!("{m} {}", p.split("/pushed/").nth(1).unwrap_or(p))
+            }
+        })
+        .collect();
+    let at = |what: &str| {
+        order
+            .iter()
+            .position(|o| o == what)
+            .unwrap_or_else(|| panic!("no {what} in {order:?}"))
+    };
+    assert!(at("delete") < at("PUT extra/new.txt"), "{order:?}");
+    assert!(at("PUT extra/new.txt") < at("PUT oxemix.json"), "{order:?}");
+    assert_eq!(
+        read_back(&py, &server, "s3", "pushed", tmp.path()),
+        local_tree(&corpus)
+    );
 }
 
 #[test]
@@ -356,17 +393,28 @@ fn a_push_to_the_hub_commits_what_huggingface_hub_commits() {
         read_back(&py, &server, "hf", "pushed", tmp.path()),
         local_tree(&corpus)
     );
-    // The real huggingface_hub client, uploading the same folder to the same server, makes the
-    // same files: the stand-in answers both alike.
+    // The real huggingface_hub client, uploading the same folder to a fresh stand-in (so that
+    // it uploads every LFS object itself, as the push did), makes the same files: the stand-in
+    // answers both alike.
+    let fresh_dir = tmp.path().join("fresh");
+    std::fs::create_dir_all(&fresh_dir).unwrap();
+    let fresh = Server::start(&py, "hf", &[], &[], &fresh_dir);
     let status = std::process::Command::new(&py)
         .arg(common::repo().join("tests/python/hub_upload.py"))
-        .args([&server.endpoint, c, "by-hub"])
+        .args([&fresh.endpoint, c, "pushed"])
         .status()
         .unwrap();
     assert!(status.success(), "huggingface_hub's upload_folder failed");
+    assert!(
+        fresh
+            .log()
+            .iter()
+            .any(|l| l["path"].as_str().unwrap().contains("/part/")),
+        "huggingface_hub sent the large file in one piece"
+    );
     let ours = hub_tree(&py, &server.endpoint, "pushed");
     assert_eq!(ours.len() as u64, files);
-    assert_eq!(ours, hub_tree(&py, &server.endpoint, "by-hub"));
+    assert_eq!(ours, hub_tree(&py, &fresh.endpoint, "pushed"));
     // Pushed again: nothing is sent, no commit made.
     let before = server.requests().len();
     let again = json(oxemix(&["push", c, &dest, "--json"], &env));

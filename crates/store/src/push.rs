@@ -260,27 +260,66 @@ fn key_of(dest: &Location, rel: &str) -> String {
     }
 }
 
-/// What the destination holds under its key, by key.
-fn listing(remote: &Remote, dest: &Location) -> Result<BTreeMap<String, Object>, Error> {
+/// What the destination holds under its key, by key, and whether the Hub said the path (or the
+/// repository) is not there. A listing that fails in a way another try can mend is tried again.
+fn listing_of(remote: &Remote, dest: &Location) -> Result<(BTreeMap<String, Object>, bool), Error> {
     let prefix = if dest.key.is_empty() {
         String::new()
     } else {
         format!("{}/", dest.key)
     };
-    let listed = match remote.list(&prefix) {
-        // The Hub answers 404 for a path (or a repository) that is not there yet.
-        Err(Error::Remote { reason, .. })
-            if matches!(dest.store, Store::Hf { .. }) && reason.starts_with("not found (404)") =>
-        {
-            Vec::new()
+    let mut attempt = 0;
+    let listed = loop {
+        attempt += 1;
+        match remote.list(&prefix) {
+            // The Hub answers 404 for a path (or a repository) that is not there yet.
+            Err(Error::Remote { reason, .. })
+                if matches!(dest.store, Store::Hf { .. })
+                    && reason.starts_with("not found (404)") =>
+            {
+                return Ok((BTreeMap::new(), true))
+            }
+            Err(Error::Remote {
+                retryable: true, ..
+            }) if attempt < 6 => std::thread::sleep(crate::remote::backoff(attempt)),
+            other => break other?,
         }
-        other => other?,
     };
-    Ok(listed
-        .into_iter()
-        .filter(|o| o.key.starts_with(&prefix))
-        .map(|o| (o.key.clone(), o))
-        .collect())
+    Ok((
+        listed
+            .into_iter()
+            .filter(|o| o.key.starts_with(&prefix))
+            .map(|o| (o.key.clone(), o))
+            .collect(),
+        false,
+    ))
+}
+
+fn listing(remote: &Remote, dest: &Location) -> Result<BTreeMap<String, Object>, Error> {
+    Ok(listing_of(remote, dest)?.0)
+}
+
+/// Refuses what S3 could not store under the file's own name (`object_store` encodes `%`, `#`,
+/// brackets and the like in keys) or in its 10,000 parts.
+fn s3_limits(dest: &Location, files: &[LocalFile], part_size: u64) -> Result<(), Error> {
+    for f in files {
+        let key = key_of(dest, &f.rel);
+        if object_store::path::Path::from(key.as_str()).as_ref() != key {
+            return Err(io_err(
+                &f.path,
+                "has a character in its name that S3 keys are written with escaped (% # [ ] { } ^ | < > \\ ~ or a control character); rename it",
+            ));
+        }
+        if f.size.div_ceil(part_size) > 10_000 {
+            return Err(io_err(
+                &f.path,
+                format!(
+                    "needs more than S3's 10,000 parts of {part_size} bytes; push with a larger --part-size"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Sends `files` `jobs` at a time; `on_bytes` is told of each file's bytes once it is sent.
@@ -474,8 +513,11 @@ pub fn push(
         .into_iter()
         .map(|(rel, path)| hash_file(rel, &path, opts.part_size, hub))
         .collect::<Result<Vec<_>, _>>()?;
+    if matches!(dest.store, Store::S3 { .. }) {
+        s3_limits(dest, &files, opts.part_size)?;
+    }
     let remote = Remote::open(dest)?;
-    let there = listing(&remote, dest)?;
+    let (there, missing) = listing_of(&remote, dest)?;
     let mut summary = PushSummary {
         destination: dest.url(),
         dry_run: opts.dry_run,
@@ -502,11 +544,50 @@ pub fn push(
             first.push(f);
         }
     }
+    // Replacing a corpus: its old manifest leaves first, so that a destination holding a
+    // manifest holds the whole of what it describes at every moment; it is sent again last.
+    let stale: Vec<&LocalFile> = if first.is_empty() {
+        Vec::new()
+    } else {
+        files
+            .iter()
+            .filter(|f| opts.last.contains(&f.rel) && there.contains_key(&key_of(dest, &f.rel)))
+            .filter(|f| !last.iter().any(|l| l.rel == f.rel))
+            .collect()
+    };
+    for f in &stale {
+        summary.already_there -= 1;
+        summary.sent += 1;
+        summary.sent_bytes += f.size;
+        last.push(f);
+    }
     on_plan(summary.sent_bytes);
     if opts.dry_run {
         summary.to_send = first.iter().chain(&last).map(|f| f.rel.clone()).collect();
         summary.seconds = start.elapsed().as_secs_f64();
         return Ok(summary);
+    }
+    let old_manifests: Vec<String> = if first.is_empty() {
+        Vec::new()
+    } else {
+        last.iter()
+            .map(|f| key_of(dest, &f.rel))
+            .filter(|k| there.contains_key(k))
+            .collect()
+    };
+    match &dest.store {
+        Store::Hf { repo, .. } if missing => remote.hub_create_repo(repo)?,
+        _ => {}
+    }
+    if !old_manifests.is_empty() {
+        match &dest.store {
+            Store::Hf { repo, revision } => remote.hub_delete(repo, revision, &old_manifests)?,
+            _ => {
+                for k in &old_manifests {
+                    remote.delete_key(k)?;
+                }
+            }
+        }
     }
     summary.resent += send_verified(&remote, dest, &first, &opts, on_bytes)?;
     summary.resent += send_verified(&remote, dest, &last, &opts, on_bytes)?;

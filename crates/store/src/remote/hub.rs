@@ -97,16 +97,31 @@ impl Remote {
             .map_err(|e| hub_err(url, format!("the answer is not JSON: {e}")))
     }
 
-    /// Creates the dataset repository `repo` (`ORG/NAME`) if it is not there.
-    fn hub_create_repo(&self, repo: &str) -> Result<(), Error> {
+    /// Creates the dataset repository `repo` (`ORG/NAME`) if it is not there (with the
+    /// visibility the account or organisation gives new repositories).
+    pub(crate) fn hub_create_repo(&self, repo: &str) -> Result<(), Error> {
         let url = format!("{}/api/repos/create", self.hf_endpoint);
         let (org, name) = repo.split_once('/').unwrap_or(("", repo));
-        let body = json!({"type": "dataset", "name": name, "organization": org, "private": false});
+        let body = json!({"type": "dataset", "name": name, "organization": org});
         block_on(async {
-            let resp = with_json(self.hub_auth(&url, self.http.post(&url)), &body)
-                .send()
-                .await
-                .map_err(|e| hub_err(&url, format!("the connection failed: {e}")))?;
+            let mut attempt = 0;
+            let resp = loop {
+                attempt += 1;
+                match with_json(self.hub_auth(&url, self.http.post(&url)), &body)
+                    .send()
+                    .await
+                {
+                    Ok(r)
+                        if (r.status().is_server_error() || r.status().as_u16() == 429)
+                            && attempt < 6 =>
+                    {
+                        tokio::time::sleep(super::backoff(attempt)).await
+                    }
+                    Ok(r) => break r,
+                    Err(_) if attempt < 6 => tokio::time::sleep(super::backoff(attempt)).await,
+                    Err(e) => return Err(hub_err(&url, format!("the connection failed: {e}"))),
+                }
+            };
             match resp.status().as_u16() {
                 200..=299 | 409 => Ok(()),
                 401 | 403 => Err(hub_err(
@@ -145,13 +160,31 @@ impl Remote {
                 .collect::<Result<Vec<_>, Error>>()?;
             let body = json!({ "files": entries });
             let v = block_on(self.hub_json(&url, || with_json(self.http.post(&url), &body)))?;
-            let modes: std::collections::HashMap<&str, &str> = v["files"]
+            let listed = v["files"]
                 .as_array()
-                .ok_or_else(|| hub_err(&url, "the answer lists no files"))?
+                .ok_or_else(|| hub_err(&url, "the answer lists no files"))?;
+            let modes: std::collections::HashMap<&str, &str> = listed
                 .iter()
                 .filter_map(|f| Some((f["path"].as_str()?, f["uploadMode"].as_str()?)))
                 .collect();
+            if let Some(ignored) = listed
+                .iter()
+                .find(|f| f["shouldIgnore"].as_bool() == Some(true))
+            {
+                return Err(hub_err(
+                    &url,
+                    format!(
+                        "the repository ignores {} (its .gitignore): it would never arrive",
+                        ignored["path"].as_str().unwrap_or("a file")
+                    ),
+                ));
+            }
             for f in chunk {
+                // As huggingface_hub does: an empty file goes to git whatever the Hub says.
+                if f.size == 0 {
+                    lfs.push(false);
+                    continue;
+                }
                 match modes.get(f.key.as_str()) {
                     Some(&"lfs") => lfs.push(true),
                     Some(&"regular") => lfs.push(false),
@@ -190,7 +223,8 @@ impl Remote {
                         .and_then(Value::as_str)
                         .ok_or_else(|| hub_err(href, format!("no URL for part {i} of {n}")))?;
                     let from = (i - 1) * chunk;
-                    let bytes = read(file.path, from, chunk.min(file.size - from))?;
+                    let bytes =
+                        bytes::Bytes::from(read(file.path, from, chunk.min(file.size - from))?);
                     let resp = self
                         .send_retrying(part_url, || {
                             self.hub_auth(part_url, self.http.put(part_url))
@@ -210,7 +244,7 @@ impl Remote {
                     .await?;
             }
             _ => {
-                let bytes = read(file.path, 0, file.size)?;
+                let bytes = bytes::Bytes::from(read(file.path, 0, file.size)?);
                 let mut h = reqwest::header::HeaderMap::new();
                 for (k, v) in &header {
                     if let (Ok(k), Some(Ok(v))) = (
@@ -236,6 +270,33 @@ impl Remote {
         Ok(())
     }
 
+    /// Removes `keys` from `revision` of `repo` in one commit.
+    pub(crate) fn hub_delete(
+        &self,
+        repo: &str,
+        revision: &str,
+        keys: &[String],
+    ) -> Result<(), Error> {
+        let mut ndjson = json!({"key": "header", "value": {"summary": "oxemix push: the old manifest out while the corpus is replaced", "description": ""}}).to_string();
+        ndjson.push('\n');
+        for k in keys {
+            ndjson.push_str(&json!({"key": "deletedFile", "value": {"path": k}}).to_string());
+            ndjson.push('\n');
+        }
+        let url = format!(
+            "{}/api/datasets/{repo}/commit/{}",
+            self.hf_endpoint,
+            encode(revision)
+        );
+        block_on(self.hub_json(&url, || {
+            self.http
+                .post(&url)
+                .header("Content-Type", "application/x-ndjson")
+                .body(ndjson.clone())
+        }))?;
+        Ok(())
+    }
+
     /// Commits `files` to `revision` of the dataset repository `repo` in one commit, their
     /// LFS objects uploaded first, `jobs` at a time. `on_bytes` hears of each file's bytes.
     pub(crate) fn hub_commit(
@@ -250,7 +311,6 @@ impl Remote {
         if files.is_empty() {
             return Ok(());
         }
-        self.hub_create_repo(repo)?;
         let lfs = self.hub_lfs_modes(repo, revision, files)?;
         let lfs_files: Vec<&HubFile> = files
             .iter()

@@ -82,6 +82,47 @@ impl Remote {
         }
     }
 
+    /// Removes `key` from an S3 or GCS store (absent is fine).
+    pub(crate) fn delete_key(&self, key: &str) -> Result<(), Error> {
+        let url = self.url_of(key);
+        match &self.root.store {
+            Store::S3 { .. } => match block_on(self.store.delete(&StorePath::from(key))) {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(store_err(&url, e)),
+            },
+            Store::Gcs { bucket } => block_on(async {
+                let api = format!(
+                    "{}/storage/v1/b/{}/o/{}",
+                    self.gcs_base,
+                    encode(bucket),
+                    encode(key)
+                );
+                let token = self.gcs_token(&url).await?;
+                let mut req = self.http.delete(&api);
+                if let Some(t) = &token {
+                    req = req.bearer_auth(t);
+                }
+                match req.send().await {
+                    Ok(r) if r.status().is_success() || r.status().as_u16() == 404 => Ok(()),
+                    Ok(r) => Err(Error::Remote {
+                        url,
+                        reason: format!("delete failed: HTTP {}", r.status()),
+                        retryable: false,
+                    }),
+                    Err(e) => Err(Error::Remote {
+                        url,
+                        reason: format!("delete failed: {e}"),
+                        retryable: false,
+                    }),
+                }
+            }),
+            _ => Err(Error::Url {
+                url,
+                reason: "this store is not written to".into(),
+            }),
+        }
+    }
+
     fn put_s3(&self, key: &str, path: &Path, size: u64, part_size: u64) -> Result<(), Error> {
         let url = self.url_of(key);
         let mut f = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
@@ -109,23 +150,34 @@ impl Remote {
                 .map_err(|e| store_err(&url, e))?;
             let mut w = WriteMultipart::new_with_chunk_size(upload, part_size as usize);
             let mut sent = 0u64;
-            while sent < size {
+            let failed = loop {
+                if sent >= size {
+                    break None;
+                }
                 // At most two parts in flight: memory stays at a few parts per file.
                 if let Err(e) = w.wait_for_capacity(2).await {
-                    return Err(store_err(&url, e));
+                    break Some(store_err(&url, e));
                 }
-                let part = read_part(&mut f, path, part_size.min(size - sent))?;
-                if part.is_empty() {
-                    let _ = w.abort().await;
-                    return Err(read_err(
-                        path,
-                        std::io::Error::other(format!(
-                            "ended after {sent} of {size} bytes while it was pushed"
-                        )),
-                    ));
+                match read_part(&mut f, path, part_size.min(size - sent)) {
+                    Ok(part) if part.is_empty() => {
+                        break Some(read_err(
+                            path,
+                            std::io::Error::other(format!(
+                                "ended after {sent} of {size} bytes while it was pushed"
+                            )),
+                        ))
+                    }
+                    Ok(part) => {
+                        sent += part.len() as u64;
+                        w.write(&part);
+                    }
+                    Err(e) => break Some(e),
                 }
-                sent += part.len() as u64;
-                w.write(&part);
+            };
+            if let Some(e) = failed {
+                // An unfinished multipart upload would stay in the bucket (and be billed).
+                let _ = w.abort().await;
+                return Err(e);
             }
             w.finish().await.map_err(|e| store_err(&url, e))?;
             Ok(())
@@ -190,7 +242,7 @@ impl Remote {
         };
         let mut f = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
         if size <= part_size {
-            let bytes = read_part(&mut f, path, size)?;
+            let bytes = bytes::Bytes::from(read_part(&mut f, path, size)?);
             let media = format!("{api}&uploadType=media");
             self.gcs_request(&url, |t| {
                 auth(self.http.post(&media), t)
@@ -222,9 +274,15 @@ impl Remote {
                 reason: "the store started no resumable upload (no Location)".into(),
                 retryable: false,
             })?;
+        // The session URI carries its own authority: the token goes only to the API's origin.
+        let token_for_session = super::same_origin(&session, &self.gcs_base);
         let mut sent = 0u64;
+        let mut stalls = 0;
         while sent < size {
-            let chunk = read_part(&mut f, path, part_size.min(size - sent))?;
+            use std::io::{Seek, SeekFrom};
+            f.seek(SeekFrom::Start(sent))
+                .map_err(|e| read_err(path, e))?;
+            let chunk = bytes::Bytes::from(read_part(&mut f, path, part_size.min(size - sent))?);
             if chunk.is_empty() {
                 return Err(read_err(
                     path,
@@ -233,16 +291,60 @@ impl Remote {
                     )),
                 ));
             }
-            let range = format!("bytes {sent}-{}/{size}", sent + chunk.len() as u64 - 1);
-            self.gcs_request(&url, |t| {
-                auth(self.http.put(&session), t)
-                    .header("Content-Range", range.clone())
-                    .body(chunk.clone())
-            })
-            .await?;
-            sent += chunk.len() as u64;
+            let end = sent + chunk.len() as u64;
+            let range = format!("bytes {sent}-{}/{size}", end - 1);
+            let resp = self
+                .gcs_request(&url, |t| {
+                    auth(self.http.put(&session), t.filter(|_| token_for_session))
+                        .header("Content-Range", range.clone())
+                        .body(chunk.clone())
+                })
+                .await?;
+            if resp.status().as_u16() != 308 {
+                // 200 or 201: the object is complete.
+                if end != size {
+                    return Err(Error::Remote {
+                        url: url.clone(),
+                        reason: format!(
+                            "the store finished the upload after {end} of {size} bytes"
+                        ),
+                        retryable: false,
+                    });
+                }
+                return Ok(());
+            }
+            // 308: go on from what the store says it holds (`Range: bytes=0-N`; none: nothing).
+            let held = resp
+                .headers()
+                .get("Range")
+                .and_then(|v| v.to_str().ok())
+                .and_then(|r| r.strip_prefix("bytes=0-"))
+                .and_then(|n| n.parse::<u64>().ok())
+                .map_or(0, |n| n + 1);
+            if held > end || (end == size && held == size) {
+                return Err(Error::Remote {
+                    url: url.clone(),
+                    reason: format!("the store holds {held} bytes after {end} were sent and did not finish the upload"),
+                    retryable: false,
+                });
+            }
+            if held <= sent {
+                stalls += 1;
+                if stalls > 3 {
+                    return Err(Error::Remote {
+                        url: url.clone(),
+                        reason: format!("the store keeps no more than {held} bytes of the upload"),
+                        retryable: false,
+                    });
+                }
+            }
+            sent = held;
         }
-        Ok(())
+        Err(Error::Remote {
+            url,
+            reason: "the upload was never finished by the store".into(),
+            retryable: false,
+        })
     }
 }
 
