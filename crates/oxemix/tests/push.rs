@@ -162,14 +162,39 @@ fn a_push_through_faults_leaves_each_store_holding_the_corpus_byte_for_byte() {
     }
 }
 
-#[test]
-fn a_killed_push_goes_on_without_sending_what_is_there_again() {
+/// What a request to a `kind` store under `pushed/` did: `("upload", rel)` for a request that
+/// sends a file's bytes (S3: a PUT of the object or a part; GCS: a media upload or a resumable
+/// chunk), `("delete", rel)` for a delete (S3's bulk delete names no key: `"*"`), else `None`.
+fn upload_or_delete(kind: &str, method: &str, path: &str) -> Option<(&'static str, String)> {
+    let decoded = path
+        .replace("%2F", "/")
+        .replace("%2E", ".")
+        .replace("%5F", "_");
+    let rel = |after: &str| {
+        decoded
+            .split(after)
+            .nth(1)
+            .map(|r| r.split(['?', '&']).next().unwrap_or(r).to_string())
+    };
+    match (kind, method) {
+        ("s3", "PUT") => Some(("upload", rel("/pushed/")?)),
+        ("s3", "POST") if path.contains("?delete") => Some(("delete", "*".into())),
+        ("gcs", "POST") if path.contains("uploadType=media") => {
+            Some(("upload", rel("name=pushed/")?))
+        }
+        ("gcs", "PUT") if path.contains("upload_id") => Some(("upload", rel("name=pushed/")?)),
+        ("gcs", "DELETE") => Some(("delete", rel("/o/pushed/")?)),
+        _ => None,
+    }
+}
+
+fn a_killed_push_goes_on_without_sending_what_is_there_again(kind: &'static str) {
     let Some(py) = servers_python() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let corpus = corpus_with_a_large_file(tmp.path());
     let c = corpus.to_str().unwrap();
     // Every upload waits 150 ms: one at a time, the push is still sending when it is killed.
-    let server = Server::start(&py, "s3", &[], &["delay:/oxemix/pushed/:150"], tmp.path());
+    let server = Server::start(&py, kind, &[], &["delay:pushed:150"], tmp.path());
     let (root, env) = server.root();
     let dest = format!("{root}/pushed");
     let mut child = command(
@@ -180,33 +205,32 @@ fn a_killed_push_goes_on_without_sending_what_is_there_again() {
     .stderr(Stdio::null())
     .spawn()
     .unwrap();
-    let puts = |server: &Server| {
-        server
-            .requests()
-            .into_iter()
-            .filter(|(m, _, s, _)| m == "PUT" && *s == 200)
-            .map(|(_, p, ..)| p)
-            .collect::<Vec<_>>()
+    // What each request since `from` uploaded or deleted, in order.
+    let actions = |server: &Server, from: usize| -> Vec<(&'static str, String)> {
+        server.requests()[from..]
+            .iter()
+            .filter(|(_, _, status, _)| (200..300).contains(status) || *status == 308)
+            .filter_map(|(m, p, ..)| upload_or_delete(kind, m, p))
+            .collect()
     };
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    while puts(&server).len() < 6 {
+    while actions(&server, 0).len() < 6 {
         assert!(
             std::time::Instant::now() < deadline,
-            "the push sent nothing"
+            "{kind}: the push sent nothing"
         );
         assert!(
             child.try_wait().unwrap().is_none(),
-            "the push ended before it was killed"
+            "{kind}: the push ended before it was killed"
         );
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    let sent_before = puts(&server);
     // The remote corpus is not whole: oxemix.json goes last.
-    assert!(!sent_before
+    assert!(!actions(&server, 0)
         .iter()
-        .any(|p| p.ends_with("/pushed/oxemix.json")));
+        .any(|(_, rel)| rel == "oxemix.json"));
     // A dry run says what is left and sends nothing.
     let n = server.requests().len();
     let plan = json(oxemix(&["push", c, &dest, "--dry-run", "--json"], &env));
@@ -215,7 +239,7 @@ fn a_killed_push_goes_on_without_sending_what_is_there_again() {
         .all(|(m, ..)| m == "GET" || m == "HEAD"));
     let files = plan["files"].as_u64().unwrap();
     let there = plan["already_there"].as_u64().unwrap();
-    assert!(there >= 5 && there < files, "{plan}");
+    assert!(there >= 5 && there < files, "{kind}: {plan}");
     let to_send: Vec<String> = plan["to_send"]
         .as_array()
         .unwrap()
@@ -234,30 +258,20 @@ fn a_killed_push_goes_on_without_sending_what_is_there_again() {
         files - there,
         "{summary}"
     );
-    let resent: Vec<String> = server.requests()[n..]
-        .iter()
-        .filter(|(m, ..)| m == "PUT")
-        .map(|(_, p, ..)| p.clone())
-        .collect();
-    for p in &resent {
-        let rel = p
-            .split("/pushed/")
-            .nth(1)
-            .unwrap()
-            .split('?')
-            .next()
-            .unwrap();
+    let sent = actions(&server, n);
+    for (_, rel) in &sent {
         assert!(
-            to_send.iter().any(|t| t == rel),
-            "{rel} was there verified and sent again"
+            to_send.contains(rel),
+            "{kind}: {rel} was there verified and sent again"
         );
     }
-    assert!(
-        resent.last().unwrap().ends_with("/pushed/oxemix.json"),
-        "oxemix.json not last"
+    assert_eq!(
+        sent.last().map(|(_, rel)| rel.as_str()),
+        Some("oxemix.json"),
+        "{kind}: oxemix.json not last"
     );
     assert_eq!(
-        read_back(&py, &server, "s3", "pushed", tmp.path()),
+        read_back(&py, &server, kind, "pushed", tmp.path()),
         local_tree(&corpus)
     );
     // A changed corpus pushed over the old one: the old manifest leaves before anything else is
@@ -273,30 +287,35 @@ fn a_killed_push_goes_on_without_sending_what_is_there_again() {
         &env,
     ));
     assert_eq!(summary["sent"], 2, "{summary}");
-    // (S3 deletes through its bulk DeleteObjects call, `POST /BUCKET?delete`.)
-    let order: Vec<String> = server.requests()[n..]
-        .iter()
-        .filter(|(m, ..)| m != "GET" && m != "HEAD")
-        .map(|(m, p, ..)| {
-            if m == "POST" && p.contains("?delete") {
-                "delete".to_string()
-            } else {
-                format!("{m} {}", p.split("/pushed/").nth(1).unwrap_or(p))
-            }
-        })
-        .collect();
-    let at = |what: &str| {
+    let order = actions(&server, n);
+    let at = |what: &str, rel: &str| {
         order
             .iter()
-            .position(|o| o == what)
-            .unwrap_or_else(|| panic!("no {what} in {order:?}"))
+            .position(|(w, r)| *w == what && (r == rel || r == "*"))
+            .unwrap_or_else(|| panic!("{kind}: no {what} {rel} in {order:?}"))
     };
-    assert!(at("delete") < at("PUT extra/new.txt"), "{order:?}");
-    assert!(at("PUT extra/new.txt") < at("PUT oxemix.json"), "{order:?}");
+    assert!(
+        at("delete", "oxemix.json") < at("upload", "extra/new.txt"),
+        "{order:?}"
+    );
+    assert!(
+        at("upload", "extra/new.txt") < at("upload", "oxemix.json"),
+        "{order:?}"
+    );
     assert_eq!(
-        read_back(&py, &server, "s3", "pushed", tmp.path()),
+        read_back(&py, &server, kind, "pushed", tmp.path()),
         local_tree(&corpus)
     );
+}
+
+#[test]
+fn a_killed_push_to_s3_goes_on_without_sending_what_is_there_again() {
+    a_killed_push_goes_on_without_sending_what_is_there_again("s3");
+}
+
+#[test]
+fn a_killed_push_to_gcs_goes_on_without_sending_what_is_there_again() {
+    a_killed_push_goes_on_without_sending_what_is_there_again("gcs");
 }
 
 #[test]
