@@ -16,7 +16,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use lerobot::stats::{DatasetAccumulators, Moments, NumericAccumulator};
+use lerobot::stats::{DatasetAccumulators, NumericAccumulator};
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -45,15 +45,6 @@ pub struct NormStatsAsset {
     /// The `norm_stats.json` to write.
     #[serde(skip)]
     pub json: Value,
-}
-
-fn moments_json(m: &[Moments], q01: &[f64], q99: &[f64]) -> Value {
-    json!({
-        "mean": m.iter().map(|m| m.mean).collect::<Vec<_>>(),
-        "std": m.iter().map(Moments::std).collect::<Vec<_>>(),
-        "q01": q01,
-        "q99": q99,
-    })
 }
 
 /// The action statistics of a group: merged valid-value moments, the normalisation's range.
@@ -158,16 +149,11 @@ pub fn norm_stats(corpus: &Path, mode: NormMode) -> Result<Vec<NormStatsAsset>, 
         let mut stats = serde_json::Map::new();
         stats.insert("actions".into(), actions);
         let state_width = state.map(|(acc, w)| {
-            let quantile = |q: f64| -> Vec<f64> {
-                acc.moments
-                    .iter()
-                    .zip(&acc.histograms)
-                    .map(|(m, h)| h.quantile(q, m.min, m.max))
-                    .collect()
-            };
+            // The dataset statistics' own merge: exact moments, histogram quantiles.
+            let st = acc.stats(frames);
             stats.insert(
                 "state".into(),
-                moments_json(&acc.moments, &quantile(0.01), &quantile(0.99)),
+                json!({"mean": st.mean, "std": st.std, "q01": st.get("q01"), "q99": st.get("q99")}),
             );
             w
         });

@@ -165,6 +165,24 @@ impl Info {
     }
 }
 
+/// Fills a v2.x path template for one episode: `episode_chunk` (`episode / chunks`),
+/// `episode_index` and `video_key` (`""` for the data file).
+pub fn fill_episode_template(
+    template: &str,
+    episode: u64,
+    chunks: u64,
+    video_key: &str,
+) -> Result<String, String> {
+    fill_template(
+        template,
+        &[
+            ("episode_chunk", TemplateValue::Int(episode / chunks)),
+            ("episode_index", TemplateValue::Int(episode)),
+            ("video_key", TemplateValue::Str(video_key)),
+        ],
+    )
+}
+
 /// Fills a LeRobot path template (`"data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"`):
 /// `{name}` and `{name:0Nd}` are supported, which is all LeRobot's templates use.
 pub fn fill_template(

@@ -12,7 +12,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::file::statistics::Statistics;
 
 use crate::episode::{Column, Dtype, Episode, ImageStream, Values};
-use crate::format::{fill_template, Feature, Info, TemplateValue};
+use crate::format::{fill_episode_template, fill_template, Feature, Info, TemplateValue};
 
 /// A read failure, naming the file and what was wrong.
 #[derive(Debug, thiserror::Error)]
@@ -442,19 +442,12 @@ impl LeRobotDataset {
                         .collect()
                 })
                 .unwrap_or_default();
-            fn fields(ep: u64, chunks: u64, key: &str) -> Vec<(&'static str, TemplateValue<'_>)> {
-                vec![
-                    ("episode_chunk", TemplateValue::Int(ep / chunks)),
-                    ("episode_index", TemplateValue::Int(ep)),
-                    ("video_key", TemplateValue::Str(key)),
-                ]
-            }
             let info_path = self.root.join("meta/info.json");
-            let data_path = fill_template(&self.info.data_path, &fields(ep, chunks, ""))
+            let data_path = fill_episode_template(&self.info.data_path, ep, chunks, "")
                 .map_err(|e| err(&info_path, e))?;
             let mut videos = BTreeMap::new();
             for key in self.video_keys() {
-                let p = fill_template(&video_path, &fields(ep, chunks, key))
+                let p = fill_episode_template(&video_path, ep, chunks, key)
                     .map_err(|e| err(&info_path, e))?;
                 videos.insert(
                     key.to_string(),

@@ -22,7 +22,7 @@ use video::{Codec, EncoderConfig, Mp4Concat, Mp4Reader, Mp4Writer, Piece};
 
 use crate::episode_stats::{read_episode_stats, EpisodeStats};
 use crate::files::{commit, create_dir_durably, create_partial, partial_of, write_atomic};
-use crate::format::{fill_template, TemplateValue};
+use crate::format::fill_episode_template;
 use crate::writer::{LeRobotWriter, WriteError};
 use crate::{read_parquet, LeRobotDataset, Version};
 
@@ -65,18 +65,6 @@ fn file_err(path: &Path, reason: impl ToString) -> WriteError {
         path: path.to_path_buf(),
         reason: reason.to_string(),
     }
-}
-
-fn episode_path(template: &str, episode: u64, chunks: u64, key: &str) -> Result<PathBuf, String> {
-    fill_template(
-        template,
-        &[
-            ("episode_chunk", TemplateValue::Int(episode / chunks)),
-            ("episode_index", TemplateValue::Int(episode)),
-            ("video_key", TemplateValue::Str(key)),
-        ],
-    )
-    .map(PathBuf::from)
 }
 
 /// The rows of each episode in one data file, as slices of its batches (an episode's rows need
@@ -351,11 +339,11 @@ pub fn write_v21(
                 ),
             ));
         }
-        let rel = episode_path(DATA_PATH_V21, rec.episode_index, chunks, "")
+        let rel = fill_episode_template(DATA_PATH_V21, rec.episode_index, chunks, "")
             .map_err(|e| file_err(out, e))?;
         write_parquet(&out.join(rel), &batches)?;
         for (key, codec) in &cameras {
-            let rel = episode_path(VIDEO_PATH_V21, rec.episode_index, chunks, key)
+            let rel = fill_episode_template(VIDEO_PATH_V21, rec.episode_index, chunks, key)
                 .map_err(|e| file_err(out, e))?;
             let (why, used) = write_camera(ds, i, key, &out.join(rel), *codec)?;
             match why {

@@ -154,11 +154,7 @@ fn a_push_through_faults_leaves_each_store_holding_the_corpus_byte_for_byte() {
             ],
             &env,
         );
-        assert!(
-            out.status.success(),
-            "{kind}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        common::ok(out);
     }
 }
 
@@ -351,12 +347,7 @@ print(json.dumps([[i["path"][len(prefix) + 1:], i["size"], i["oid"], (i.get("lfs
         .args(["-c", script, endpoint, prefix])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let mut v: Vec<(String, u64, String, String)> = serde_json::from_slice(&out.stdout).unwrap();
+    let mut v: Vec<(String, u64, String, String)> = serde_json::from_str(&common::ok(out)).unwrap();
     v.sort();
     v
 }
@@ -452,9 +443,5 @@ fn a_push_to_the_hub_commits_what_huggingface_hub_commits() {
         ],
         &env,
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::ok(out);
 }

@@ -21,15 +21,13 @@
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 use std::time::Instant;
 
 use md5::{Digest, Md5};
 use serde::Serialize;
 
 use crate::location::{Location, Store};
-use crate::remote::{Checksum, Object, Remote};
+use crate::remote::{hex, Checksum, Object, Remote};
 use crate::Error;
 
 /// The default part size: S3 allows 5 MiB to 5 GiB parts and 10,000 of them; 64 MiB parts keep
@@ -201,10 +199,6 @@ fn walk(root: &Path, skip: &[String]) -> Result<Vec<(String, PathBuf)>, Error> {
     Ok(out)
 }
 
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}
-
 /// The ETag S3 gives a multipart upload of these parts: the MD5 of their MD5s, `-` and their
 /// number.
 pub(crate) fn multipart_etag(parts: &[[u8; 16]]) -> String {
@@ -351,43 +345,16 @@ fn send_all(
         }
         return Ok(());
     }
-    let next = AtomicUsize::new(0);
-    let failed: Mutex<Option<Error>> = Mutex::new(None);
-    std::thread::scope(|s| {
-        for _ in 0..opts.jobs.clamp(1, files.len().max(1)) {
-            s.spawn(|| loop {
-                if failed.lock().map(|f| f.is_some()).unwrap_or(true) {
-                    return;
-                }
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(file) = files.get(i) else {
-                    return;
-                };
-                match remote.put_file(
-                    &key_of(dest, &file.rel),
-                    &file.path,
-                    file.size,
-                    opts.part_size,
-                ) {
-                    Ok(()) => on_bytes(file.size),
-                    Err(e) => {
-                        if let Ok(mut f) = failed.lock() {
-                            f.get_or_insert(e);
-                        }
-                        return;
-                    }
-                }
-            });
-        }
-    });
-    match failed.into_inner() {
-        Ok(None) => Ok(()),
-        Ok(Some(e)) => Err(e),
-        Err(_) => Err(Error::Url {
-            url: dest.url(),
-            reason: "an upload worker panicked".into(),
-        }),
-    }
+    crate::remote::each_in_parallel(&dest.url(), files, opts.jobs, |file| {
+        remote.put_file(
+            &key_of(dest, &file.rel),
+            &file.path,
+            file.size,
+            opts.part_size,
+        )?;
+        on_bytes(file.size);
+        Ok(())
+    })
 }
 
 /// Sends `files`, then checks each against a new listing; those that do not match are sent once

@@ -21,7 +21,7 @@ mod hub;
 mod upload;
 
 pub(crate) use hub::HubFile;
-pub(crate) use upload::backoff;
+pub(crate) use upload::{backoff, each_in_parallel};
 
 /// What a store publishes about an object's content, checked after every download.
 #[derive(Debug, Clone, PartialEq, Eq)]

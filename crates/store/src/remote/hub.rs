@@ -5,13 +5,12 @@
 //! by their SHA-256). Every request is tried again on 429, 5xx and dropped connections.
 
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use base64::Engine;
 use serde_json::{json, Value};
 
-use super::{block_on, encode, Remote};
+use super::upload::{read_err, read_part};
+use super::{block_on, each_in_parallel, encode, hex, Remote};
 use crate::Error;
 
 /// Files the Hub's routes take per request (`huggingface_hub` sends preupload and LFS batch
@@ -34,24 +33,21 @@ fn hub_err(url: &str, reason: impl Into<String>) -> Error {
     }
 }
 
+/// Exactly `n` bytes of the file at `path` from byte `from`.
 fn read(path: &Path, from: u64, n: u64) -> Result<Vec<u8>, Error> {
-    use std::io::{Read, Seek, SeekFrom};
-    let fail = |e: std::io::Error| Error::Cache {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    };
-    let mut f = std::fs::File::open(path).map_err(fail)?;
-    f.seek(SeekFrom::Start(from)).map_err(fail)?;
-    let mut buf = Vec::with_capacity(n as usize);
-    f.take(n).read_to_end(&mut buf).map_err(fail)?;
+    use std::io::{Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
+    f.seek(SeekFrom::Start(from))
+        .map_err(|e| read_err(path, e))?;
+    let buf = read_part(&mut f, path, n)?;
     if buf.len() as u64 != n {
-        return Err(Error::Cache {
-            path: path.to_path_buf(),
-            reason: format!(
+        return Err(read_err(
+            path,
+            std::io::Error::other(format!(
                 "changed while it was pushed (read {} of {n} bytes)",
                 buf.len()
-            ),
-        });
+            )),
+        ));
     }
     Ok(buf)
 }
@@ -60,10 +56,6 @@ fn read(path: &Path, from: u64, n: u64) -> Result<Vec<u8>, Error> {
 fn with_json(req: reqwest::RequestBuilder, body: &Value) -> reqwest::RequestBuilder {
     req.header("Content-Type", "application/json")
         .body(body.to_string())
-}
-
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
 impl Remote {
@@ -104,26 +96,13 @@ impl Remote {
         let (org, name) = repo.split_once('/').unwrap_or(("", repo));
         let body = json!({"type": "dataset", "name": name, "organization": org});
         block_on(async {
-            let mut attempt = 0;
-            let resp = loop {
-                attempt += 1;
-                match with_json(self.hub_auth(&url, self.http.post(&url)), &body)
-                    .send()
-                    .await
-                {
-                    Ok(r)
-                        if (r.status().is_server_error() || r.status().as_u16() == 429)
-                            && attempt < 6 =>
-                    {
-                        tokio::time::sleep(super::backoff(attempt)).await
-                    }
-                    Ok(r) => break r,
-                    Err(_) if attempt < 6 => tokio::time::sleep(super::backoff(attempt)).await,
-                    Err(e) => return Err(hub_err(&url, format!("the connection failed: {e}"))),
-                }
-            };
+            // 409: the repository is there already.
+            let resp = self
+                .send_retrying_accepting(&url, &[401, 403, 409], || {
+                    with_json(self.hub_auth(&url, self.http.post(&url)), &body)
+                })
+                .await?;
             match resp.status().as_u16() {
-                200..=299 | 409 => Ok(()),
                 401 | 403 => Err(hub_err(
                     &url,
                     format!(
@@ -131,7 +110,7 @@ impl Remote {
                         resp.status()
                     ),
                 )),
-                code => Err(hub_err(&url, format!("HTTP {code} creating {repo}"))),
+                _ => Ok(()),
             }
         })
     }
@@ -356,33 +335,11 @@ impl Remote {
                     Some(a) => todo.push((f, a.clone())),
                 }
             }
-            let next = AtomicUsize::new(0);
-            let failed: Mutex<Option<Error>> = Mutex::new(None);
-            std::thread::scope(|s| {
-                for _ in 0..jobs.clamp(1, todo.len().max(1)) {
-                    s.spawn(|| loop {
-                        if failed.lock().map(|f| f.is_some()).unwrap_or(true) {
-                            return;
-                        }
-                        let Some((f, actions)) = todo.get(next.fetch_add(1, Ordering::Relaxed))
-                        else {
-                            return;
-                        };
-                        match block_on(self.hub_lfs_upload(f, actions)) {
-                            Ok(()) => on_bytes(f.size),
-                            Err(e) => {
-                                if let Ok(mut slot) = failed.lock() {
-                                    slot.get_or_insert(e);
-                                }
-                                return;
-                            }
-                        }
-                    });
-                }
-            });
-            if let Ok(Some(e)) = failed.into_inner() {
-                return Err(e);
-            }
+            each_in_parallel(&batch_url, &todo, jobs, |(f, actions)| {
+                block_on(self.hub_lfs_upload(f, actions))?;
+                on_bytes(f.size);
+                Ok(())
+            })?;
         }
         // The commit: a header line, then one line per file.
         let b64 = base64::engine::general_purpose::STANDARD;

@@ -17,15 +17,54 @@ use crate::Error;
 /// Tries of one GCS or Hub request (the first and five more); S3's are `object_store`'s retry.
 const ATTEMPTS: u32 = 6;
 
-fn read_err(path: &Path, e: std::io::Error) -> Error {
+pub(super) fn read_err(path: &Path, e: std::io::Error) -> Error {
     Error::Cache {
         path: path.to_path_buf(),
         reason: e.to_string(),
     }
 }
 
-/// `n` bytes of `f`, or fewer at its end.
-fn read_part(f: &mut std::fs::File, path: &Path, n: u64) -> Result<Vec<u8>, Error> {
+/// Calls `f` on every item, `jobs` at a time, each worker taking the next item until none is
+/// left or one call has failed; the first failure is returned (a panicking worker is an error
+/// about `url`).
+pub(crate) fn each_in_parallel<T: Sync>(
+    url: &str,
+    items: &[T],
+    jobs: usize,
+    f: impl Fn(&T) -> Result<(), Error> + Sync,
+) -> Result<(), Error> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let failed: std::sync::Mutex<Option<Error>> = std::sync::Mutex::new(None);
+    let stopped = || failed.lock().map_or(true, |f| f.is_some());
+    std::thread::scope(|s| {
+        for _ in 0..jobs.clamp(1, items.len().max(1)) {
+            s.spawn(|| {
+                while !stopped() {
+                    let Some(item) = items.get(next.fetch_add(1, Ordering::Relaxed)) else {
+                        return;
+                    };
+                    if let Err(e) = f(item) {
+                        if let Ok(mut slot) = failed.lock() {
+                            slot.get_or_insert(e);
+                        }
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    match failed.into_inner() {
+        Ok(None) => Ok(()),
+        Ok(Some(e)) => Err(e),
+        Err(_) => Err(Error::Url {
+            url: url.to_string(),
+            reason: "an upload worker panicked".into(),
+        }),
+    }
+}
+
+/// `n` bytes of `f` from where it is, or fewer at its end.
+pub(super) fn read_part(f: &mut std::fs::File, path: &Path, n: u64) -> Result<Vec<u8>, Error> {
     let mut buf = Vec::with_capacity(n as usize);
     f.by_ref()
         .take(n)
@@ -40,9 +79,16 @@ enum Answer {
     Failed { reason: String, again: bool },
 }
 
-async fn answer(req: reqwest::RequestBuilder) -> Answer {
+/// `accept`: further statuses taken as an answer (not a failure) for the caller to read.
+async fn answer(req: reqwest::RequestBuilder, accept: &[u16]) -> Answer {
     match req.send().await {
-        Ok(r) if r.status().is_success() || r.status().as_u16() == 308 => Answer::Done(r),
+        Ok(r)
+            if r.status().is_success()
+                || r.status().as_u16() == 308
+                || accept.contains(&r.status().as_u16()) =>
+        {
+            Answer::Done(r)
+        }
         Ok(r) => {
             let code = r.status().as_u16();
             let body = r.text().await.unwrap_or_default();
@@ -192,10 +238,20 @@ impl Remote {
         url: &str,
         make: impl Fn() -> reqwest::RequestBuilder,
     ) -> Result<reqwest::Response, Error> {
+        self.send_retrying_accepting(url, &[], make).await
+    }
+
+    /// [`Remote::send_retrying`], with the statuses in `accept` returned as answers too.
+    pub(crate) async fn send_retrying_accepting(
+        &self,
+        url: &str,
+        accept: &[u16],
+        make: impl Fn() -> reqwest::RequestBuilder,
+    ) -> Result<reqwest::Response, Error> {
         let mut attempt = 0;
         loop {
             attempt += 1;
-            match answer(make()).await {
+            match answer(make(), accept).await {
                 Answer::Done(r) => return Ok(r),
                 Answer::Failed { reason, again } if !again || attempt >= ATTEMPTS => {
                     return Err(Error::Remote {
