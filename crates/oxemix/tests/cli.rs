@@ -554,7 +554,13 @@ fn init_writes_a_manifest_that_builds_for_every_kind_of_source() {
 fn every_long_command_prints_progress_in_the_one_json_schema() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
-    let json = ["--progress", "json", "--progress-interval", "0.001"];
+    let json = [
+        "--progress",
+        "json",
+        "--progress-interval",
+        "0.001",
+        "--json",
+    ];
     let with = |args: &[&str]| -> Vec<String> {
         args.iter()
             .chain(json.iter())
@@ -631,12 +637,17 @@ fn every_long_command_prints_progress_in_the_one_json_schema() {
     ];
     for (command, args) in commands {
         let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-        let (_, err) = run(&refs, &[]);
+        let (out, err) = run(&refs, &[]);
+        // The summary on stdout is the command's documented one (docs/JSON.md), and every
+        // progress line the documented progress schema.
+        common::servers::assert_schema(command, &out);
         let objects: Vec<serde_json::Value> = err
             .lines()
             .filter(|l| l.starts_with('{'))
             .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{command}: {e}: {l}")))
             .collect();
+        let lines: Vec<String> = objects.iter().map(|o| o.to_string()).collect();
+        common::servers::assert_schema("progress", &lines.join("\n"));
         assert!(
             !objects.is_empty(),
             "{command}: no progress objects:\n{err}"
@@ -680,6 +691,167 @@ fn every_long_command_prints_progress_in_the_one_json_schema() {
             finished,
             if command == "build" { 2 } else { 1 },
             "{command}:\n{err}"
+        );
+    }
+}
+
+/// Every other command's `--json` output is its documented schema (docs/JSON.md,
+/// `docs/schemas/`): the plan (counted, and with `--estimate`), merge, report, both exports,
+/// `train --eval`, view, validate over a whole and a broken dataset, an RLDS convert, and inspect of
+/// every kind of source. (fetch's and push's are checked in remote.rs and push.rs, where their
+/// servers run; the long commands' in the test above.) The directory holds exactly the schemas
+/// docs/JSON.md lists.
+#[test]
+fn every_json_summary_is_its_documented_schema() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let repo = common::repo();
+    let fixtures = repo.join("tests/fixtures");
+    let f = |rel: &str| fixtures.join(rel).to_str().unwrap().to_string();
+    let sample = repo.join("manifests/sample.toml");
+    let sample = sample.to_str().unwrap();
+    let bridge = repo.join("manifests/bridge_orig.toml");
+    let (corpus, scratch) = (p("corpus"), p("scratch"));
+    std::fs::create_dir(&scratch).unwrap();
+    run(
+        &[
+            "build",
+            "--manifest",
+            sample,
+            "--out",
+            &corpus,
+            "--progress",
+            "off",
+        ],
+        &[],
+    );
+    let run_dir = p("run");
+    run(
+        &[
+            "train",
+            "--corpus",
+            &corpus,
+            "--paradigm",
+            "pi",
+            "--out",
+            &run_dir,
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--dim",
+            "32",
+            "--context-dim",
+            "16",
+            "--depth",
+            "1",
+            "--heads",
+            "2",
+            "--progress",
+            "off",
+        ],
+        &[],
+    );
+    // A dataset with a video file gone: validate's problems are in the same schema.
+    let broken = dir.path().join("broken");
+    common::copy_dir(&dir.path().join("corpus/droid"), &broken);
+    let video = common::files(&broken.join("videos"))
+        .into_iter()
+        .next()
+        .unwrap();
+    std::fs::remove_file(video).unwrap();
+    let checks: Vec<(&str, Vec<String>)> = vec![
+        (
+            "build-plan",
+            vec!["build", "--manifest", sample, "--plan", "--count"],
+        ),
+        (
+            "build-plan",
+            vec![
+                "build",
+                "--manifest",
+                sample,
+                "--plan",
+                "--estimate",
+                &scratch,
+            ],
+        ),
+        ("merge", vec!["merge", &corpus, "--out", &p("merged")]),
+        ("report", vec!["report", &corpus, "--out", &p("report")]),
+        (
+            "export",
+            vec![
+                "export",
+                &corpus,
+                "--to",
+                "lerobot-v2.1",
+                "--out",
+                &p("v21"),
+            ],
+        ),
+        (
+            "export",
+            vec![
+                "export",
+                &corpus,
+                "--to",
+                "openpi-stats",
+                "--out",
+                &p("openpi"),
+            ],
+        ),
+        ("train-eval", vec!["train", "--eval", &run_dir]),
+        (
+            "convert",
+            vec![
+                "convert",
+                &f("rlds/bridge_like"),
+                "--manifest",
+                bridge.to_str().unwrap(),
+                "--out",
+                &p("converted"),
+            ],
+        ),
+        (
+            "view",
+            vec!["view", &format!("{corpus}/droid"), "--out", &p("view.mp4")],
+        ),
+        ("inspect", vec!["inspect", &f("rlds/bridge_like")]),
+        ("inspect", vec!["inspect", &f("lerobot_v30")]),
+        ("inspect", vec!["inspect", &f("mcap/robot_lz4.mcap")]),
+        ("inspect", vec!["inspect", &f("mcap")]),
+        ("inspect", vec!["inspect", &f("rosbag2/split")]),
+    ]
+    .into_iter()
+    .map(|(s, a)| (s, a.into_iter().map(String::from).collect()))
+    .collect();
+    for (schema, mut args) in checks {
+        args.extend(["--json".to_string(), "-q".to_string()]);
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (out, _) = run(&refs, &[]);
+        common::servers::assert_schema(schema, &out);
+    }
+    // validate exits 1 over the broken dataset, a line for each dataset named.
+    let out = oxemix()
+        .args(["validate", "--json", &format!("{corpus}/bridge_orig")])
+        .arg(&broken)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text.lines().count(), 2, "{text}");
+    assert!(text.contains("\"problems\":[{"), "{text}");
+    common::servers::assert_schema("validate", &text);
+
+    let listed: std::collections::BTreeSet<String> = std::fs::read_dir(repo.join("docs/schemas"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    let doc = std::fs::read_to_string(repo.join("docs/JSON.md")).unwrap();
+    for name in &listed {
+        assert!(
+            doc.contains(&format!("schemas/{name}")),
+            "docs/JSON.md does not list {name}"
         );
     }
 }

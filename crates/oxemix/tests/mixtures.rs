@@ -1223,3 +1223,119 @@ fn the_plans_estimate_is_what_the_build_then_costs() {
         "estimated {cpu:.2} CPU-s, the build took {build_cpu:.2}"
     );
 }
+
+/// The bar a line of a terminal's screen is, by its prefix (the stage's `build prepare`, or a
+/// dataset's name): `PREFIX [30 of '=', '>' or ' '] DONE/TOTAL UNIT ...`.
+fn bar_prefix(line: &str) -> Option<&str> {
+    let (prefix, rest) = line.split_once(" [")?;
+    let (bar, rest) = rest.split_once("] ")?;
+    let (done, rest) = rest.split_once('/')?;
+    let total: String = rest.chars().take_while(char::is_ascii_digit).collect();
+    let drawn = bar.len() == 30 && bar.chars().all(|c| matches!(c, '=' | '>' | ' '));
+    let counted = !done.is_empty() && done.chars().all(|c| c.is_ascii_digit()) && !total.is_empty();
+    (drawn && counted).then(|| prefix.trim())
+}
+
+/// `oxe_mix_full` over the test data root (44 datasets), built by the binary as a user runs it:
+/// on a terminal (a pty whose screen pyte's VT100 emulator keeps, `tests/python/terminal.py`),
+/// every screen shows one bar for the stage and at most four for the datasets in flight, and at
+/// the end no bar and the summary; off a terminal, `--progress plain` prints lines every
+/// interval and each stage's last line.
+#[test]
+fn a_build_of_44_datasets_draws_one_bar_on_a_terminal_and_lines_off_one() {
+    let Some(py) = common::servers::servers_python() else {
+        return;
+    };
+    let root = DataRoot::new();
+    let work = tempfile::tempdir().unwrap();
+    let build = |out: &str, more: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = [
+            env!("CARGO_BIN_EXE_oxemix"),
+            "build",
+            "--manifest",
+            oxemix_toml().to_str().unwrap(),
+            "--data-root",
+            root.path().to_str().unwrap(),
+            "--out",
+            work.path().join(out).to_str().unwrap(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(more.iter().map(|s| s.to_string()));
+        a
+    };
+    let out = std::process::Command::new(&py)
+        .arg(repo().join("tests/python/terminal.py"))
+        .args(["160", "50", "--"])
+        .args(build("on-a-terminal", &[]))
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let screens: Vec<Vec<String>> = serde_json::from_value(seen["screens"].clone()).unwrap();
+    assert_eq!(seen["exit"], 0, "{:?}", screens.last());
+    let mut datasets_seen = std::collections::BTreeSet::new();
+    let mut stages_seen = std::collections::BTreeSet::new();
+    for screen in &screens {
+        let bars: Vec<&str> = screen.iter().filter_map(|l| bar_prefix(l)).collect();
+        let stages: Vec<&&str> = bars.iter().filter(|p| p.starts_with("build ")).collect();
+        assert!(stages.len() <= 1, "{screen:#?}");
+        assert!(
+            bars.len() <= 5,
+            "more than one bar and four datasets:\n{screen:#?}"
+        );
+        stages_seen.extend(stages.iter().map(|s| s.to_string()));
+        datasets_seen.extend(
+            bars.iter()
+                .filter(|p| !p.starts_with("build "))
+                .map(|p| p.to_string()),
+        );
+    }
+    assert_eq!(
+        stages_seen.into_iter().collect::<Vec<_>>(),
+        ["build assemble", "build prepare"]
+    );
+    // (The terminal is redrawn at most 20 times a second, so most of these small datasets come
+    // and go between two draws.)
+    assert!(!datasets_seen.is_empty(), "no dataset's bar was drawn");
+    let last = screens.last().unwrap();
+    assert!(last.iter().all(|l| bar_prefix(l).is_none()), "{last:#?}");
+    assert!(last.iter().any(|l| l.starts_with("built ")), "{last:#?}");
+    eprintln!(
+        "{} bytes drawn on the terminal, {} screens",
+        seen["bytes"],
+        screens.len()
+    );
+
+    // Off a terminal: lines every interval, and each stage's last one.
+    let plain = build(
+        "plain",
+        &["--progress", "plain", "--progress-interval", "0.2"],
+    );
+    let out = std::process::Command::new(&plain[0])
+        .args(&plain[1..])
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    let prepare: Vec<&&str> = lines
+        .iter()
+        .filter(|l| l.starts_with("oxemix build: prepare "))
+        .collect();
+    assert!(prepare.len() >= 2, "no periodic lines:\n{err}");
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("oxemix build: assemble 44/44 datasets (100%)")),
+        "{err}"
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("built "));
+}

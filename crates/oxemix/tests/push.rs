@@ -38,8 +38,11 @@ fn corpus_with_a_large_file(dir: &Path) -> std::path::PathBuf {
     corpus
 }
 
+/// A push's `--json` summary, checked against its documented schema (docs/JSON.md).
 fn json(out: std::process::Output) -> Value {
-    serde_json::from_str(&common::ok(out)).unwrap()
+    let text = common::ok(out);
+    common::servers::assert_schema("push", &text);
+    serde_json::from_str(&text).unwrap()
 }
 
 /// What the store holds under `prefix`, downloaded by its own client.

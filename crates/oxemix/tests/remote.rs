@@ -637,6 +637,7 @@ fn fetch_stages_the_sources_verified_resumes_and_builds_the_same_corpus() {
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let fetch = || -> serde_json::Value {
         let out = common::ok(oxemix(&args, &env));
+        common::servers::assert_schema("fetch", &out);
         serde_json::from_str(out.trim()).unwrap()
     };
     let first = fetch();

@@ -629,11 +629,16 @@ fn fine_tunes_from_a_pretrained_run_and_resumes_bit_for_bit() {
     child.wait().unwrap();
     let (steps, _) = metrics(&killed);
     assert!(steps.len() < 100, "the run finished before it was killed");
-    // Settings other than the run's are refused.
+    // Settings other than the run's are refused, before the corpus is read: with its data
+    // files moved away, the refusal is still the one that names the setting.
     let mut other = args.clone();
     other.push("--resume".into());
     other.extend(["--seed".into(), "9".into()]);
+    let data = bridge.join("bridge_orig/data");
+    let aside = bridge.join("bridge_orig/data.aside");
+    std::fs::rename(&data, &aside).unwrap();
     let out = common::run_oxemix(&strs(&other));
+    std::fs::rename(&aside, &data).unwrap();
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("seed: 0 in the run, 9 now"),

@@ -431,6 +431,44 @@ fn config_json(cfg: &RunConfig) -> Result<Value, TrainError> {
     serde_json::to_value(cfg).map_err(|e| TrainError(e.to_string()))
 }
 
+/// Whether `cfg` may resume the run whose `config.json` is `config_path`: `Ok(true)` where it
+/// extends the run (more `optim.steps`, nothing else different; the caller records the new
+/// total), `Ok(false)` where it is the run's own, and an error naming each other difference with
+/// both values. A caller can check a resume this way before it reads anything else.
+pub fn check_resume(config_path: &Path, cfg: &RunConfig) -> Result<bool, TrainError> {
+    let text = std::fs::read_to_string(config_path)
+        .map_err(|e| io(config_path, format!("{e} (nothing to resume)")))?;
+    let mut old: Value =
+        serde_json::from_str(&text).map_err(|e| io(config_path, format!("not JSON: {e}")))?;
+    // An older config.json compares with the fields it lacks at their defaults.
+    if let Ok(parsed) = serde_json::from_value::<RunConfig>(old.clone()) {
+        old = config_json(&parsed)?;
+    }
+    let diff = differing_settings(&old, &config_json(cfg)?);
+    // More steps extend the run (the schedule decays over the new total from here on);
+    // anything else would make it another run.
+    let extends = !diff.is_empty()
+        && diff.iter().all(|(path, _, _)| path == "optim.steps")
+        && cfg.optim.steps >= old["optim"]["steps"].as_u64().unwrap_or(u64::MAX);
+    if extends || diff.is_empty() {
+        return Ok(extends);
+    }
+    let shown: Vec<String> = diff
+        .iter()
+        .take(8)
+        .map(|(path, was, now)| format!("{path}: {was} in the run, {now} now"))
+        .collect();
+    let more = diff.len().saturating_sub(shown.len());
+    Err(io(
+        config_path,
+        format!(
+            "--resume with other settings than the run was started with ({}{}); only --steps may grow on a resume: start a new run for the others",
+            shown.join("; "),
+            if more > 0 { format!("; and {more} more") } else { String::new() }
+        ),
+    ))
+}
+
 /// Opens a run directory: a new one (refusing one that already holds a run), or with `resume`
 /// the existing one, whose config must equal `cfg`. Returns the model, the optimiser and the
 /// step to continue from.
@@ -453,41 +491,12 @@ pub fn open_run(
             .load_subset(&load_tensors(&path, device)?, &path.display().to_string())?;
     }
     if resume {
-        let text = std::fs::read_to_string(&config_path)
-            .map_err(|e| io(&config_path, format!("{e} (nothing to resume)")))?;
-        let mut old: Value =
-            serde_json::from_str(&text).map_err(|e| io(&config_path, format!("not JSON: {e}")))?;
-        // An older config.json compares with the fields it lacks at their defaults.
-        if let Ok(parsed) = serde_json::from_value::<RunConfig>(old.clone()) {
-            old = config_json(&parsed)?;
-        }
-        let new = config_json(cfg)?;
-        let diff = differing_settings(&old, &new);
-        // More steps extend the run (the schedule decays over the new total from here on);
-        // anything else would make it another run.
-        let extends = !diff.is_empty()
-            && diff.iter().all(|(path, _, _)| path == "optim.steps")
-            && cfg.optim.steps >= old["optim"]["steps"].as_u64().unwrap_or(u64::MAX);
-        if extends {
+        if check_resume(&config_path, cfg)? {
             write_atomic(
                 &config_path,
-                &serde_json::to_vec_pretty(&new).map_err(|e| TrainError(e.to_string()))?,
+                &serde_json::to_vec_pretty(&config_json(cfg)?)
+                    .map_err(|e| TrainError(e.to_string()))?,
             )?;
-        } else if !diff.is_empty() {
-            let shown: Vec<String> = diff
-                .iter()
-                .take(8)
-                .map(|(path, was, now)| format!("{path}: {was} in the run, {now} now"))
-                .collect();
-            let more = diff.len().saturating_sub(shown.len());
-            return Err(io(
-                &config_path,
-                format!(
-                    "--resume with other settings than the run was started with ({}{}); only --steps may grow on a resume: start a new run for the others",
-                    shown.join("; "),
-                    if more > 0 { format!("; and {more} more") } else { String::new() }
-                ),
-            ));
         }
         if run.join("latest").is_file() {
             let (dir, step) = latest_checkpoint(run)?;

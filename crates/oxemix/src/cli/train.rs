@@ -250,17 +250,27 @@ pub struct TrainArgs {
 }
 
 /// The held-out numbers overall on one line, then one line per dataset.
-fn eval_lines(e: &train::EvalMetrics) -> anyhow::Result<String> {
-    let line = |e: &train::EvalMetrics| -> anyhow::Result<String> {
-        let mut v = serde_json::to_value(e)?;
-        v.as_object_mut().map(|o| o.remove("per_dataset"));
-        Ok(v.to_string())
+/// Held-out metrics as text: the whole set's on one line, then a line per dataset.
+fn eval_lines(e: &train::EvalMetrics) -> String {
+    let line = |e: &train::EvalMetrics| {
+        let mut parts = vec![format!("action MSE {:.4}", e.action_mse)];
+        if let Some(d) = e.latent_cosine_distance {
+            parts.push(format!("latent cosine distance {d:.4}"));
+        }
+        if let Some(m) = e.latent_mse {
+            parts.push(format!("latent MSE {m:.4}"));
+        }
+        if let Some(ce) = e.language_ce {
+            parts.push(format!("description cross-entropy {ce:.4} nats"));
+        }
+        let samples = super::count(e.samples as u64, "sample");
+        format!("{} ({samples})", parts.join(", "))
     };
-    let mut out = line(e)?;
+    let mut out = line(e);
     for (name, d) in &e.per_dataset {
-        out.push_str(&format!("\n  {name}: {}", line(d)?));
+        out.push_str(&format!("\n  {name}: {}", line(d)));
     }
-    Ok(out)
+    out
 }
 
 /// A language paradigm learns the integer form, which must be normalised as the run
@@ -359,7 +369,7 @@ fn weights(a: &TrainArgs, stage: Stage) -> Weights {
 fn description_len(
     a: &TrainArgs,
     stored: Option<&RunConfig>,
-    corpus: &Corpus,
+    facts: &CorpusFacts,
 ) -> anyhow::Result<usize> {
     if let Some(n) = a
         .size
@@ -373,7 +383,7 @@ fn description_len(
             return Ok(cfg.model.description_len);
         }
     }
-    Ok(description_len_for(corpus.longest_description()))
+    Ok(description_len_for(facts.longest_description))
 }
 
 /// The sizes of the model to train: as given, else those of the run resumed or started from
@@ -389,19 +399,59 @@ fn model_size(a: &TrainArgs) -> anyhow::Result<ModelSize> {
     Ok(a.size.like(base.as_ref()))
 }
 
-fn config(a: &TrainArgs, size: &ModelSize, corpus: &Corpus) -> anyhow::Result<RunConfig> {
+/// What a run's settings take from its corpus: read from the opened corpus, or, to check a
+/// resume before the corpus is read, as the resumed run recorded them.
+struct CorpusFacts<'a> {
+    /// Models without latents get a placeholder shape; nothing reads it.
+    latent: (usize, usize),
+    longest_description: usize,
+    latent_source: Option<train::model::LatentSource>,
+    options: CorpusOptions,
+    normalization: Option<train::data::Normalization>,
+    /// The corpus itself, for the warning about descriptions the model cuts.
+    corpus: Option<&'a Corpus>,
+}
+
+impl CorpusFacts<'_> {
+    fn of(corpus: &Corpus) -> CorpusFacts<'_> {
+        CorpusFacts {
+            latent: corpus.latent_shape().unwrap_or((1, 1)),
+            longest_description: corpus.longest_description(),
+            latent_source: corpus.latent_source().cloned(),
+            options: corpus.options.clone(),
+            normalization: Some(corpus.normalization.clone()),
+            corpus: Some(corpus),
+        }
+    }
+
+    /// The resumed run's facts, with the corpus options of this command: `open_run` checks
+    /// the corpus's own again once it is read.
+    fn recorded(run: &RunConfig, options: &CorpusOptions) -> CorpusFacts<'static> {
+        CorpusFacts {
+            latent: (run.model.latent_tokens, run.model.latent_dim),
+            longest_description: run.model.longest_description.unwrap_or(0),
+            latent_source: run.model.latent_source.clone(),
+            options: options.clone(),
+            normalization: run.normalization.clone(),
+            corpus: None,
+        }
+    }
+}
+
+fn config(a: &TrainArgs, size: &ModelSize, facts: &CorpusFacts) -> anyhow::Result<RunConfig> {
     let stored = stored_config(a)?;
-    // Models without latents get a placeholder shape; nothing reads it.
-    let latent = corpus.latent_shape().unwrap_or((1, 1));
-    let mut model = size.config(a.paradigm, a.current_latent, latent);
-    model.description_len = description_len(a, stored.as_ref(), corpus)?;
-    model.longest_description = a.paradigm.language().then(|| corpus.longest_description());
+    let mut model = size.config(a.paradigm, a.current_latent, facts.latent);
+    model.description_len = description_len(a, stored.as_ref(), facts)?;
+    model.longest_description = a.paradigm.language().then_some(facts.longest_description);
     model.detach_action_kv = a.detach_action_kv;
-    model.latent_source = corpus.latent_source().cloned();
+    model.latent_source = facts.latent_source.clone();
     model.check().map_err(anyhow::Error::msg)?;
     let stage = stage(a, stored.as_ref())?;
     let weights = weights(a, stage);
-    if model.paradigm.language() && weights.language > 0.0 {
+    if let (Some(corpus), true) = (
+        facts.corpus,
+        model.paradigm.language() && weights.language > 0.0,
+    ) {
         let (cut, all) = corpus.descriptions_cut(model.description_len);
         if cut > 0 {
             eprintln!(
@@ -457,8 +507,8 @@ fn config(a: &TrainArgs, size: &ModelSize, corpus: &Corpus) -> anyhow::Result<Ru
         eval_every: a.eval_every,
         save_every: a.save_every,
         keep: a.keep,
-        data: Some(corpus.options.clone()),
-        normalization: Some(corpus.normalization.clone()),
+        data: Some(facts.options.clone()),
+        normalization: facts.normalization.clone(),
         init,
     })
 }
@@ -487,7 +537,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 serde_json::json!({"run": run, "step": step, "eval": e})
             );
         } else {
-            println!("{} at step {step}: {}", run.display(), eval_lines(&e)?);
+            println!("{} at step {step}: {}", run.display(), eval_lines(&e));
         }
         return Ok(ExitCode::SUCCESS);
     }
@@ -510,6 +560,14 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
         normalization: a.normalization,
         chunk_timing: a.chunk_timing,
     };
+    // A resume whose settings differ is refused before the corpus is read (which takes a while
+    // for a large one); the corpus's own facts are checked again once it is.
+    if let Some(stored) = stored_config(&a)? {
+        train::run::check_resume(
+            &out.join("config.json"),
+            &config(&a, &size, &CorpusFacts::recorded(&stored, &opts))?,
+        )?;
+    }
     let corpus = Corpus::open(opts).map_err(anyhow::Error::msg)?;
     let bare = corpus.without_descriptions();
     if a.paradigm.language() && !bare.is_empty() {
@@ -524,7 +582,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
     if a.paradigm.language() {
         check_verbalized_with(&corpus, corpus_dir, a.normalization)?;
     }
-    let cfg = config(&a, &size, &corpus)?;
+    let cfg = config(&a, &size, &CorpusFacts::of(&corpus))?;
     if !a.json {
         for (name, train, held) in corpus.split_summary() {
             eprintln!("  {name:<28} {train:>8} training frames {held:>7} held out");
@@ -574,8 +632,32 @@ pub fn run(a: TrainArgs) -> anyhow::Result<ExitCode> {
             summary.checkpoint.display()
         );
         if let Some(e) = &summary.eval {
-            println!("held-out: {}", eval_lines(e)?);
+            println!("held-out: {}", eval_lines(e));
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn held_out_metrics_read_as_text_a_line_a_dataset() {
+        let one = |samples, action_mse| train::EvalMetrics {
+            samples,
+            action_mse,
+            latent_cosine_distance: None,
+            latent_mse: None,
+            language_ce: None,
+            per_dataset: Default::default(),
+        };
+        let mut all = one(46, 1.96798);
+        all.language_ce = Some(2.5);
+        all.per_dataset.insert("bridge_orig".into(), one(1, 1.9078));
+        assert_eq!(
+            eval_lines(&all),
+            "action MSE 1.9680, description cross-entropy 2.5000 nats (46 samples)\n  bridge_orig: action MSE 1.9078 (1 sample)"
+        );
+    }
 }

@@ -261,3 +261,35 @@ pub fn output_tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
 pub fn fixtures() -> PathBuf {
     super::repo().join("tests/fixtures").canonicalize().unwrap()
 }
+
+/// `text` (one JSON document, or JSON Lines) validates against `docs/schemas/NAME.schema.json`
+/// under the `jsonschema` package's Draft 2020-12 validator (`tests/python/check_schema.py`,
+/// run with the servers' interpreter, which has it); skipped only with the servers.
+pub fn assert_schema(name: &str, text: &str) {
+    let Some(py) = servers_python() else {
+        return;
+    };
+    let schema = super::repo().join(format!("docs/schemas/{name}.schema.json"));
+    let mut child = Command::new(&py)
+        .arg(super::repo().join("tests/python/check_schema.py"))
+        .arg(&schema)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "not the documented {name} schema ({}):\n{}\n{text}",
+        schema.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
