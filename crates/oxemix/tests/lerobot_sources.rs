@@ -427,34 +427,66 @@ fn mcap_recordings_resample_onto_the_frame_grid_and_map_into_14d() {
             let pose = |t: u64| {
                 let p = &held(&msgs, "/ee_pose", t)["message"]["pose"];
                 let q = &p["orientation"];
-                let yaw = 2.0 * q["z"].as_f64().unwrap().atan2(q["w"].as_f64().unwrap());
-                [
-                    p["position"]["x"].as_f64().unwrap(),
-                    p["position"]["y"].as_f64().unwrap(),
-                    p["position"]["z"].as_f64().unwrap(),
-                    yaw,
-                ]
+                let f = |v: &Value| v.as_f64().unwrap();
+                (
+                    [
+                        f(&p["position"]["x"]),
+                        f(&p["position"]["y"]),
+                        f(&p["position"]["z"]),
+                    ],
+                    rotation_of_quaternion(f(&q["x"]), f(&q["y"]), f(&q["z"]), f(&q["w"])),
+                )
             };
-            let (p0, p1) = (pose(t), pose(t + 200_000_000));
+            let ((p0, r0), (p1, r1)) = (pose(t), pose(t + 200_000_000));
             for i in 0..3 {
                 assert!(
                     (a.values.get_f64(k * 14 + 7 + i) - (p1[i] - p0[i])).abs() < 1e-6,
                     "translation {i} frame {k}"
                 );
             }
-            // Pure yaw poses: the relative rotation is the yaw difference.
-            assert!(
-                (a.values.get_f64(k * 14 + 12) - (p1[3] - p0[3])).abs() < 1e-6,
-                "yaw frame {k}"
-            );
-            assert!(
-                a.values.get_f64(k * 14 + 10).abs() < 1e-6
-                    && a.values.get_f64(k * 14 + 11).abs() < 1e-6
-            );
+            // The relative rotation R0^T R1, as extrinsic x-y-z angles.
+            let r = |i: usize, j: usize| (0..3).map(|m| r0[m][i] * r1[m][j]).sum::<f64>();
+            let rpy = [
+                r(2, 1).atan2(r(2, 2)),
+                -r(2, 0).clamp(-1.0, 1.0).asin(),
+                r(1, 0).atan2(r(0, 0)),
+            ];
+            for (i, want) in rpy.iter().enumerate() {
+                let got = a.values.get_f64(k * 14 + 10 + i);
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "rotation {i} frame {k}: {got} vs {want}"
+                );
+                assert!(
+                    want.abs() > 1e-4,
+                    "the fixture's hand turns about every axis"
+                );
+            }
         }
         let cam = &ep.images["observation.images.primary"];
         assert_eq!((cam.height, cam.width, cam.frames()), (48, 64, 10));
     }
+}
+
+/// The rotation matrix of the unit quaternion (x, y, z, w).
+fn rotation_of_quaternion(x: f64, y: f64, z: f64, w: f64) -> [[f64; 3]; 3] {
+    [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ]
 }
 
 /// Copies an MCAP recording, leaving out the messages `drop` picks.

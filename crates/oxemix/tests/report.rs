@@ -328,6 +328,14 @@ fn check_actions(
                 assert!(drawn.windows(2).all(|w| w[0].x < w[1].x), "{what}");
                 let heights: Vec<f64> = drawn.iter().map(|b| b.height).collect();
                 assert_proportional(&what, &heights, &counts);
+                // The sample's MCAP recordings move: normalised with their own statistics,
+                // each of their slots but the gripper spreads over more than one bar (one
+                // spike is what a bad mapping looks like).
+                let own = mode == train::data::NormMode::Dataset;
+                assert!(
+                    !own || d.name != "mcap_example" || slot == 13 || counts.len() > 1,
+                    "{what}: one spike, {counts:?}"
+                );
             }
             from = at + 1;
         }
