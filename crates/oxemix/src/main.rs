@@ -112,8 +112,9 @@ enum Command {
     /// Precompute V-JEPA 2 latents of one camera of every frame, and the frame `--offset` ahead,
     /// beside each dataset of a corpus (<dataset>/latents/: safetensors shards + index.parquet).
     Latents(cli::latents::LatentsArgs),
-    /// Train the slim flow-matching action expert on a corpus with latents, in one of VLAFlow's
-    /// four paradigms (pi, lpi, wpi, lwpi); or evaluate a run (--eval RUN).
+    /// Train the slim flow-matching action expert on a corpus, in one of VLAFlow's four
+    /// paradigms (pi, lpi, wpi, lwpi; wpi and lwpi need `oxemix latents` first, lpi and lwpi
+    /// `oxemix verbalize`); or evaluate a run (--eval RUN).
     Train(cli::train::TrainArgs),
     /// Show what a corpus is made of: hours and trajectories per dataset and group as markdown
     /// and HTML (report.md, report.html), what was quarantined, and pictures of the composition,

@@ -153,6 +153,25 @@ fn inspect_help_names_every_source_kind() {
     }
 }
 
+/// `train --help` says which paradigms need latents (wpi, lwpi) and descriptions (lpi,
+/// lwpi), not that every run needs latents; `oxemix --help` says the same in one line.
+#[test]
+fn train_help_says_which_paradigms_need_latents() {
+    for args in [&["train", "--help"][..], &["--help"][..]] {
+        let out = oxemix().args(args).output().unwrap();
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert!(!text.contains("on a corpus with latents"), "{text}");
+        let line = text
+            .lines()
+            .find(|l| l.contains("flow-matching action expert"))
+            .unwrap_or_else(|| panic!("{text}"));
+        assert!(
+            line.contains("wpi and lwpi need `oxemix latents`") || args.len() == 1,
+            "{line}"
+        );
+    }
+}
+
 fn run(args: &[&str], env: &[(&str, &str)]) -> (String, String) {
     let mut cmd = oxemix();
     cmd.args(args).env_remove("RUST_LOG");
