@@ -27,19 +27,21 @@ fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
 
 fn check_fixture(version: &str, expect_version: Version) {
     let root = fixtures().join(format!("lerobot_{version}"));
-    if !root.exists() && version == "v21" {
-        panic!(
-            "{} is missing: run tests/fixtures/generate_lerobot_fixtures.py v21",
-            root.display()
-        );
-    }
-    let expected: Value = serde_json::from_str(
-        &std::fs::read_to_string(fixtures().join(format!("lerobot_{version}.expected.json")))
-            .unwrap(),
-    )
-    .unwrap();
+    check_dataset(
+        &root,
+        &fixtures().join(format!("lerobot_{version}.expected.json")),
+        expect_version,
+    );
+}
+
+/// The dataset at `root` holds every value of `expected` (generate_lerobot_fixtures.py's or
+/// generate_lerobot_writer_fixtures.py's record), and the writers' extra features where it has
+/// them: a float64 vector and an int64 counter as written, and names given as a dict.
+fn check_dataset(root: &Path, expected: &Path, expect_version: Version) {
+    let expected: Value =
+        serde_json::from_str(&std::fs::read_to_string(expected).unwrap()).unwrap();
     let frames = std::fs::read(fixtures().join("lerobot_fixture.frames.bin")).unwrap();
-    let ds = LeRobotDataset::open(&root).unwrap();
+    let ds = LeRobotDataset::open(root).unwrap();
     assert_eq!(ds.version, expect_version);
     assert_eq!(ds.fps().as_whole(), Some(10));
     let eps = expected["episodes"].as_array().unwrap();
@@ -65,6 +67,26 @@ fn check_fixture(version: &str, expect_version: Version) {
                 ep.numeric[key].values,
                 Values::F32(want),
                 "episode {i} {key}"
+            );
+        }
+        if let Some(effort) = ep.numeric.get("observation.effort") {
+            let want: Vec<f64> = exp["effort"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+                .collect();
+            assert_eq!(effort.values, Values::F64(want), "episode {i} effort");
+            let want: Vec<i64> = exp["counter"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_i64().unwrap())
+                .collect();
+            assert_eq!(
+                ep.numeric["observation.counter"].values,
+                Values::I64(want),
+                "episode {i} counter"
             );
         }
         let wrist = &ep.images["observation.images.wrist"];
@@ -108,6 +130,51 @@ fn lerobot_v30_fixture_reads_back_with_every_value_equal() {
 #[test]
 fn lerobot_v21_fixture_reads_back_with_every_value_equal() {
     check_fixture("v21", Version::V21);
+}
+
+/// The same frames written by lerobot 0.3.3, 0.4.4, 0.6.1 and 0.7.1, 0.3.3's made v2.0, and
+/// 0.6.1's with its video in HEVC, VP9 and MPEG-4 (tests/fixtures/lerobot_writers,
+/// generate_lerobot_writer_fixtures.py).
+#[test]
+fn every_lerobot_writers_dataset_reads_back_with_every_value_equal() {
+    let dir = fixtures().join("lerobot_writers");
+    let mut seen = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let root = entry.unwrap().path();
+        if !root.is_dir() {
+            continue;
+        }
+        let name = root.file_name().unwrap().to_string_lossy().into_owned();
+        // v2.0 is read as v2.1 is (its global stats.json in place of per-episode statistics).
+        let version = if name == "lerobot-0.3.3" || name == "handmade-v2.0" {
+            Version::V21
+        } else {
+            Version::V30
+        };
+        check_dataset(&root, &dir.join("expected.json"), version);
+        let ds = LeRobotDataset::open(&root).unwrap();
+        let action = ds.features.iter().find(|f| f.key == "action").unwrap();
+        assert_eq!(
+            action.value_names().unwrap(),
+            ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+            "{name}: the names dict"
+        );
+        seen.push(name);
+    }
+    seen.sort();
+    assert_eq!(
+        seen,
+        [
+            "codec-hevc",
+            "codec-mpeg4",
+            "codec-vp9",
+            "handmade-v2.0",
+            "lerobot-0.3.3",
+            "lerobot-0.4.4",
+            "lerobot-0.6.1",
+            "lerobot-0.7.1"
+        ]
+    );
 }
 
 #[test]
