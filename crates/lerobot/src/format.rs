@@ -228,6 +228,17 @@ pub fn fill_template(
     Ok(out)
 }
 
+/// The first field of `template` that is not one of `known` (`{nope}` in
+/// `"x/{nope}/file-{file_index:03d}.bin"`), if any.
+pub fn unknown_template_field<'a>(template: &'a str, known: &[&str]) -> Option<&'a str> {
+    template
+        .split('{')
+        .skip(1)
+        .filter_map(|f| f.split_once('}').map(|(field, _)| field))
+        .map(|field| field.split_once(':').map_or(field, |(name, _)| name))
+        .find(|name| !known.contains(name))
+}
+
 /// The most values one feature may hold per frame (a 16384 x 16384 RGB image is 805,306,368).
 pub const MAX_VALUES_PER_FRAME: usize = 1 << 30;
 
@@ -243,6 +254,23 @@ pub enum TemplateValue<'a> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_templates_unknown_field_is_named() {
+        let known = ["chunk_index", "file_index"];
+        assert_eq!(
+            super::unknown_template_field("x/{nope}/file-{file_index:03d}.bin", &known),
+            Some("nope")
+        );
+        assert_eq!(
+            super::unknown_template_field(super::DATA_PATH_V30, &known),
+            None
+        );
+        assert_eq!(
+            super::unknown_template_field("../{chunk_index}/a", &known),
+            None
+        );
+    }
+
     #[test]
     fn value_names_come_as_a_list_or_one_named_list() {
         let f = |names: Value| Feature {

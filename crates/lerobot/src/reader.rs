@@ -348,9 +348,14 @@ impl LeRobotDataset {
                 };
                 let ep = int("episode_index")?;
                 let len = int("length")?;
+                // lerobot takes an episode's frames from these, not from `length`.
+                let bounds =
+                    int("dataset_from_index").and_then(|f| Ok((f, int("dataset_to_index")?)));
                 let chunk = int("data/chunk_index")?;
                 let file = int("data/file_index")?;
-                let tasks_col = column(&batch, "tasks", &path)?;
+                // Not read by lerobot's loader either (a frame's task comes from its
+                // task_index): an episode without the column lists no tasks of its own.
+                let tasks_col = batch.column_by_name("tasks").cloned();
                 let mut videos = Vec::new();
                 for key in self.video_keys() {
                     videos.push((
@@ -362,16 +367,28 @@ impl LeRobotDataset {
                     ));
                 }
                 for r in 0..batch.num_rows() {
-                    let tasks = crate::arrow_values::string_list(tasks_col.as_ref(), r)
-                        .map_err(|e| err(&path, format!("tasks of row {r}: {e}")))?;
-                    let data_path = fill_template(
+                    let tasks = match &tasks_col {
+                        Some(col) => crate::arrow_values::string_list(col.as_ref(), r)
+                            .map_err(|e| err(&path, format!("tasks of row {r}: {e}")))?,
+                        None => Vec::new(),
+                    };
+                    let at = [
+                        ("chunk_index", TemplateValue::Int(chunk[r] as u64)),
+                        ("file_index", TemplateValue::Int(file[r] as u64)),
+                    ];
+                    // lerobot's loader reads every data/*/*.parquet whatever `data_path` says
+                    // (only its writer fills the template): one with a field no writer fills
+                    // is read at the layout lerobot writes. One that leaves the dataset is
+                    // refused all the same.
+                    let template = match crate::format::unknown_template_field(
                         &self.info.data_path,
-                        &[
-                            ("chunk_index", TemplateValue::Int(chunk[r] as u64)),
-                            ("file_index", TemplateValue::Int(file[r] as u64)),
-                        ],
-                    )
-                    .map_err(|e| err(&self.root.join("meta/info.json"), e))?;
+                        &["chunk_index", "file_index"],
+                    ) {
+                        Some(_) => crate::format::DATA_PATH_V30,
+                        None => self.info.data_path.as_str(),
+                    };
+                    let data_path = fill_template(template, &at)
+                        .map_err(|e| err(&self.root.join("meta/info.json"), e))?;
                     let mut spans = BTreeMap::new();
                     for (key, vc, vf, from, to) in &videos {
                         let p = fill_template(
@@ -392,8 +409,16 @@ impl LeRobotDataset {
                             },
                         );
                     }
+                    // As lerobot reads them: the episode is its row's position (the label in
+                    // `episode_index` is not read), its length the span of its data rows
+                    // where the file gives one that is not negative.
+                    let length = match &bounds {
+                        Ok((from, to)) => to[r].checked_sub(from[r]).filter(|n| *n >= 0),
+                        Err(_) => None,
+                    }
+                    .unwrap_or(len[r]);
                     let (Ok(episode_index), Ok(length)) =
-                        (u64::try_from(ep[r]), u64::try_from(len[r]))
+                        (u64::try_from(records.len()), u64::try_from(length))
                     else {
                         return Err(err(
                             &path,

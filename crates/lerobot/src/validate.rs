@@ -196,7 +196,7 @@ fn check_info(c: &mut Checker, info: &Info, path: &Path) -> Vec<Feature> {
             c.fail(
                 path,
                 format!(
-                    "feature '{}': '/' is lerobot's flatten separator and may not appear in a name",
+                    "feature '{}': '/' is lerobot's flatten separator and may not appear in a name (lerobot reads its statistics back nested under the part before the '/')",
                     f.key
                 ),
             );
@@ -378,9 +378,14 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
         };
         let mut missing_reported = false;
         for b in &batches {
+            if b.column_by_name("tasks").is_none() && !missing_reported {
+                c.note(
+                    &path,
+                    "no 'tasks' column: lerobot's loader does not read it (each frame's task comes from the data's task_index)",
+                );
+            }
             let mut required = vec![
                 "episode_index".to_string(),
-                "tasks".into(),
                 "length".into(),
                 "data/chunk_index".into(),
                 "data/file_index".into(),
@@ -420,9 +425,9 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
                 }
             }
             if !missing_stats.is_empty() && !missing_reported {
-                c.fail(
+                c.note(
                     &path,
-                    format!("missing per-episode statistics {missing_stats:?}"),
+                    format!("missing per-episode statistics {missing_stats:?}: lerobot's loader does not read them (meta/stats.json holds the dataset's), its dataset tools (lerobot-edit-dataset, aggregate) do"),
                 );
                 missing_reported = true;
             }
@@ -489,14 +494,16 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
         }
     }
     let path = dir;
-    for (i, e) in out.iter().enumerate() {
-        if e.index != i as i64 {
-            c.fail(
-                &path,
-                format!("row {i} holds episode {}: episodes must be 0..N-1 in order (lerobot falls back to the Hub otherwise)", e.index),
-            );
-            break;
-        }
+    // lerobot takes episode k's metadata from row k (and its frames from the data rows whose
+    // episode_index is k): a row's own label is not read, so one off its position is a note.
+    if let Some((i, e)) = out.iter().enumerate().find(|(i, e)| e.index != *i as i64) {
+        c.note(
+            &path,
+            format!("row {i} is labelled episode {}: lerobot takes episode {i} from row {i} and does not read the label", e.index),
+        );
+    }
+    for (i, e) in out.iter_mut().enumerate() {
+        e.index = i as i64;
     }
     if out.len() as u64 != info.total_episodes {
         c.fail(
@@ -509,9 +516,11 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
         );
     }
     let mut expected_from = 0;
-    for e in &out {
+    let mut noted_length = false;
+    for e in &mut out {
         // Indices are claims of the file: compared without arithmetic that could overflow.
-        if e.from_index != expected_from || e.to_index.checked_sub(e.from_index) != Some(e.length) {
+        let span = e.to_index.checked_sub(e.from_index).filter(|n| *n >= 0);
+        let Some(span) = span.filter(|_| e.from_index == expected_from) else {
             c.fail(
                 &path,
                 format!(
@@ -524,7 +533,19 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
                 ),
             );
             break;
+        };
+        // lerobot takes an episode's frames from its indices; `length` is not read.
+        if span != e.length && !noted_length {
+            c.note(
+                &path,
+                format!(
+                    "episode {}: length {}, dataset_to_index - dataset_from_index = {span}: lerobot reads the indices",
+                    e.index, e.length
+                ),
+            );
+            noted_length = true;
         }
+        e.length = span;
         expected_from = e.to_index;
     }
     let frames: i64 = out.iter().map(|e| e.length).fold(0, i64::saturating_add);
@@ -744,20 +765,30 @@ fn check_data(c: &mut Checker, info: &Info, features: &[Feature], episodes: &[Ep
             ),
         );
     }
+    // Said once, with its cause. lerobot's loader reads every data/*/*.parquet and only its
+    // writer fills the template: one with a field no writer fills is a note, and the files are
+    // checked where lerobot writes them; one that leaves the dataset is an error.
+    let mut template = info.data_path.as_str();
+    if let Some(field) =
+        crate::format::unknown_template_field(template, &["chunk_index", "file_index"])
+    {
+        c.note(
+            c.root.join("meta/info.json"),
+            format!("data_path '{template}' uses unknown field '{field}': lerobot's loader does not read it (it reads every data/*/*.parquet), its writer could not add episodes"),
+        );
+        template = crate::format::DATA_PATH_V30;
+    }
     for e in episodes {
-        let expected_file = match fill_template(
-            &info.data_path,
-            &[
-                ("chunk_index", TemplateValue::Int(e.data.0 as u64)),
-                ("file_index", TemplateValue::Int(e.data.1 as u64)),
-            ],
-        ) {
+        let at = [
+            ("chunk_index", TemplateValue::Int(e.data.0 as u64)),
+            ("file_index", TemplateValue::Int(e.data.1 as u64)),
+        ];
+        let expected_file = match fill_template(template, &at) {
             Ok(f) => f,
             Err(reason) => {
-                // Said once, with its cause, not as a mismatch per episode against "".
                 c.fail(
                     c.root.join("meta/info.json"),
-                    format!("data_path '{}': {reason}", info.data_path),
+                    format!("data_path '{template}': {reason}"),
                 );
                 break;
             }

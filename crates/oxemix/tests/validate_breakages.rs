@@ -122,8 +122,92 @@ fn ints(b: &RecordBatch, name: &str) -> Vec<i64> {
         .to_vec()
 }
 
-/// Breaks a copy of the good dataset with `breaker` and returns the problems found.
-fn problems_after(name: &str, breaker: impl FnOnce(&Path)) -> Vec<String> {
+/// What lerobot 0.6.1 does with a broken dataset when a training run uses it
+/// (`tests/python/lerobot_misreads.py`: loaded with a 16-step action window, its policy
+/// features made, every item read and its action normalised in QUANTILES mode, each episode
+/// opened alone).
+#[derive(Debug, Clone, Copy)]
+enum Lerobot {
+    /// It raises, with this in the message (`where: Type: message`).
+    Fails(&'static str),
+    /// Every item's `task` is the task's row number, not its text.
+    TaskNotText,
+    /// Items hold None for this key.
+    NoneFor(&'static str),
+    /// Items' `index` is not their position, and their action windows are padded wrongly.
+    WrongFrames,
+    /// make_policy would take this key for one of the policy's outputs.
+    ActionOutput(&'static str),
+    /// It reads every item right: the rule is a note.
+    ReadsItRight,
+    /// Not a file lerobot reads (oxemix's own, for GR00T's loader).
+    DoesNotRead,
+}
+
+/// lerobot 0.6.1 does with the dataset at `root` what `want` says.
+fn assert_lerobot(root: &Path, want: Lerobot) {
+    let Some(py) = common::python() else {
+        return;
+    };
+    if matches!(want, Lerobot::DoesNotRead) {
+        return;
+    }
+    let out = std::process::Command::new(&py)
+        .arg(common::repo().join("tests/python/lerobot_misreads.py"))
+        .arg(root)
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_HOME", root.with_extension("hf"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let seen: serde_json::Value = serde_json::from_str(text.trim())
+        .unwrap_or_else(|e| panic!("{e}: {text}{}", String::from_utf8_lossy(&out.stderr)));
+    let fails = seen["fails"].as_str().unwrap_or("");
+    let count = |k: &str| seen[k].as_u64().unwrap();
+    let ok = match want {
+        Lerobot::Fails(what) => !fails.is_empty() && fails.contains(what),
+        Lerobot::TaskNotText => fails.is_empty() && count("task_not_text") == count("items"),
+        Lerobot::NoneFor(key) => fails.is_empty() && seen["none_keys"] == serde_json::json!([key]),
+        Lerobot::WrongFrames => {
+            fails.is_empty() && count("wrong_index") > 0 && count("wrong_padding") > 0
+        }
+        Lerobot::ActionOutput(key) => {
+            fails.is_empty()
+                && seen["action_features"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|k| k == key)
+        }
+        Lerobot::ReadsItRight => {
+            fails.is_empty()
+                && [
+                    "task_not_text",
+                    "wrong_index",
+                    "wrong_time",
+                    "wrong_padding",
+                    "wrong_selection",
+                ]
+                .iter()
+                .all(|k| count(k) == 0)
+                && seen["none_keys"] == serde_json::json!([])
+        }
+        Lerobot::DoesNotRead => true,
+    };
+    assert!(
+        ok,
+        "lerobot 0.6.1 on {}: expected {want:?}, saw {seen}",
+        root.display()
+    );
+}
+
+/// Breaks a copy of the good dataset with `breaker`, checks what lerobot 0.6.1 does with it,
+/// and returns validate's report and the broken dataset (in the returned directory).
+fn report_after(
+    name: &str,
+    lerobot: Lerobot,
+    breaker: impl FnOnce(&Path),
+) -> (tempfile::TempDir, PathBuf, lerobot::validate::Report) {
     let dir = tempfile::tempdir().unwrap();
     let good = good_dataset(dir.path());
     let report = validate(&good);
@@ -135,7 +219,15 @@ fn problems_after(name: &str, breaker: impl FnOnce(&Path)) -> Vec<String> {
     let broken = dir.path().join(name);
     copy_dir(&good, &broken);
     breaker(&broken);
-    validate(&broken)
+    assert_lerobot(&broken, lerobot);
+    let report = validate(&broken);
+    (dir, broken, report)
+}
+
+/// [`report_after`]'s problems, for a rule whose breach lerobot fails or misreads on.
+fn problems_after(name: &str, lerobot: Lerobot, breaker: impl FnOnce(&Path)) -> Vec<String> {
+    report_after(name, lerobot, breaker)
+        .2
         .problems
         .iter()
         .map(ToString::to_string)
@@ -156,7 +248,7 @@ const EPISODES: &str = "meta/episodes/chunk-000/file-000.parquet";
 
 #[test]
 fn tasks_parquet_without_pandas_metadata_is_reported() {
-    let p = problems_after("tasks", |root| {
+    let p = problems_after("tasks", Lerobot::TaskNotText, |root| {
         let path = root.join("meta/tasks.parquet");
         let batches = read(&path);
         let schema = Arc::new(Schema::new(batches[0].schema().fields().clone()));
@@ -249,13 +341,17 @@ fn tasks_as_an_unnamed_pandas_index_are_read_and_pass() {
 
 #[test]
 fn timestamps_off_frame_index_over_fps_are_reported() {
-    let p = problems_after("timestamps", |root| {
-        rewrite(&root.join(DATA), |b| {
-            let mut ts = f32s(b, "timestamp");
-            ts[5] += 0.01;
-            replace(b, "timestamp", Arc::new(Float32Array::from(ts)))
-        });
-    });
+    let p = problems_after(
+        "timestamps",
+        Lerobot::Fails("FrameTimestampError"),
+        |root| {
+            rewrite(&root.join(DATA), |b| {
+                let mut ts = f32s(b, "timestamp");
+                ts[5] += 0.01;
+                replace(b, "timestamp", Arc::new(Float32Array::from(ts)))
+            });
+        },
+    );
     assert_reported(&p, DATA, "timestamp");
     assert_reported(&p, DATA, "is not frame_index / fps");
 }
@@ -290,7 +386,7 @@ fn episodes_in_one_row_group_are_a_note_and_lerobot_loads_them() {
 /// timestamps through; lerobot 0.6.1 fails on them (its frame lookup finds no frame at NaN).
 #[test]
 fn nan_timestamps_are_reported() {
-    let p = problems_after("nan_timestamp", |root| {
+    let p = problems_after("nan_timestamp", Lerobot::Fails("NaN"), |root| {
         rewrite(&root.join(DATA), |b| {
             let mut ts = f32s(b, "timestamp");
             ts[5] = f32::NAN;
@@ -298,7 +394,7 @@ fn nan_timestamps_are_reported() {
         });
     });
     assert_reported(&p, DATA, "timestamp NaN is not frame_index / fps");
-    let p = problems_after("nan_from_timestamp", |root| {
+    let p = problems_after("nan_from_timestamp", Lerobot::Fails("NaN"), |root| {
         rewrite(&root.join(EPISODES), |b| {
             let key = "videos/observation.images.primary/from_timestamp";
             let mut from = f64s(b, key);
@@ -346,18 +442,22 @@ fn spans_ending_at_the_last_frame_are_a_note_and_load() {
 
 #[test]
 fn video_frame_times_off_by_more_than_1e4_s_are_reported() {
-    let p = problems_after("video_times", |root| {
-        rewrite(&root.join(EPISODES), |b| {
-            let key = "videos/observation.images.primary/from_timestamp";
-            let mut from = f64s(b, key);
-            from[1] += 0.0005;
-            let to_key = "videos/observation.images.primary/to_timestamp";
-            let mut to = f64s(b, to_key);
-            to[1] += 0.0005;
-            let b = replace(b, key, Arc::new(Float64Array::from(from)));
-            replace(&b, to_key, Arc::new(Float64Array::from(to)))
-        });
-    });
+    let p = problems_after(
+        "video_times",
+        Lerobot::Fails("FrameTimestampError"),
+        |root| {
+            rewrite(&root.join(EPISODES), |b| {
+                let key = "videos/observation.images.primary/from_timestamp";
+                let mut from = f64s(b, key);
+                from[1] += 0.0005;
+                let to_key = "videos/observation.images.primary/to_timestamp";
+                let mut to = f64s(b, to_key);
+                to[1] += 0.0005;
+                let b = replace(b, key, Arc::new(Float64Array::from(from)));
+                replace(&b, to_key, Arc::new(Float64Array::from(to)))
+            });
+        },
+    );
     assert_reported(
         &p,
         "videos/observation.images.primary/chunk-000/file-000.mp4",
@@ -367,7 +467,7 @@ fn video_frame_times_off_by_more_than_1e4_s_are_reported() {
 
 #[test]
 fn an_undeclared_column_is_reported() {
-    let p = problems_after("extra", |root| {
+    let p = problems_after("extra", Lerobot::Fails("DatasetGenerationError"), |root| {
         rewrite(&root.join(DATA), |b| {
             let mut fields: Vec<Field> = b
                 .schema()
@@ -386,7 +486,7 @@ fn an_undeclared_column_is_reported() {
 
 #[test]
 fn a_declared_feature_without_a_column_is_reported() {
-    let p = problems_after("missing", |root| {
+    let p = problems_after("missing", Lerobot::NoneFor("observation.effort"), |root| {
         let path = root.join("meta/info.json");
         let mut info: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
@@ -401,29 +501,86 @@ fn a_declared_feature_without_a_column_is_reported() {
     );
 }
 
+/// oxemix reads the broken dataset at `root` as it reads the good one: the same episodes, each
+/// with the same data.
+fn assert_reads_as_the_good_one(root: &Path) {
+    let good = LeRobotDataset::open(&root.parent().unwrap().join("good")).unwrap();
+    let got = LeRobotDataset::open(root).unwrap();
+    assert_eq!(got.num_episodes(), good.num_episodes());
+    for e in 0..good.num_episodes() {
+        let (a, b) = (
+            good.read_episode_data(e).unwrap(),
+            got.read_episode_data(e).unwrap(),
+        );
+        assert_eq!(a.length, b.length, "episode {e}");
+        assert_eq!(
+            a.numeric["action"].values, b.numeric["action"].values,
+            "episode {e}"
+        );
+    }
+}
+
+/// A row of meta/episodes labelled with another episode than its position: lerobot takes
+/// episode k from row k (and its frames from the data rows of episode k), so it reads every
+/// item right; validate says it as a note (it once said lerobot "falls back to the Hub"), and
+/// oxemix reads it as lerobot does.
 #[test]
-fn non_contiguous_episode_indices_are_reported() {
-    let p = problems_after("gaps", |root| {
+fn a_mislabelled_episodes_row_is_a_note_and_read_as_lerobot_reads_it() {
+    let (_dir, root, report) = report_after("gaps", Lerobot::ReadsItRight, |root| {
         rewrite(&root.join(EPISODES), |b| {
             let mut ep = ints(b, "episode_index");
             ep[2] = 3;
             replace(b, "episode_index", Arc::new(Int64Array::from(ep)))
         });
     });
-    assert_reported(&p, "meta/episodes", "row 2 holds episode 3");
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    assert!(
+        report
+            .notes
+            .iter()
+            .any(|n| n.message.contains("row 2 is labelled episode 3")),
+        "{:?}",
+        report.notes
+    );
+    assert_reads_as_the_good_one(&root);
 }
 
-/// Episode indices at the ends of i64 (a debug build once overflowed subtracting and adding
-/// them): reported as indices that do not follow on, no panic.
+/// An episode whose `length` claims i64::MAX frames while its indices say 9: lerobot reads the
+/// indices (its `length` column is never read), so the dataset loads right; validate says it
+/// as a note (no overflow adding the claim up), and oxemix takes the indices too.
 #[test]
-fn episode_indices_at_the_ends_of_i64_are_reported_not_a_panic() {
-    let p = problems_after("extreme_indices", |root| {
+fn a_length_off_its_indices_is_a_note_and_the_indices_are_read() {
+    let (_dir, root, report) = report_after("length", Lerobot::ReadsItRight, |root| {
         rewrite(&root.join(EPISODES), |b| {
-            // Episode 1 follows on from episode 0 but claims i64::MAX frames: the expected end
-            // (its start + its length) and the sum of the lengths both overflowed.
             let mut len = ints(b, "length");
             len[1] = i64::MAX;
             replace(b, "length", Arc::new(Int64Array::from(len)))
+        });
+    });
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    assert!(
+        report
+            .notes
+            .iter()
+            .any(|n| n.message.contains("lerobot reads the indices")),
+        "{:?}",
+        report.notes
+    );
+    assert_reads_as_the_good_one(&root);
+}
+
+/// Episode indices at the ends of i64 (a debug build once overflowed subtracting and adding
+/// them): reported as indices that do not follow on, no panic; lerobot fails on them.
+#[test]
+fn episode_indices_at_the_ends_of_i64_are_reported_not_a_panic() {
+    let p = problems_after("extreme_indices", Lerobot::Fails(""), |root| {
+        rewrite(&root.join(EPISODES), |b| {
+            let mut to = ints(b, "dataset_to_index");
+            to[1] = i64::MAX;
+            let b = replace(b, "dataset_to_index", Arc::new(Int64Array::from(to)));
+            let mut from = ints(&b, "dataset_from_index");
+            from[0] = i64::MIN;
+            replace(&b, "dataset_from_index", Arc::new(Int64Array::from(from)))
         });
     });
     assert_reported(&p, "meta/episodes", "do not follow on");
@@ -431,7 +588,7 @@ fn episode_indices_at_the_ends_of_i64_are_reported_not_a_panic() {
 
 #[test]
 fn index_off_the_row_position_is_reported() {
-    let p = problems_after("index", |root| {
+    let p = problems_after("index", Lerobot::WrongFrames, |root| {
         rewrite(&root.join(DATA), |b| {
             let idx: Vec<i64> = ints(b, "index")
                 .iter()
@@ -445,25 +602,33 @@ fn index_off_the_row_position_is_reported() {
 
 #[test]
 fn missing_quantiles_are_reported() {
-    let p = problems_after("quantiles", |root| {
-        let path = root.join("meta/stats.json");
-        let mut stats: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        stats["action"].as_object_mut().unwrap().remove("q01");
-        std::fs::write(&path, stats.to_string()).unwrap();
-    });
+    let p = problems_after(
+        "quantiles",
+        Lerobot::Fails("QUANTILES normalization mode requires q01 and q99"),
+        |root| {
+            let path = root.join("meta/stats.json");
+            let mut stats: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            stats["action"].as_object_mut().unwrap().remove("q01");
+            std::fs::write(&path, stats.to_string()).unwrap();
+        },
+    );
     assert_reported(&p, "meta/stats.json", "'action' has no 'q01'");
 }
 
 #[test]
 fn camera_names_without_a_channel_axis_are_reported() {
-    let p = problems_after("names", |root| {
-        let path = root.join("meta/info.json");
-        let mut info: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        info["features"]["observation.images.primary"]["names"] = serde_json::Value::Null;
-        std::fs::write(&path, info.to_string()).unwrap();
-    });
+    let p = problems_after(
+        "names",
+        Lerobot::Fails("policy features: TypeError"),
+        |root| {
+            let path = root.join("meta/info.json");
+            let mut info: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+            info["features"]["observation.images.primary"]["names"] = serde_json::Value::Null;
+            std::fs::write(&path, info.to_string()).unwrap();
+        },
+    );
     assert_reported(
         &p,
         "meta/info.json",
@@ -473,7 +638,7 @@ fn camera_names_without_a_channel_axis_are_reported() {
 
 #[test]
 fn a_truncated_video_is_reported_not_a_panic() {
-    let p = problems_after("truncated", |root| {
+    let p = problems_after("truncated", Lerobot::Fails("Invalid data"), |root| {
         let path = root.join("videos/observation.images.primary/chunk-000/file-000.mp4");
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() / 3]).unwrap();
@@ -487,34 +652,52 @@ fn a_truncated_video_is_reported_not_a_panic() {
 
 #[test]
 fn a_missing_info_json_is_one_clear_problem() {
-    let p = problems_after("noinfo", |root| {
-        std::fs::remove_file(root.join("meta/info.json")).unwrap()
-    });
+    let p = problems_after(
+        "noinfo",
+        Lerobot::Fails("load: OfflineModeIsEnabled"),
+        |root| std::fs::remove_file(root.join("meta/info.json")).unwrap(),
+    );
     assert_eq!(p.len(), 1, "{p:?}");
     assert_reported(&p, "meta/info.json", "No such file");
 }
 
-/// A `data_path` or `video_path` template with a field no writer fills: one problem naming
-/// info.json and the field (it was a mismatch per episode against an empty file name, which
-/// hid the cause).
+/// A `video_path` template with a field no writer fills: one problem naming info.json and the
+/// field (it was a mismatch per episode against an empty file name, which hid the cause);
+/// lerobot fails on it. A `data_path` one is a note: lerobot's loader reads every
+/// data/*/*.parquet and never fills the template, and neither does oxemix's reader.
 #[test]
-fn a_path_template_with_an_unknown_field_is_one_problem_naming_it() {
-    for key in ["data_path", "video_path"] {
-        let p = problems_after(key, |root| {
+fn a_path_template_with_an_unknown_field_is_said_once_naming_it() {
+    let broken = |key: &'static str| {
+        move |root: &Path| {
             let path = root.join("meta/info.json");
             let mut v: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
             v[key] = "x/{nope}/file-{file_index:03d}.bin".into();
             std::fs::write(&path, v.to_string()).unwrap();
-        });
-        let named: Vec<&String> = p.iter().filter(|m| m.contains("nope")).collect();
-        assert_eq!(named.len(), 1, "{key}: {p:#?}");
-        assert_reported(&p, "meta/info.json", "unknown field 'nope'");
-        assert!(
-            !p.iter().any(|m| m.ends_with(" in ")),
-            "no mismatch against an empty name: {p:#?}"
-        );
-    }
+        }
+    };
+    let (_dir, root, report) =
+        report_after("data_path", Lerobot::ReadsItRight, broken("data_path"));
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    let named: Vec<_> = report
+        .notes
+        .iter()
+        .filter(|n| n.message.contains("unknown field 'nope'"))
+        .collect();
+    assert_eq!(named.len(), 1, "{:?}", report.notes);
+    assert_reads_as_the_good_one(&root);
+    let p = problems_after(
+        "video_path",
+        Lerobot::Fails("KeyError: 'nope'"),
+        broken("video_path"),
+    );
+    let named: Vec<&String> = p.iter().filter(|m| m.contains("nope")).collect();
+    assert_eq!(named.len(), 1, "{p:#?}");
+    assert_reported(&p, "meta/info.json", "unknown field 'nope'");
+    assert!(
+        !p.iter().any(|m| m.ends_with(" in ")),
+        "no mismatch against an empty name: {p:#?}"
+    );
 }
 
 /// An image camera stored as paths to image files (the struct's `bytes` null, `path` set, as
@@ -637,11 +820,11 @@ fn a_modality_json_that_names_what_is_not_there_is_reported() {
         std::fs::write(root.join(corpus::gr00t::MODALITY_PATH), m.to_string()).unwrap();
         m
     };
-    let p = problems_after("modality_good", |root| {
+    let p = problems_after("modality_good", Lerobot::DoesNotRead, |root| {
         write_modality(root);
     });
     assert!(p.is_empty(), "{p:?}");
-    let p = problems_after("modality_bad", |root| {
+    let p = problems_after("modality_bad", Lerobot::DoesNotRead, |root| {
         let mut m = write_modality(root);
         m["action"]["right_gripper"]["end"] = 15.into();
         m["state"]["state"]["original_key"] = "observation.nothing".into();
@@ -694,5 +877,209 @@ fn videos_in_other_files_than_their_data_are_reported_for_gr00t_loaders() {
                 "episode 1: its videos are not in the files",
             );
         }
+    }
+}
+
+/// A good dataset with each episode edited by `edit` before it is written (a feature renamed,
+/// one added), so its info.json, data, statistics and episodes metadata all agree.
+fn written_with(dir: &Path, name: &str, edit: impl Fn(&mut lerobot::Episode)) -> PathBuf {
+    let root = dir.join(name);
+    let mut episodes: Vec<_> = [9usize, 14, 6]
+        .iter()
+        .enumerate()
+        .map(|(e, &n)| {
+            synthetic::episode(
+                &SyntheticSpec {
+                    frames: n,
+                    cameras: vec!["observation.images.primary".into()],
+                    height: 64,
+                    width: 64,
+                    state_dim: 4,
+                },
+                e,
+            )
+        })
+        .collect();
+    for ep in &mut episodes {
+        edit(ep);
+    }
+    let spec = DatasetSpec::from_episode(&episodes[0], video::FrameRate::whole(10).unwrap(), None);
+    write_dataset(&root, spec, WriterOptions::default(), &episodes).unwrap();
+    root
+}
+
+/// Renames feature `from` to `to` everywhere a dataset names it: info.json, the data
+/// column, stats.json and the episodes metadata's `stats/FROM/*` columns (past the writer,
+/// which refuses some names).
+fn rename_feature(root: &Path, from: &str, to: &str) {
+    let path = root.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let f = info["features"]
+        .as_object_mut()
+        .unwrap()
+        .remove(from)
+        .unwrap();
+    info["features"][to] = f;
+    std::fs::write(&path, info.to_string()).unwrap();
+    let path = root.join("meta/stats.json");
+    let mut stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let f = stats.as_object_mut().unwrap().remove(from).unwrap();
+    stats[to] = f;
+    std::fs::write(&path, stats.to_string()).unwrap();
+    let renamed = |name: &str| -> String {
+        if name == from {
+            to.to_string()
+        } else if let Some(rest) = name.strip_prefix(&format!("stats/{from}/")) {
+            format!("stats/{to}/{rest}")
+        } else {
+            name.to_string()
+        }
+    };
+    for file in [DATA, EPISODES] {
+        rewrite(&root.join(file), |b| {
+            let fields: Vec<Field> = b
+                .schema()
+                .fields()
+                .iter()
+                .map(|f| f.as_ref().clone().with_name(renamed(f.name())))
+                .collect();
+            RecordBatch::try_new(Arc::new(Schema::new(fields)), b.columns().to_vec()).unwrap()
+        });
+    }
+}
+
+/// `report_after` over a dataset made by `make` in its own directory instead of a broken copy.
+fn report_of(
+    name: &str,
+    lerobot: Lerobot,
+    make: impl FnOnce(&Path) -> PathBuf,
+) -> (tempfile::TempDir, lerobot::validate::Report) {
+    let dir = tempfile::tempdir().unwrap();
+    let root = make(dir.path());
+    assert!(root.ends_with(name));
+    assert_lerobot(&root, lerobot);
+    let report = validate(&root);
+    (dir, report)
+}
+
+fn edit_info(root: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let path = root.join("meta/info.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(&path, v.to_string()).unwrap();
+}
+
+#[test]
+fn a_v2_codebase_version_or_a_zero_fps_is_reported() {
+    let p = problems_after(
+        "codebase",
+        Lerobot::Fails("BackwardCompatibilityError"),
+        |root| edit_info(root, |v| v["codebase_version"] = "v2.1".into()),
+    );
+    assert_reported(&p, "meta/info.json", "this is a LeRobot v2 dataset");
+    let p = problems_after("fps", Lerobot::Fails("fps must be positive"), |root| {
+        edit_info(root, |v| v["fps"] = 0.into())
+    });
+    assert_reported(&p, "meta/info.json", "fps 0 is not a positive frame rate");
+}
+
+#[test]
+fn an_undeclared_default_feature_is_reported() {
+    let p = problems_after(
+        "no_frame_index",
+        Lerobot::Fails("DatasetGenerationError"),
+        |root| {
+            edit_info(root, |v| {
+                v["features"].as_object_mut().unwrap().remove("frame_index");
+            })
+        },
+    );
+    assert_reported(
+        &p,
+        "meta/info.json",
+        "default feature 'frame_index' is not declared",
+    );
+}
+
+/// lerobot reads stats.json back unflattened at '/': a feature named `observation/state` has
+/// its statistics under `observation`, which aggregating (training on several datasets) refuses.
+#[test]
+fn a_slash_in_a_feature_name_is_reported() {
+    let p = problems_after("slash", Lerobot::Fails("stats aggregation"), |root| {
+        rename_feature(root, "observation.state", "observation/state")
+    });
+    assert_reported(&p, "meta/info.json", "'/' is lerobot's flatten separator");
+}
+
+/// lerobot takes any key containing "image" for a camera when it aggregates statistics.
+#[test]
+fn a_numeric_feature_named_image_is_reported() {
+    let (_dir, report) = report_of("image_key", Lerobot::Fails("(3,1,1)"), |dir| {
+        written_with(dir, "image_key", |ep| {
+            let c = ep.numeric.remove("observation.state").unwrap();
+            ep.numeric.insert("observation.image_score".into(), c);
+        })
+    });
+    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    assert_reported(&p, "meta/info.json", "requires (3,1,1) stats");
+}
+
+/// A mask named `action_mask` is one of the policy's outputs to lerobot (make_policy types
+/// every key starting with "action" ACTION): it would be predicted, silently.
+#[test]
+fn a_mask_named_like_an_action_is_reported() {
+    let (_dir, report) = report_of("action_mask", Lerobot::ActionOutput("action_mask"), |dir| {
+        written_with(dir, "action_mask", |ep| {
+            let c = ep.numeric["action"].clone();
+            ep.numeric.insert("action_mask".into(), c);
+        })
+    });
+    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    assert_reported(
+        &p,
+        "meta/info.json",
+        "keys starting with 'action' are policy outputs",
+    );
+}
+
+#[test]
+fn a_task_index_out_of_range_is_reported() {
+    let p = problems_after("task_range", Lerobot::Fails("IndexError"), |root| {
+        rewrite(&root.join(DATA), |b| {
+            let mut t = ints(b, "task_index");
+            t[3] = 99;
+            replace(b, "task_index", Arc::new(Int64Array::from(t)))
+        });
+    });
+    assert_reported(&p, DATA, "row 3: task_index 99 is out of range");
+}
+
+/// Episodes metadata without its `tasks` column, or without the per-episode statistics:
+/// lerobot's loader reads neither (a frame's task comes from its task_index, the statistics
+/// from stats.json), so each is a note, and oxemix reads the dataset as lerobot does.
+#[test]
+fn episodes_metadata_without_tasks_or_statistics_is_a_note_and_loads() {
+    for (name, dropped) in [("no_tasks", "tasks"), ("no_stats", "stats/action/")] {
+        let (_dir, root, report) = report_after(name, Lerobot::ReadsItRight, |root| {
+            rewrite(&root.join(EPISODES), |b| {
+                let keep: Vec<usize> = (0..b.num_columns())
+                    .filter(|&i| !b.schema().field(i).name().starts_with(dropped))
+                    .collect();
+                b.project(&keep).unwrap()
+            });
+        });
+        assert!(report.problems.is_empty(), "{name}: {:?}", report.problems);
+        assert!(
+            report
+                .notes
+                .iter()
+                .any(|n| n.message.contains("lerobot's loader does not read")),
+            "{name}: {:?}",
+            report.notes
+        );
+        assert_reads_as_the_good_one(&root);
     }
 }
