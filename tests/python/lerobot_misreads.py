@@ -7,8 +7,11 @@ Does what a training run does with it: loads it with lerobot's LeRobotDataset (o
 (`dataset_to_policy_features`, as make_policy does), aggregates its statistics with another
 dataset's (`aggregate_stats`, as training on several datasets does), reads every item, normalises each item's
 action with lerobot's own NormalizerProcessorStep in QUANTILES mode (what pi0/pi0.5 configure),
-and opens each episode alone (`episodes=[k]`, as a fine-tune on a subset does). Prints one JSON
-object:
+opens each episode alone (`episodes=[k]`, as a fine-tune on a subset does) and through episode
+filters on its metadata (`episode_filter=` on `episode_index` and on `length`, as lerobot's docs
+show), reads the episodes' tasks as lerobot-train's `--dataset.eval_split` does, and asks for the
+data file of each episode as a download of some episodes from the Hub does
+(`get_data_file_path`). Prints one JSON object:
   fails            the first exception ("where: Type: message"), or null
   items            items read before it
   task_not_text    items whose `task` is not a string (the task's row number, say)
@@ -17,7 +20,7 @@ object:
   wrong_time       items whose `timestamp` is not frame_index / fps (to 1e-4 s)
   wrong_padding    items whose `action_is_pad` does not mark exactly the steps past the end of
                    their episode (as the data's own episode_index column has it)
-  wrong_selection  episodes that `episodes=[k]` returns other frames for
+  wrong_selection  episodes that `episodes=[k]` or a filter returns other frames for
   action_features  the keys make_policy would treat as the policy's outputs (type ACTION)
 """
 import json
@@ -78,6 +81,19 @@ def main(root):
             got = [int(alone[j]["episode_index"]) for j in range(len(alone))]
             if got != [k] * episode_of.count(k):
                 seen["wrong_selection"] += 1
+            n = episode_of.count(k)
+            where = f"episode_filter on episode_index == {k}"
+            alone = LeRobotDataset("oxemix/broken", root=root, episode_filter=lambda ep, k=k: ep["episode_index"] == k)
+            if [int(alone[j]["episode_index"]) for j in range(len(alone))] != [k] * n:
+                seen["wrong_selection"] += 1
+            where = f"episode_filter on length == {n}"
+            alone = LeRobotDataset("oxemix/broken", root=root, episode_filter=lambda ep, n=n: ep["length"] == n)
+            if k not in {int(alone[j]["episode_index"]) for j in range(len(alone))}:
+                seen["wrong_selection"] += 1
+            where = f"get_data_file_path({k})"
+            ds.meta.get_data_file_path(k)
+        where = "eval split (the episodes' tasks)"
+        [tasks[0] for tasks in ds.meta.episodes["tasks"]]
     except Exception as e:  # noqa: BLE001 - what lerobot raised is the finding
         seen["fails"] = f"{where}: {type(e).__name__}: {str(e)[:300]}"
     print(json.dumps(seen))

@@ -95,10 +95,6 @@ pub fn read_episode_stats(ds: &LeRobotDataset) -> Result<Vec<EpisodeStats>, Read
     let mut by_index: BTreeMap<u64, EpisodeStats> = BTreeMap::new();
     for path in nested_parquet_files(&dir)? {
         for batch in read_parquet(&path)? {
-            let episodes = batch
-                .column_by_name("episode_index")
-                .and_then(|c| c.as_primitive_opt::<Int64Type>().cloned())
-                .ok_or_else(|| err(&path, "no int64 episode_index column"))?;
             let keys = stat_keys(&batch);
             for r in 0..batch.num_rows() {
                 let mut stats = EpisodeStats::new();
@@ -147,7 +143,9 @@ pub fn read_episode_stats(ds: &LeRobotDataset) -> Result<Vec<EpisodeStats>, Read
                         },
                     );
                 }
-                by_index.insert(episodes.value(r) as u64, stats);
+                // Keyed by the row's position, as the reader numbers episodes (lerobot's
+                // loader takes episode k's metadata from row k).
+                by_index.insert(by_index.len() as u64, stats);
             }
         }
     }

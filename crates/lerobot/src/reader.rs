@@ -330,6 +330,7 @@ impl LeRobotDataset {
         let dir = self.root.join("meta/episodes");
         let mut records = Vec::new();
         let video_path = self.info.video_path.clone().unwrap_or_default();
+        let mut next_from = 0i64;
         for path in nested_parquet_files(&dir)? {
             for batch in read_parquet(&path)? {
                 let int = |name: &str| -> Result<Vec<i64>, ReadError> {
@@ -409,22 +410,34 @@ impl LeRobotDataset {
                             },
                         );
                     }
-                    // As lerobot reads them: the episode is its row's position (the label in
-                    // `episode_index` is not read), its length the span of its data rows
-                    // where the file gives one that is not negative.
+                    // As lerobot's loader reads them: the episode is its row's position, its
+                    // frames the span of data rows its indices give, each episode's following
+                    // on from the one before (validate says where the label or `length`
+                    // disagree).
                     let length = match &bounds {
-                        Ok((from, to)) => to[r].checked_sub(from[r]).filter(|n| *n >= 0),
-                        Err(_) => None,
-                    }
-                    .unwrap_or(len[r]);
-                    let (Ok(episode_index), Ok(length)) =
-                        (u64::try_from(records.len()), u64::try_from(length))
+                        Ok((from, to)) => {
+                            if from[r] != next_from {
+                                return Err(err(
+                                    &path,
+                                    format!(
+                                        "row {r}: dataset_from_index {} does not follow on from the previous episode's dataset_to_index {next_from}",
+                                        from[r]
+                                    ),
+                                ));
+                            }
+                            next_from = to[r];
+                            to[r].checked_sub(from[r])
+                        }
+                        Err(_) => Some(len[r]),
+                    };
+                    let (Ok(episode_index), Some(Ok(length))) =
+                        (u64::try_from(records.len()), length.map(u64::try_from))
                     else {
                         return Err(err(
                             &path,
                             format!(
-                                "row {r}: episode_index {} and length {} must not be negative",
-                                ep[r], len[r]
+                                "row {r} (episode {}): its length must not be negative",
+                                ep[r]
                             ),
                         ));
                     };

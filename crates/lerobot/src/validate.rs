@@ -378,14 +378,9 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
         };
         let mut missing_reported = false;
         for b in &batches {
-            if b.column_by_name("tasks").is_none() && !missing_reported {
-                c.note(
-                    &path,
-                    "no 'tasks' column: lerobot's loader does not read it (each frame's task comes from the data's task_index)",
-                );
-            }
             let mut required = vec![
                 "episode_index".to_string(),
+                "tasks".into(),
                 "length".into(),
                 "data/chunk_index".into(),
                 "data/file_index".into(),
@@ -494,12 +489,13 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
         }
     }
     let path = dir;
-    // lerobot takes episode k's metadata from row k (and its frames from the data rows whose
-    // episode_index is k): a row's own label is not read, so one off its position is a note.
+    // lerobot's loader takes episode k's metadata from row k (and its frames from the data rows
+    // whose episode_index is k), but its episode filters select by the row's label: a label off
+    // its position makes the two disagree.
     if let Some((i, e)) = out.iter().enumerate().find(|(i, e)| e.index != *i as i64) {
-        c.note(
+        c.fail(
             &path,
-            format!("row {i} is labelled episode {}: lerobot takes episode {i} from row {i} and does not read the label", e.index),
+            format!("row {i} is labelled episode {}: lerobot's loader takes episode {i} from row {i}, its episode filters (LeRobotDataset(episode_filter=...)) select by the label", e.index),
         );
     }
     for (i, e) in out.iter_mut().enumerate() {
@@ -534,12 +530,13 @@ fn check_episodes(c: &mut Checker, info: &Info, features: &[Feature]) -> Vec<Epi
             );
             break;
         };
-        // lerobot takes an episode's frames from its indices; `length` is not read.
+        // lerobot's loader bounds an episode by its indices, but its episode filters read
+        // `length` (lerobot's own example filters on it).
         if span != e.length && !noted_length {
-            c.note(
+            c.fail(
                 &path,
                 format!(
-                    "episode {}: length {}, dataset_to_index - dataset_from_index = {span}: lerobot reads the indices",
+                    "episode {}: length {}, dataset_to_index - dataset_from_index = {span}: lerobot's loader reads the indices, its episode filters the length",
                     e.index, e.length
                 ),
             );
@@ -765,16 +762,16 @@ fn check_data(c: &mut Checker, info: &Info, features: &[Feature], episodes: &[Ep
             ),
         );
     }
-    // Said once, with its cause. lerobot's loader reads every data/*/*.parquet and only its
-    // writer fills the template: one with a field no writer fills is a note, and the files are
-    // checked where lerobot writes them; one that leaves the dataset is an error.
+    // Said once, with its cause. lerobot's loader reads every data/*/*.parquet, but a download
+    // of some episodes from the Hub and its writer fill the template: one with a field no writer
+    // fills is an error, and the files are still checked where lerobot writes them.
     let mut template = info.data_path.as_str();
     if let Some(field) =
         crate::format::unknown_template_field(template, &["chunk_index", "file_index"])
     {
-        c.note(
+        c.fail(
             c.root.join("meta/info.json"),
-            format!("data_path '{template}' uses unknown field '{field}': lerobot's loader does not read it (it reads every data/*/*.parquet), its writer could not add episodes"),
+            format!("data_path '{template}' uses unknown field '{field}': lerobot's loader reads every data/*/*.parquet, but its download of some episodes from the Hub and its writer fill the template"),
         );
         template = crate::format::DATA_PATH_V30;
     }

@@ -172,6 +172,44 @@ fn train_help_says_which_paradigms_need_latents() {
     }
 }
 
+/// A file that is not what a flag asks for (`--weights` naming a text file) is one line naming
+/// the file and the reason, exit 2, and no backtrace even with RUST_BACKTRACE=1 (anyhow
+/// captures one then, and printing the error with `{:?}` once showed it to the user).
+#[test]
+fn a_wrong_file_is_one_line_without_a_backtrace() {
+    let t = tempfile::tempdir().unwrap();
+    let not_weights = t.path().join("weights.safetensors");
+    std::fs::write(&not_weights, "not a safetensors file\n").unwrap();
+    let corpus = t.path().join("corpus");
+    let sample = common::repo().join("manifests/sample.toml");
+    let c = corpus.to_str().unwrap();
+    run(
+        &[
+            "build",
+            "--manifest",
+            sample.to_str().unwrap(),
+            "--out",
+            c,
+            "-q",
+        ],
+        &[],
+    );
+    let out = oxemix()
+        .args(["latents", "--corpus", c, "--weights"])
+        .arg(&not_weights)
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.starts_with("error: ") && err.contains(not_weights.to_str().unwrap()),
+        "{err}"
+    );
+    assert!(!err.to_lowercase().contains("backtrace"), "{err}");
+    assert!(err.lines().count() <= 2, "{err}");
+}
+
 fn run(args: &[&str], env: &[(&str, &str)]) -> (String, String) {
     let mut cmd = oxemix();
     cmd.args(args).env_remove("RUST_LOG");
@@ -871,6 +909,14 @@ fn every_json_summary_is_its_documented_schema() {
         assert!(
             doc.contains(&format!("schemas/{name}")),
             "docs/JSON.md does not list {name}"
+        );
+    }
+    // ... and every schema it links to is there.
+    for link in doc.split("](schemas/").skip(1) {
+        let name = link.split(')').next().unwrap();
+        assert!(
+            listed.contains(name),
+            "docs/JSON.md links to a missing {name}"
         );
     }
 }

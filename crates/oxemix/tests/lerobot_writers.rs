@@ -63,7 +63,11 @@ fn frames(py: &str, args: &[&str], hf: &Path) -> Value {
 }
 
 fn check_writer(name: &str, source_version: &str, codec: &str, video_psnr: Option<f64>) {
-    let source = writers().join(name);
+    check_source(&writers().join(name), source_version, codec, video_psnr);
+}
+
+fn check_source(source: &Path, source_version: &str, codec: &str, video_psnr: Option<f64>) {
+    let name = source.file_name().unwrap().to_string_lossy().into_owned();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("converted");
     let (src, o) = (source.to_str().unwrap(), out.to_str().unwrap());
@@ -88,7 +92,9 @@ fn check_writer(name: &str, source_version: &str, codec: &str, video_psnr: Optio
         "{}",
         String::from_utf8_lossy(&validated.stdout)
     );
-    if source_version == "v3.0" {
+    // (validate holds a dataset without stats.json to be an error: lerobot's training needs
+    // it; the conversion writes it.)
+    if source_version == "v3.0" && source.join("meta/stats.json").exists() {
         let validated = oxemix(&["validate", src]);
         assert!(
             validated.status.success(),
@@ -169,6 +175,39 @@ fn lerobot_0_6_1s_dataset_converts_and_reads_the_same_in_lerobot_0_6_and_0_7() {
 #[test]
 fn lerobot_0_7_1s_dataset_converts_and_reads_the_same_in_lerobot_0_6_and_0_7() {
     check_writer("lerobot-0.7.1", "v3.0", "av1", None);
+}
+
+/// A v3.0 dataset without its optional meta/stats.json (a partial download, or a converter
+/// that leaves it to lerobot): inspect says it is missing, convert computes it, and the rest is
+/// as above.
+#[test]
+fn a_dataset_without_its_stats_json_converts_with_the_statistics_computed() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("without-stats");
+    common::copy_dir(&writers().join("lerobot-0.6.1"), &source);
+    std::fs::remove_file(source.join("meta/stats.json")).unwrap();
+    let s = source.to_str().unwrap();
+    let report: Value =
+        serde_json::from_str(&common::ok(oxemix(&["inspect", s, "--json"]))).unwrap();
+    assert_eq!(
+        report["conventions"]["missing_optional_files"],
+        serde_json::json!(["meta/stats.json"]),
+        "{report}"
+    );
+    check_source(&source, "v3.0", "av1", None);
+    let out = dir.path().join("converted");
+    common::ok(oxemix(&["convert", s, "--out", out.to_str().unwrap()]));
+    let stats: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta/stats.json")).unwrap())
+            .unwrap();
+    let want: Value = serde_json::from_str(
+        &std::fs::read_to_string(writers().join("lerobot-0.6.1/meta/stats.json")).unwrap(),
+    )
+    .unwrap();
+    // The action's min and max, as lerobot's writer computed them from the same frames.
+    for k in ["min", "max"] {
+        assert_eq!(stats["action"][k], want["action"][k], "action {k}");
+    }
 }
 
 #[test]

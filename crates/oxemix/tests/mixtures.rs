@@ -1287,8 +1287,8 @@ fn a_build_of_44_datasets_draws_one_bar_on_a_terminal_and_lines_off_one() {
         let stages: Vec<&&str> = bars.iter().filter(|p| p.starts_with("build ")).collect();
         assert!(stages.len() <= 1, "{screen:#?}");
         assert!(
-            bars.len() <= 5,
-            "more than one bar and four datasets:\n{screen:#?}"
+            bars.len() - stages.len() <= 4,
+            "more than four datasets' bars:\n{screen:#?}"
         );
         stages_seen.extend(stages.iter().map(|s| s.to_string()));
         datasets_seen.extend(

@@ -4,7 +4,7 @@
 //! test server and writing shards to a shared directory, then the documented merge as a job
 //! that depends on it; the merged corpus equals a one-machine build byte for byte.
 //!
-//! It needs root and the Slurm and munge commands (`scripts/setup-system` installs them); without
+//! It needs root and the Slurm and munge commands (`scripts/setup-test-system` installs them); without
 //! them it fails, unless `OXEMIX_SKIP_SLURM=1` says to skip it on purpose.
 
 #![allow(clippy::unwrap_used)]
@@ -146,7 +146,7 @@ fn the_documented_slurm_array_job_builds_shards_from_s3_that_merge_into_a_one_ma
             .success();
         assert!(
             found,
-            "{tool} is not installed: scripts/setup-system installs slurm-wlm and munge \
+            "{tool} is not installed: scripts/setup-test-system installs slurm-wlm and munge \
              (or set OXEMIX_SKIP_SLURM=1 to skip this test on purpose)"
         );
     }

@@ -144,6 +144,9 @@ enum Lerobot {
     DoesNotRead,
 }
 
+/// The frames of the good dataset (episodes of 9, 14 and 6).
+const GOOD_FRAMES: u64 = 29;
+
 /// lerobot 0.6.1 does with the dataset at `root` what `want` says.
 fn assert_lerobot(root: &Path, want: Lerobot) {
     let Some(py) = common::python() else {
@@ -166,7 +169,11 @@ fn assert_lerobot(root: &Path, want: Lerobot) {
     let count = |k: &str| seen[k].as_u64().unwrap();
     let ok = match want {
         Lerobot::Fails(what) => !fails.is_empty() && fails.contains(what),
-        Lerobot::TaskNotText => fails.is_empty() && count("task_not_text") == count("items"),
+        Lerobot::TaskNotText => {
+            fails.is_empty()
+                && count("items") == GOOD_FRAMES
+                && count("task_not_text") == GOOD_FRAMES
+        }
         Lerobot::NoneFor(key) => fails.is_empty() && seen["none_keys"] == serde_json::json!([key]),
         Lerobot::WrongFrames => {
             fails.is_empty() && count("wrong_index") > 0 && count("wrong_padding") > 0
@@ -181,6 +188,7 @@ fn assert_lerobot(root: &Path, want: Lerobot) {
         }
         Lerobot::ReadsItRight => {
             fails.is_empty()
+                && count("items") == GOOD_FRAMES
                 && [
                     "task_not_text",
                     "wrong_index",
@@ -513,59 +521,56 @@ fn assert_reads_as_the_good_one(root: &Path) {
             got.read_episode_data(e).unwrap(),
         );
         assert_eq!(a.length, b.length, "episode {e}");
-        assert_eq!(
-            a.numeric["action"].values, b.numeric["action"].values,
-            "episode {e}"
-        );
+        assert_eq!(a.tasks, b.tasks, "episode {e}");
+        assert_eq!(a.frame_tasks, b.frame_tasks, "episode {e}");
+        assert_eq!(a.numeric.len(), b.numeric.len(), "episode {e}");
+        for (key, col) in &a.numeric {
+            assert_eq!(col.values, b.numeric[key].values, "episode {e} {key}");
+        }
     }
 }
 
-/// A row of meta/episodes labelled with another episode than its position: lerobot takes
-/// episode k from row k (and its frames from the data rows of episode k), so it reads every
-/// item right; validate says it as a note (it once said lerobot "falls back to the Hub"), and
-/// oxemix reads it as lerobot does.
+/// A row of meta/episodes labelled with another episode than its position: lerobot's loader
+/// takes episode k from row k, but its episode filters select by the label, so a filter for
+/// episode 2 finds none; validate reports it (it once said lerobot "falls back to the Hub"), and
+/// oxemix reads the frames as lerobot's loader does.
 #[test]
-fn a_mislabelled_episodes_row_is_a_note_and_read_as_lerobot_reads_it() {
-    let (_dir, root, report) = report_after("gaps", Lerobot::ReadsItRight, |root| {
-        rewrite(&root.join(EPISODES), |b| {
-            let mut ep = ints(b, "episode_index");
-            ep[2] = 3;
-            replace(b, "episode_index", Arc::new(Int64Array::from(ep)))
-        });
-    });
-    assert!(report.problems.is_empty(), "{:?}", report.problems);
-    assert!(
-        report
-            .notes
-            .iter()
-            .any(|n| n.message.contains("row 2 is labelled episode 3")),
-        "{:?}",
-        report.notes
+fn a_mislabelled_episodes_row_is_reported_and_read_as_lerobots_loader_reads_it() {
+    let (_dir, root, report) = report_after(
+        "gaps",
+        Lerobot::Fails("episode_filter on episode_index == 2"),
+        |root| {
+            rewrite(&root.join(EPISODES), |b| {
+                let mut ep = ints(b, "episode_index");
+                ep[2] = 3;
+                replace(b, "episode_index", Arc::new(Int64Array::from(ep)))
+            });
+        },
     );
+    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    assert_reported(&p, "meta/episodes", "row 2 is labelled episode 3");
     assert_reads_as_the_good_one(&root);
 }
 
-/// An episode whose `length` claims i64::MAX frames while its indices say 9: lerobot reads the
-/// indices (its `length` column is never read), so the dataset loads right; validate says it
-/// as a note (no overflow adding the claim up), and oxemix takes the indices too.
+/// An episode whose `length` claims i64::MAX frames while its indices say 14: lerobot's loader
+/// bounds it by the indices, but its episode filters read `length` (lerobot's own example
+/// filters on it), so a filter for 14-frame episodes misses it; validate reports it (no
+/// overflow adding the claim up), and oxemix takes the indices, as lerobot's loader does.
 #[test]
-fn a_length_off_its_indices_is_a_note_and_the_indices_are_read() {
-    let (_dir, root, report) = report_after("length", Lerobot::ReadsItRight, |root| {
-        rewrite(&root.join(EPISODES), |b| {
-            let mut len = ints(b, "length");
-            len[1] = i64::MAX;
-            replace(b, "length", Arc::new(Int64Array::from(len)))
-        });
-    });
-    assert!(report.problems.is_empty(), "{:?}", report.problems);
-    assert!(
-        report
-            .notes
-            .iter()
-            .any(|n| n.message.contains("lerobot reads the indices")),
-        "{:?}",
-        report.notes
+fn a_length_off_its_indices_is_reported_and_the_indices_are_read() {
+    let (_dir, root, report) = report_after(
+        "length",
+        Lerobot::Fails("episode_filter on length == 14"),
+        |root| {
+            rewrite(&root.join(EPISODES), |b| {
+                let mut len = ints(b, "length");
+                len[1] = i64::MAX;
+                replace(b, "length", Arc::new(Int64Array::from(len)))
+            });
+        },
     );
+    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    assert_reported(&p, "meta/episodes", "its episode filters the length");
     assert_reads_as_the_good_one(&root);
 }
 
@@ -573,16 +578,20 @@ fn a_length_off_its_indices_is_a_note_and_the_indices_are_read() {
 /// them): reported as indices that do not follow on, no panic; lerobot fails on them.
 #[test]
 fn episode_indices_at_the_ends_of_i64_are_reported_not_a_panic() {
-    let p = problems_after("extreme_indices", Lerobot::Fails(""), |root| {
-        rewrite(&root.join(EPISODES), |b| {
-            let mut to = ints(b, "dataset_to_index");
-            to[1] = i64::MAX;
-            let b = replace(b, "dataset_to_index", Arc::new(Int64Array::from(to)));
-            let mut from = ints(&b, "dataset_from_index");
-            from[0] = i64::MIN;
-            replace(&b, "dataset_from_index", Arc::new(Int64Array::from(from)))
-        });
-    });
+    let p = problems_after(
+        "extreme_indices",
+        Lerobot::Fails("IndexError: Invalid key: 29 is out of bounds"),
+        |root| {
+            rewrite(&root.join(EPISODES), |b| {
+                let mut to = ints(b, "dataset_to_index");
+                to[1] = i64::MAX;
+                let b = replace(b, "dataset_to_index", Arc::new(Int64Array::from(to)));
+                let mut from = ints(&b, "dataset_from_index");
+                from[0] = i64::MIN;
+                replace(&b, "dataset_from_index", Arc::new(Int64Array::from(from)))
+            });
+        },
+    );
     assert_reported(&p, "meta/episodes", "do not follow on");
 }
 
@@ -661,10 +670,11 @@ fn a_missing_info_json_is_one_clear_problem() {
     assert_reported(&p, "meta/info.json", "No such file");
 }
 
-/// A `video_path` template with a field no writer fills: one problem naming info.json and the
-/// field (it was a mismatch per episode against an empty file name, which hid the cause);
-/// lerobot fails on it. A `data_path` one is a note: lerobot's loader reads every
-/// data/*/*.parquet and never fills the template, and neither does oxemix's reader.
+/// A `data_path` or `video_path` template with a field no writer fills: one problem naming
+/// info.json and the field (it was a mismatch per episode against an empty file name, which hid
+/// the cause). lerobot fails on the video one at load; its loader reads every data/*/*.parquet
+/// whatever `data_path` says, but asking for an episode's data file (as a download of some
+/// episodes from the Hub does) fails. oxemix reads the data at lerobot's layout.
 #[test]
 fn a_path_template_with_an_unknown_field_is_said_once_naming_it() {
     let broken = |key: &'static str| {
@@ -676,15 +686,17 @@ fn a_path_template_with_an_unknown_field_is_said_once_naming_it() {
             std::fs::write(&path, v.to_string()).unwrap();
         }
     };
-    let (_dir, root, report) =
-        report_after("data_path", Lerobot::ReadsItRight, broken("data_path"));
-    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    let (_dir, root, report) = report_after(
+        "data_path",
+        Lerobot::Fails("get_data_file_path(0): KeyError: 'nope'"),
+        broken("data_path"),
+    );
     let named: Vec<_> = report
-        .notes
+        .problems
         .iter()
         .filter(|n| n.message.contains("unknown field 'nope'"))
         .collect();
-    assert_eq!(named.len(), 1, "{:?}", report.notes);
+    assert_eq!(named.len(), 1, "{:?}", report.problems);
     assert_reads_as_the_good_one(&root);
     let p = problems_after(
         "video_path",
@@ -1057,29 +1069,53 @@ fn a_task_index_out_of_range_is_reported() {
     assert_reported(&p, DATA, "row 3: task_index 99 is out of range");
 }
 
-/// Episodes metadata without its `tasks` column, or without the per-episode statistics:
-/// lerobot's loader reads neither (a frame's task comes from its task_index, the statistics
-/// from stats.json), so each is a note, and oxemix reads the dataset as lerobot does.
+/// Episodes metadata without its per-episode statistics: lerobot's loader does not read them
+/// (the statistics come from stats.json; only its dataset tools, lerobot-edit-dataset and
+/// aggregation, do), so it is a note, and oxemix reads the dataset as lerobot does. Without its
+/// `tasks` column, lerobot-train's `--dataset.eval_split` fails: an error.
 #[test]
-fn episodes_metadata_without_tasks_or_statistics_is_a_note_and_loads() {
-    for (name, dropped) in [("no_tasks", "tasks"), ("no_stats", "stats/action/")] {
-        let (_dir, root, report) = report_after(name, Lerobot::ReadsItRight, |root| {
+fn episodes_metadata_without_statistics_is_a_note_without_tasks_an_error() {
+    let dropping = |prefix: &'static str| {
+        move |root: &Path| {
             rewrite(&root.join(EPISODES), |b| {
                 let keep: Vec<usize> = (0..b.num_columns())
-                    .filter(|&i| !b.schema().field(i).name().starts_with(dropped))
+                    .filter(|&i| !b.schema().field(i).name().starts_with(prefix))
                     .collect();
                 b.project(&keep).unwrap()
             });
-        });
-        assert!(report.problems.is_empty(), "{name}: {:?}", report.problems);
-        assert!(
-            report
-                .notes
-                .iter()
-                .any(|n| n.message.contains("lerobot's loader does not read")),
-            "{name}: {:?}",
-            report.notes
-        );
-        assert_reads_as_the_good_one(&root);
-    }
+        }
+    };
+    let (_dir, root, report) =
+        report_after("no_stats", Lerobot::ReadsItRight, dropping("stats/action/"));
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    assert!(
+        report
+            .notes
+            .iter()
+            .any(|n| n.message.contains("lerobot's loader does not read them")),
+        "{:?}",
+        report.notes
+    );
+    assert_reads_as_the_good_one(&root);
+    let p = problems_after(
+        "no_tasks",
+        Lerobot::Fails(
+            "eval split (the episodes' tasks): ValueError: Column 'tasks' doesn't exist",
+        ),
+        dropping("tasks"),
+    );
+    assert_reported(&p, "meta/episodes", "missing columns [\"tasks\"]");
+}
+
+/// Without meta/stats.json lerobot has no statistics to normalise with: aggregating them (as
+/// training on several datasets does) raises, and a normaliser would have none. `convert`
+/// computes the file (lerobot_writers.rs).
+#[test]
+fn a_missing_stats_json_is_reported() {
+    let p = problems_after(
+        "no_stats_json",
+        Lerobot::Fails("stats aggregation"),
+        |root| std::fs::remove_file(root.join("meta/stats.json")).unwrap(),
+    );
+    assert_reported(&p, "meta/stats.json", "lerobot's training setup needs it");
 }
