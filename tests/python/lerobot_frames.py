@@ -2,6 +2,9 @@
 
     lerobot_frames.py dump DATASET_DIR OUT.npz
     lerobot_frames.py compare SOURCE.npz CONVERTED.npz MIN_PSNR_DB
+    lerobot_frames.py --serve     ({"args": [the arguments above], "hf_home": DIR} a line on
+                                   stdin; one JSON line back each, {"ok": result} or {"error":
+                                   message}: the tests pay for importing torch and lerobot once)
 
 `dump` loads the dataset with this interpreter's lerobot (LeRobotDataset(repo_id, root=...),
 offline, as its docs show; any release from 0.3 on) and saves, for every item in order, each
@@ -43,7 +46,7 @@ def dump(root, out):
         tasks.append(item["task"])
     stacked = {k: np.stack(v) for k, v in arrays.items()}
     np.savez(out, tasks=np.array(tasks), **stacked)
-    print(json.dumps({"frames": len(ds), "numeric": numeric, "cameras": cameras}))
+    return {"frames": len(ds), "numeric": numeric, "cameras": cameras}
 
 
 def psnr(a, b):
@@ -53,7 +56,10 @@ def psnr(a, b):
 
 def compare(source, converted, min_psnr):
     a, b = np.load(source), np.load(converted)
-    fail = lambda msg: (print(msg, file=sys.stderr), sys.exit(1))  # noqa: E731
+
+    def fail(msg):
+        raise Differs(msg)
+
     if list(a["tasks"]) != list(b["tasks"]):
         fail("the tasks differ")
     lowest = {}
@@ -77,11 +83,40 @@ def compare(source, converted, min_psnr):
             worst = int(np.argmin(scores))
             if scores[worst] < min_psnr:
                 fail(f"{key[4:]}: item {worst} at {scores[worst]:.1f} dB, below {min_psnr} dB")
-    print(json.dumps({k: (None if math.isinf(v) else round(v, 2)) for k, v in lowest.items()}))
+    return {k: (None if math.isinf(v) else round(v, 2)) for k, v in lowest.items()}
+
+
+class Differs(Exception):
+    """The converted dataset is not what lerobot read from the source."""
+
+
+def run(args):
+    if args[0] == "dump":
+        return dump(args[1], args[2])
+    return compare(args[1], args[2], float(args[3]))
+
+
+def use_cache(hf_home):
+    """Hugging Face datasets' cache for the next request, under the test's own directory."""
+    import datasets
+
+    os.environ["HF_HOME"] = hf_home
+    datasets.config.HF_DATASETS_CACHE = os.path.join(hf_home, "datasets")
 
 
 if __name__ == "__main__":
-    if sys.argv[1] == "dump":
-        dump(sys.argv[2], sys.argv[3])
+    if sys.argv[1] == "--serve":
+        for line in sys.stdin:
+            request = json.loads(line)
+            try:
+                use_cache(request["hf_home"])
+                reply = {"ok": run(request["args"])}
+            except Exception as e:  # noqa: BLE001 - the test shows it
+                reply = {"error": f"{type(e).__name__}: {e}"}
+            print(json.dumps(reply), flush=True)
     else:
-        compare(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+        try:
+            print(json.dumps(run(sys.argv[1:])))
+        except Differs as e:
+            print(e, file=sys.stderr)
+            sys.exit(1)

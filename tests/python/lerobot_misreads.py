@@ -1,6 +1,9 @@
 """What lerobot makes of a (broken) dataset: whether it fails, and what it returns wrong.
 
 Usage: lerobot_misreads.py DATASET_DIR
+       lerobot_misreads.py --serve     (one {"root": DATASET_DIR, "hf_home": DIR} a line on stdin,
+                                        one JSON line back each: the tests pay for importing
+                                        torch and lerobot once)
 
 Does what a training run does with it: loads it with lerobot's LeRobotDataset (offline) and a
 16-step `delta_timestamps` window of actions, makes the policy features from its metadata
@@ -37,7 +40,7 @@ from lerobot.processor.normalize_processor import NormalizerProcessorStep  # noq
 from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: E402
 
 
-def main(root):
+def misreads(root):
     seen = {"fails": None, "items": 0, "task_not_text": 0, "none_keys": [], "wrong_index": 0, "wrong_time": 0,
             "wrong_padding": 0, "wrong_selection": 0, "action_features": []}
     where = "load"
@@ -96,8 +99,22 @@ def main(root):
         [tasks[0] for tasks in ds.meta.episodes["tasks"]]
     except Exception as e:  # noqa: BLE001 - what lerobot raised is the finding
         seen["fails"] = f"{where}: {type(e).__name__}: {str(e)[:300]}"
-    print(json.dumps(seen))
+    return seen
+
+
+def use_cache(hf_home):
+    """Hugging Face datasets' cache for the next request, under the test's own directory."""
+    import datasets
+
+    os.environ["HF_HOME"] = hf_home
+    datasets.config.HF_DATASETS_CACHE = os.path.join(hf_home, "datasets")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    if sys.argv[1] == "--serve":
+        for line in sys.stdin:
+            request = json.loads(line)
+            use_cache(request["hf_home"])
+            print(json.dumps(misreads(request["root"])), flush=True)
+    else:
+        print(json.dumps(misreads(sys.argv[1])))

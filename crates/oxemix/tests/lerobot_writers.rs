@@ -16,7 +16,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use serde_json::Value;
 
@@ -43,23 +42,19 @@ fn oxemix(args: &[&str]) -> std::process::Output {
     common::run_oxemix(args)
 }
 
-/// `lerobot_frames.py` with `py`, its output (JSON), failing with its stderr.
+/// `lerobot_frames.py ARGS` run by `py` (its long-lived `--serve` process), its result.
 fn frames(py: &str, args: &[&str], hf: &Path) -> Value {
-    let out = Command::new(py)
-        .arg(common::repo().join("tests/python/lerobot_frames.py"))
-        .args(args)
-        .env("HF_HUB_OFFLINE", "1")
-        .env("HF_HOME", hf)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
-    assert!(
-        out.status.success(),
-        "lerobot_frames.py {args:?} ({py}):\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let reply = common::served(
+        py,
+        "lerobot_frames.py",
+        &serde_json::json!({"args": args, "hf_home": hf}),
     );
-    let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.lines().last().unwrap_or_default())
-        .unwrap_or_else(|e| panic!("{e}: {text}"))
+    assert!(
+        reply["error"].is_null(),
+        "lerobot_frames.py {args:?} ({py}): {}",
+        reply["error"]
+    );
+    reply["ok"].clone()
 }
 
 fn check_writer(name: &str, source_version: &str, codec: &str, video_psnr: Option<f64>) {

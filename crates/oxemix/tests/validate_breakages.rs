@@ -155,16 +155,11 @@ fn assert_lerobot(root: &Path, want: Lerobot) {
     if matches!(want, Lerobot::DoesNotRead) {
         return;
     }
-    let out = std::process::Command::new(&py)
-        .arg(common::repo().join("tests/python/lerobot_misreads.py"))
-        .arg(root)
-        .env("HF_HUB_OFFLINE", "1")
-        .env("HF_HOME", root.with_extension("hf"))
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    let seen: serde_json::Value = serde_json::from_str(text.trim())
-        .unwrap_or_else(|e| panic!("{e}: {text}{}", String::from_utf8_lossy(&out.stderr)));
+    let seen = common::served(
+        &py,
+        "lerobot_misreads.py",
+        &serde_json::json!({"root": root, "hf_home": root.with_extension("hf")}),
+    );
     let fails = seen["fails"].as_str().unwrap_or("");
     let count = |k: &str| seen[k].as_u64().unwrap();
     let ok = match want {

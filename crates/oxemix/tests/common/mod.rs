@@ -202,3 +202,48 @@ pub fn assert_lerobot_loads(dir: &Path, roots: &[PathBuf]) {
     assert!(out.status.success(), "lerobot check failed:\n{text}");
     assert_eq!(text.matches("ok ").count(), roots.len(), "{text}");
 }
+
+/// The interpreters' long-lived `SCRIPT --serve` processes (`tests/python/lerobot_frames.py`,
+/// `lerobot_misreads.py`), one per interpreter and script, shared by a test binary's tests (the
+/// process is held, not waited for: it ends when the binary's exit closes its stdin).
+type Served = (
+    std::process::Child,
+    std::process::ChildStdin,
+    std::io::BufReader<std::process::ChildStdout>,
+);
+static SERVED: std::sync::OnceLock<
+    std::sync::Mutex<std::collections::BTreeMap<(String, String), Served>>,
+> = std::sync::OnceLock::new();
+
+/// One request to `py tests/python/SCRIPT --serve` (a JSON line; the reply is one JSON line):
+/// a test binary imports torch and lerobot (seven seconds) once per interpreter instead of once
+/// per check. The process reads its requests until the binary exits; its stderr is the test's.
+pub fn served(py: &str, script: &str, request: &serde_json::Value) -> serde_json::Value {
+    use std::io::{BufRead, Write};
+    let all = SERVED.get_or_init(Default::default);
+    let mut all = all.lock().unwrap_or_else(|e| e.into_inner());
+    let (_, stdin, stdout) = all
+        .entry((py.to_string(), script.to_string()))
+        .or_insert_with(|| {
+            let mut child = std::process::Command::new(py)
+                .arg(repo().join("tests/python").join(script))
+                .arg("--serve")
+                .env("HF_HUB_OFFLINE", "1")
+                .stdin(std::process::Stdio::piped())
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .unwrap_or_else(|e| panic!("cannot run {py}: {e}"));
+            let stdin = child.stdin.take().unwrap();
+            let stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+            (child, stdin, stdout)
+        });
+    writeln!(stdin, "{request}").unwrap_or_else(|e| panic!("{script} ({py}): {e}"));
+    stdin.flush().unwrap();
+    let mut line = String::new();
+    stdout.read_line(&mut line).unwrap();
+    assert!(
+        !line.is_empty(),
+        "{script} ({py}) ended before answering {request} (its stderr is above)"
+    );
+    serde_json::from_str(&line).unwrap_or_else(|e| panic!("{script}: {e}: {line}"))
+}
