@@ -96,24 +96,17 @@ def run(args):
     return compare(args[1], args[2], float(args[3]))
 
 
-def use_cache(hf_home):
-    """Hugging Face datasets' cache for the next request, under the test's own directory."""
-    import datasets
-
-    os.environ["HF_HOME"] = hf_home
-    datasets.config.HF_DATASETS_CACHE = os.path.join(hf_home, "datasets")
-
-
 if __name__ == "__main__":
     if sys.argv[1] == "--serve":
-        for line in sys.stdin:
-            request = json.loads(line)
+        from serve_requests import serve
+
+        def answer(request):
             try:
-                use_cache(request["hf_home"])
-                reply = {"ok": run(request["args"])}
+                return {"ok": run(request["args"])}
             except Exception as e:  # noqa: BLE001 - the test shows it
-                reply = {"error": f"{type(e).__name__}: {e}"}
-            print(json.dumps(reply), flush=True)
+                return {"error": f"{type(e).__name__}: {e}"}
+
+        serve(answer)
     else:
         try:
             print(json.dumps(run(sys.argv[1:])))

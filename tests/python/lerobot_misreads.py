@@ -102,19 +102,10 @@ def misreads(root):
     return seen
 
 
-def use_cache(hf_home):
-    """Hugging Face datasets' cache for the next request, under the test's own directory."""
-    import datasets
-
-    os.environ["HF_HOME"] = hf_home
-    datasets.config.HF_DATASETS_CACHE = os.path.join(hf_home, "datasets")
-
-
 if __name__ == "__main__":
     if sys.argv[1] == "--serve":
-        for line in sys.stdin:
-            request = json.loads(line)
-            use_cache(request["hf_home"])
-            print(json.dumps(misreads(request["root"])), flush=True)
+        from serve_requests import serve
+
+        serve(lambda request: misreads(request["root"]))
     else:
         print(json.dumps(misreads(sys.argv[1])))

@@ -210,6 +210,34 @@ fn a_wrong_file_is_one_line_without_a_backtrace() {
     assert!(err.lines().count() <= 2, "{err}");
 }
 
+/// `train` of the smallest model (`pi`, batch 2, width 32) on `corpus` into `out` for `steps`
+/// steps, then `more`.
+fn tiny_train<'a>(corpus: &'a str, out: &'a str, steps: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "train",
+        "--corpus",
+        corpus,
+        "--paradigm",
+        "pi",
+        "--out",
+        out,
+        "--steps",
+        steps,
+        "--batch",
+        "2",
+        "--dim",
+        "32",
+        "--context-dim",
+        "16",
+        "--depth",
+        "1",
+        "--heads",
+        "2",
+    ];
+    args.extend_from_slice(more);
+    args
+}
+
 fn run(args: &[&str], env: &[(&str, &str)]) -> (String, String) {
     let mut cmd = oxemix();
     cmd.args(args).env_remove("RUST_LOG");
@@ -316,35 +344,21 @@ fn logs_and_progress_lines_off_a_terminal() {
         "{err}"
     );
     let err = run(
-        &[
-            "train",
-            "--corpus",
+        &tiny_train(
             &merged,
-            "--paradigm",
-            "pi",
-            "--out",
             &out("run"),
-            "--steps",
             "3",
-            "--batch",
-            "2",
-            "--dim",
-            "32",
-            "--context-dim",
-            "16",
-            "--depth",
-            "1",
-            "--heads",
-            "2",
-            "--eval-every",
-            "3",
-            "--save-every",
-            "3",
-            "--progress",
-            "plain",
-            "--progress-interval",
-            "0.001",
-        ],
+            &[
+                "--eval-every",
+                "3",
+                "--save-every",
+                "3",
+                "--progress",
+                "plain",
+                "--progress-interval",
+                "0.001",
+            ],
+        ),
         &[],
     )
     .1;
@@ -656,31 +670,12 @@ fn every_long_command_prints_progress_in_the_one_json_schema() {
         ),
         (
             "train",
-            with(&[
-                "train",
-                "--corpus",
+            with(&tiny_train(
                 &corpus,
-                "--paradigm",
-                "pi",
-                "--out",
                 &run_dir,
-                "--steps",
                 "2",
-                "--batch",
-                "2",
-                "--dim",
-                "32",
-                "--context-dim",
-                "16",
-                "--depth",
-                "1",
-                "--heads",
-                "2",
-                "--eval-every",
-                "2",
-                "--save-every",
-                "2",
-            ]),
+                &["--eval-every", "2", "--save-every", "2"],
+            )),
         ),
         (
             "convert",
@@ -784,29 +779,7 @@ fn every_json_summary_is_its_documented_schema() {
     );
     let run_dir = p("run");
     run(
-        &[
-            "train",
-            "--corpus",
-            &corpus,
-            "--paradigm",
-            "pi",
-            "--out",
-            &run_dir,
-            "--steps",
-            "1",
-            "--batch",
-            "2",
-            "--dim",
-            "32",
-            "--context-dim",
-            "16",
-            "--depth",
-            "1",
-            "--heads",
-            "2",
-            "--progress",
-            "off",
-        ],
+        &tiny_train(&corpus, &run_dir, "1", &["--progress", "off"]),
         &[],
     );
     // A dataset with a video file gone: validate's problems are in the same schema.

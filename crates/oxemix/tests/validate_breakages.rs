@@ -227,14 +227,14 @@ fn report_after(
     (dir, broken, report)
 }
 
+/// A report's problems, one line each (`FILE: MESSAGE`).
+fn problem_lines(report: &lerobot::validate::Report) -> Vec<String> {
+    report.problems.iter().map(ToString::to_string).collect()
+}
+
 /// [`report_after`]'s problems, for a rule whose breach lerobot fails or misreads on.
 fn problems_after(name: &str, lerobot: Lerobot, breaker: impl FnOnce(&Path)) -> Vec<String> {
-    report_after(name, lerobot, breaker)
-        .2
-        .problems
-        .iter()
-        .map(ToString::to_string)
-        .collect()
+    problem_lines(&report_after(name, lerobot, breaker).2)
 }
 
 fn assert_reported(problems: &[String], file: &str, phrase: &str) {
@@ -542,7 +542,7 @@ fn a_mislabelled_episodes_row_is_reported_and_read_as_lerobots_loader_reads_it()
             });
         },
     );
-    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    let p = problem_lines(&report);
     assert_reported(&p, "meta/episodes", "row 2 is labelled episode 3");
     assert_reads_as_the_good_one(&root);
 }
@@ -564,7 +564,7 @@ fn a_length_off_its_indices_is_reported_and_the_indices_are_read() {
             });
         },
     );
-    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    let p = problem_lines(&report);
     assert_reported(&p, "meta/episodes", "its episode filters the length");
     assert_reads_as_the_good_one(&root);
 }
@@ -1030,7 +1030,7 @@ fn a_numeric_feature_named_image_is_reported() {
             ep.numeric.insert("observation.image_score".into(), c);
         })
     });
-    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    let p = problem_lines(&report);
     assert_reported(&p, "meta/info.json", "requires (3,1,1) stats");
 }
 
@@ -1044,7 +1044,7 @@ fn a_mask_named_like_an_action_is_reported() {
             ep.numeric.insert("action_mask".into(), c);
         })
     });
-    let p: Vec<String> = report.problems.iter().map(ToString::to_string).collect();
+    let p = problem_lines(&report);
     assert_reported(
         &p,
         "meta/info.json",
